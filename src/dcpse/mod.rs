@@ -1,0 +1,13 @@
+//! DC-PSE operators (METHOD §4): multi-indices and bases, operators (*what*), the DC-PSE
+//! approximation (*how*) and stencils (*result*).
+
+mod approximation;
+mod multi_index;
+mod operator;
+mod qr;
+mod stencil;
+
+pub use approximation::{DcPse, SupportFallback};
+pub use multi_index::{Basis, MultiIndex, of_degree};
+pub use operator::Operator;
+pub use stencil::{CsrMatrix, Diagnostics, DiagnosticsSummary, Stencil, StencilSet};

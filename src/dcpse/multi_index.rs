@@ -1,0 +1,151 @@
+//! Multi-indices `β = (β_1 … β_D)` and graded monomial bases (METHOD §4.1).
+
+use std::fmt;
+
+use crate::error::{Error, Result};
+use crate::space::Real;
+
+/// A multi-index: the exponent (or derivative order) along each axis.
+#[derive(Clone, Copy, PartialEq, Eq, Hash, Debug, PartialOrd, Ord)]
+pub struct MultiIndex<const D: usize>(pub [u8; D]);
+
+impl<const D: usize> MultiIndex<D> {
+    /// The zero multi-index (interpolation).
+    pub const ZERO: Self = MultiIndex([0; D]);
+    /// `|β| = Σ β_i`.
+    pub fn degree(&self) -> usize {
+        self.0.iter().map(|&b| b as usize).sum()
+    }
+    /// `β! = Π β_i!`.
+    pub fn factorial(&self) -> Real {
+        self.0.iter().map(|&b| (1..=b as u32).product::<u32>() as Real).product()
+    }
+    /// The multi-index with `order` along `axis` and zero elsewhere.
+    pub fn axis(axis: usize, order: u8) -> Result<Self> {
+        if axis >= D {
+            return Err(Error::param("axis", format!("axis {axis} does not exist in {D}D")));
+        }
+        let mut b = [0; D];
+        b[axis] = order;
+        Ok(MultiIndex(b))
+    }
+    /// `self + other`.
+    pub fn plus(&self, other: &Self) -> Self {
+        MultiIndex(std::array::from_fn(|k| self.0[k] + other.0[k]))
+    }
+    /// The axes of the derivative, each repeated by its order: `d[2,1]` gives `[0, 0, 1]`.
+    pub fn axes(&self) -> Vec<u8> {
+        (0..D).flat_map(|k| std::iter::repeat_n(k as u8, self.0[k] as usize)).collect()
+    }
+    /// `z^β`.
+    pub fn monomial(&self, z: &[Real; D]) -> Real {
+        (0..D).map(|k| z[k].powi(self.0[k] as i32)).product()
+    }
+}
+
+impl<const D: usize> fmt::Display for MultiIndex<D> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "d[")?;
+        for (k, b) in self.0.iter().enumerate() {
+            if k > 0 {
+                write!(f, ",")?;
+            }
+            write!(f, "{b}")?;
+        }
+        write!(f, "]")
+    }
+}
+
+/// All multi-indices of degree exactly `k`, in graded-lexicographic order (x first).
+pub fn of_degree<const D: usize>(k: usize) -> Vec<MultiIndex<D>> {
+    fn rec<const D: usize>(axis: usize, left: usize, cur: &mut [u8; D], out: &mut Vec<MultiIndex<D>>) {
+        if axis == D - 1 {
+            cur[axis] = left as u8;
+            out.push(MultiIndex(*cur));
+            return;
+        }
+        for e in (0..=left).rev() {
+            cur[axis] = e as u8;
+            rec(axis + 1, left - e, cur, out);
+        }
+    }
+    let mut out = Vec::new();
+    rec(0, k, &mut [0; D], &mut out);
+    out
+}
+
+/// The monomials `z^γ` with `min_degree ≤ |γ| ≤ max_degree`, graded.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Basis<const D: usize> {
+    terms: Vec<MultiIndex<D>>,
+    min_degree: usize,
+    max_degree: usize,
+    lookup: Vec<u32>,
+}
+
+impl<const D: usize> Basis<D> {
+    /// The graded basis of degrees `min_degree ..= max_degree`.
+    pub fn graded(min_degree: usize, max_degree: usize) -> Result<Self> {
+        if min_degree > max_degree {
+            return Err(Error::param("basis", format!("min degree {min_degree} above max degree {max_degree}")));
+        }
+        if max_degree > 20 {
+            return Err(Error::param("basis", format!("degree {max_degree} is beyond what a moment system can hold")));
+        }
+        let terms: Vec<_> = (min_degree..=max_degree).flat_map(of_degree::<D>).collect();
+        let base = max_degree + 1;
+        let mut lookup = vec![u32::MAX; base.pow(D as u32)];
+        for (i, t) in terms.iter().enumerate() {
+            lookup[Self::encode(t, base)] = i as u32;
+        }
+        Ok(Basis { terms, min_degree, max_degree, lookup })
+    }
+    fn encode(t: &MultiIndex<D>, base: usize) -> usize {
+        t.0.iter().fold(0, |a, &e| a * base + e as usize)
+    }
+    /// Number of monomials.
+    pub fn len(&self) -> usize {
+        self.terms.len()
+    }
+    /// `true` for an empty basis (never produced by [`Basis::graded`]).
+    pub fn is_empty(&self) -> bool {
+        self.terms.is_empty()
+    }
+    /// The monomials' exponents.
+    pub fn terms(&self) -> &[MultiIndex<D>] {
+        &self.terms
+    }
+    /// Lowest degree.
+    pub fn min_degree(&self) -> usize {
+        self.min_degree
+    }
+    /// Highest degree.
+    pub fn max_degree(&self) -> usize {
+        self.max_degree
+    }
+    /// Position of a monomial in the basis.
+    pub fn position(&self, t: &MultiIndex<D>) -> Option<usize> {
+        if t.degree() > self.max_degree || t.degree() < self.min_degree {
+            return None;
+        }
+        let i = self.lookup[Self::encode(t, self.max_degree + 1)];
+        (i != u32::MAX).then_some(i as usize)
+    }
+    /// Writes every monomial's value at `z` into `out` (length [`Basis::len`]).
+    #[inline]
+    pub fn eval_into(&self, z: &[Real; D], out: &mut [Real]) {
+        let mut pw = [[1.0; 24]; D];
+        for k in 0..D {
+            for e in 1..=self.max_degree {
+                pw[k][e] = pw[k][e - 1] * z[k];
+            }
+        }
+        for (o, t) in out.iter_mut().zip(&self.terms) {
+            let mut v = 1.0;
+            for k in 0..D {
+                v *= pw[k][t.0[k] as usize];
+            }
+            *o = v;
+        }
+    }
+}

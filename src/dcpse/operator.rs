@@ -1,0 +1,232 @@
+//! Operators: *what* to approximate, as linear combinations `Σ_t c_t ∂^{β_t}` (METHOD §4).
+//!
+//! An operator knows how to write the right-hand side of the moment system for a particle with
+//! inverse smoothing tensor `G` (METHOD Eq. 16 folded in). With reference coordinates
+//! `ẑ = Ĝ (x_p − x_q)` the chain rule gives
+//! `∂^β u = Σ_{m_1…m_k} Ĝ_{m_1 i_1} ⋯ Ĝ_{m_k i_k} ∂̃_{m_1} ⋯ ∂̃_{m_k} g`, `k = |β|`, where
+//! `(i_1 … i_k)` lists the axes of `β` with repetition. The moment conditions are then
+//! `Σ_q K_q ẑ_q^α = (−1)^k α! c_α` with `c_α` the coefficient of `∂̃^α g`. Each operator
+//! precomputes the `D^k` index sequences once; a particle then costs `D^k` products of `k` entries
+//! of `Ĝ`, with no allocation. Isotropic metrics (`Ĝ = s I`) take a direct path.
+
+use std::fmt;
+
+use super::multi_index::{Basis, MultiIndex};
+use crate::error::{Error, Result};
+use crate::space::{Matrix, Real};
+
+/// A linear differential operator `Σ_t c_t ∂^{β_t}` (a `β = 0` term is the identity).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Operator<const D: usize> {
+    terms: Vec<(Real, MultiIndex<D>)>,
+    name: String,
+}
+
+impl<const D: usize> Operator<D> {
+    /// `∂^β`.
+    pub fn derivative(beta: MultiIndex<D>) -> Self {
+        Operator { terms: vec![(1.0, beta)], name: beta.to_string() }
+    }
+    /// `∂^k / ∂x_axis^k`.
+    pub fn partial(axis: usize, order: u8) -> Result<Self> {
+        let mut op = Self::derivative(MultiIndex::axis(axis, order)?);
+        let ax = ["x", "y", "z"][axis];
+        op.name = format!("d{}", ax.repeat(order as usize));
+        Ok(op)
+    }
+    /// `∂/∂x`.
+    pub fn dx() -> Self {
+        Self::partial(0, 1).expect("axis 0 exists")
+    }
+    /// `∂/∂y`.
+    pub fn dy() -> Self {
+        Self::partial(1, 1).expect("axis 1 exists in 2D and 3D")
+    }
+    /// `∂²/∂x²`.
+    pub fn dxx() -> Self {
+        Self::partial(0, 2).expect("axis 0 exists")
+    }
+    /// The mixed second derivative `∂²/∂x_i∂x_j` (`i = j` gives `∂²/∂x_i²`).
+    pub fn second(i: usize, j: usize) -> Result<Self> {
+        let mut b = MultiIndex::axis(i, 1)?;
+        b = b.plus(&MultiIndex::axis(j, 1)?);
+        let ax = ["x", "y", "z"];
+        let mut op = Self::derivative(b);
+        op.name = format!("d{}{}", ax[i.min(j)], ax[i.max(j)]);
+        Ok(op)
+    }
+    /// The Laplacian `Σ_i ∂²/∂x_i²`.
+    pub fn laplacian() -> Self {
+        let terms = (0..D).map(|k| (1.0, MultiIndex::axis(k, 2).expect("axis exists"))).collect();
+        Operator { terms, name: "lap".into() }
+    }
+    /// The identity (`β = 0`): interpolation when used across two particle sets.
+    pub fn interpolation() -> Self {
+        Operator { terms: vec![(1.0, MultiIndex::ZERO)], name: "interp".into() }
+    }
+    /// The gradient family `(∂/∂x_1, …, ∂/∂x_D)`: `D` operators of one degree, so one
+    /// factorization per particle serves them all.
+    pub fn gradient() -> Vec<Self> {
+        (0..D).map(|k| Self::partial(k, 1).expect("axis exists")).collect()
+    }
+    /// The Hessian entries `∂²/∂x_i∂x_j`, `i ≤ j`, row by row.
+    pub fn hessian() -> Vec<Self> {
+        let mut v = Vec::new();
+        for i in 0..D {
+            for j in i..D {
+                v.push(Self::second(i, j).expect("axes exist"));
+            }
+        }
+        v
+    }
+    /// A linear combination `Σ c_t ∂^{β_t}`; fails on an empty list or a non-finite coefficient.
+    pub fn linear(terms: Vec<(Real, MultiIndex<D>)>) -> Result<Self> {
+        if terms.is_empty() {
+            return Err(Error::param("operator", "a linear combination needs at least one term"));
+        }
+        if let Some((c, _)) = terms.iter().find(|(c, _)| !c.is_finite()) {
+            return Err(Error::param("operator", format!("coefficient {c} is not finite")));
+        }
+        let name = terms.iter().map(|(c, b)| format!("{c}*{b}")).collect::<Vec<_>>().join("+");
+        Ok(Operator { terms, name })
+    }
+    /// `self + other`.
+    pub fn plus(mut self, other: &Self) -> Self {
+        self.terms.extend_from_slice(&other.terms);
+        self.name = format!("{}+{}", self.name, other.name);
+        self
+    }
+    /// `c · self`.
+    pub fn scaled(mut self, c: Real) -> Self {
+        for t in &mut self.terms {
+            t.0 *= c;
+        }
+        self.name = format!("{c}*({})", self.name);
+        self
+    }
+    /// Renames the operator (the name labels output columns).
+    pub fn named(mut self, name: &str) -> Self {
+        self.name = name.to_string();
+        self
+    }
+    /// The name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+    /// The terms `(c_t, β_t)`.
+    pub fn terms(&self) -> &[(Real, MultiIndex<D>)] {
+        &self.terms
+    }
+    /// The highest derivative degree `max |β_t|`.
+    pub fn degree(&self) -> usize {
+        self.terms.iter().map(|(_, b)| b.degree()).max().unwrap_or(0)
+    }
+    /// The basis for order `r` (METHOD §4.1): degrees `min ..= degree + r − 1`, where the lowest
+    /// degree is 1 for stencils within one set (difference form `u_q − u_p`) and 0 across two sets.
+    pub fn basis(&self, order: usize, within_set: bool) -> Result<Basis<D>> {
+        if order == 0 {
+            return Err(Error::param("order", "the order of accuracy must be at least 1"));
+        }
+        let hi = self.degree() + order - 1;
+        let lo = if within_set { 1 } else { 0 };
+        Basis::graded(lo.min(hi), hi)
+    }
+
+    /// Precomputes the right-hand-side program of this operator on `basis`.
+    pub(crate) fn compile(&self, basis: &Basis<D>, within_set: bool) -> Result<CompiledOperator> {
+        let mut identity = 0.0;
+        let mut terms = Vec::new();
+        for &(c, beta) in &self.terms {
+            let k = beta.degree();
+            if k == 0 && within_set {
+                identity += c;
+                continue;
+            }
+            let axes = beta.axes();
+            let sign = if k % 2 == 0 { 1.0 } else { -1.0 };
+            let iso_pos = basis.position(&beta).ok_or_else(|| {
+                Error::param(
+                    "operator",
+                    format!("{beta} is not in the basis of degrees {}..={}", basis.min_degree(), basis.max_degree()),
+                )
+            })?;
+            // Every sequence (m_1 … m_k) ∈ {0…D−1}^k with its target monomial α.
+            let count = D.pow(k as u32);
+            let mut seqs = Vec::with_capacity(count);
+            let mut flat = Vec::with_capacity(count * k);
+            for code in 0..count {
+                let mut rem = code;
+                let mut alpha = [0u8; D];
+                for _ in 0..k {
+                    let m = rem % D;
+                    rem /= D;
+                    alpha[m] += 1;
+                    flat.push(m as u8);
+                }
+                let a = MultiIndex(alpha);
+                let pos = basis.position(&a).expect("same degree as beta");
+                seqs.push((pos, a.factorial()));
+            }
+            terms.push(CompiledTerm {
+                scale: c * sign,
+                degree: k,
+                axes,
+                seqs,
+                flat,
+                iso_pos,
+                iso_fact: beta.factorial(),
+            });
+        }
+        Ok(CompiledOperator { identity, terms })
+    }
+}
+
+impl<const D: usize> fmt::Display for Operator<D> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.name)
+    }
+}
+
+#[derive(Clone, Debug)]
+pub(crate) struct CompiledTerm {
+    scale: Real,
+    degree: usize,
+    axes: Vec<u8>,
+    seqs: Vec<(usize, Real)>,
+    flat: Vec<u8>,
+    iso_pos: usize,
+    iso_fact: Real,
+}
+
+/// The right-hand-side program of an operator on a fixed basis.
+#[derive(Clone, Debug)]
+pub(crate) struct CompiledOperator {
+    /// Coefficient of the identity (β = 0 terms within one set): added to the diagonal.
+    pub identity: Real,
+    terms: Vec<CompiledTerm>,
+}
+
+impl CompiledOperator {
+    /// Writes `b` for a particle whose scaled frame is `Ĝ = s I`.
+    pub fn rhs_iso(&self, s: Real, b: &mut [Real]) {
+        b.fill(0.0);
+        for t in &self.terms {
+            b[t.iso_pos] += t.scale * t.iso_fact * s.powi(t.degree as i32);
+        }
+    }
+    /// Writes `b` for a particle with scaled frame `Ĝ` (METHOD Eq. 16 folded in).
+    pub fn rhs_tensor<const D: usize>(&self, g: &Matrix<D>, b: &mut [Real]) {
+        b.fill(0.0);
+        for t in &self.terms {
+            let k = t.degree;
+            for (s, &(pos, afact)) in t.seqs.iter().enumerate() {
+                let ms = &t.flat[s * k..(s + 1) * k];
+                let mut prod = t.scale * afact;
+                for (m, i) in ms.iter().zip(&t.axes) {
+                    prod *= g[(*m as usize, *i as usize)];
+                }
+                b[pos] += prod;
+            }
+        }
+    }
+}

@@ -1,0 +1,248 @@
+//! Stencils: the *result* of an approximation, precomputed sparse weights sharing one
+//! [`NeighborList`] (CSR) plus a diagonal, and their application as a parallel, deterministic
+//! sparse matrix–vector product.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use rayon::prelude::*;
+
+use crate::error::{Error, Result, check_len};
+use crate::neighbors::{NeighborList, SupportStats};
+use crate::space::Real;
+
+const APPLY_CHUNK: usize = 1024;
+
+/// Precomputed weights of one operator: `(Q u)_p = d_p u_p + Σ_{q ∈ N(p)} K_pq u_q`.
+///
+/// Within one set the stencil is square and has a diagonal; across two sets (interpolation from
+/// a source set to a target set) it is rectangular and has none.
+#[derive(Clone, Debug)]
+pub struct Stencil {
+    name: String,
+    list: Arc<NeighborList>,
+    weights: Vec<Real>,
+    diag: Option<Vec<Real>>,
+}
+
+impl Stencil {
+    pub(crate) fn new(name: String, list: Arc<NeighborList>, weights: Vec<Real>, diag: Option<Vec<Real>>) -> Self {
+        debug_assert_eq!(weights.len(), list.nnz());
+        Stencil { name, list, weights, diag }
+    }
+    /// The operator's name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+    /// The shared neighbour list.
+    pub fn neighbors(&self) -> &Arc<NeighborList> {
+        &self.list
+    }
+    /// The off-diagonal weights, aligned with the neighbour list's indices.
+    pub fn weights(&self) -> &[Real] {
+        &self.weights
+    }
+    /// The diagonal (square stencils only).
+    pub fn diagonal(&self) -> Option<&[Real]> {
+        self.diag.as_deref()
+    }
+    /// Number of rows (target particles).
+    pub fn rows(&self) -> usize {
+        self.list.len()
+    }
+    /// Number of columns (source particles).
+    pub fn cols(&self) -> usize {
+        self.list.n_sources()
+    }
+
+    /// `out = Q u`: a sparse mat-vec, parallel over fixed row chunks, each row summed in a fixed
+    /// order, so the result is bitwise the same for any thread count. Fails on wrong lengths, and
+    /// on a non-finite input value that reaches the output (naming the source particle).
+    pub fn apply(&self, u: &[Real], out: &mut [Real]) -> Result<()> {
+        check_len("input field (one value per source particle)", self.cols(), u.len())?;
+        check_len("output (one value per target particle)", self.rows(), out.len())?;
+        let offsets = self.list.offsets();
+        let idx = self.list.indices();
+        let w = &self.weights;
+        let diag = self.diag.as_deref();
+        let bad = AtomicBool::new(false);
+        out.par_chunks_mut(APPLY_CHUNK).enumerate().for_each(|(c, o)| {
+            let base = c * APPLY_CHUNK;
+            let mut ok = true;
+            for (i, v) in o.iter_mut().enumerate() {
+                let p = base + i;
+                let mut s = match diag {
+                    Some(d) => d[p] * u[p],
+                    None => 0.0,
+                };
+                let (a, b) = (offsets[p], offsets[p + 1]);
+                for (wk, &q) in w[a..b].iter().zip(&idx[a..b]) {
+                    s += wk * u[q as usize];
+                }
+                ok &= s.is_finite();
+                *v = s;
+            }
+            if !ok {
+                bad.store(true, Ordering::Relaxed);
+            }
+        });
+        if bad.load(Ordering::Relaxed) {
+            let i = u.iter().position(|v| !v.is_finite());
+            return Err(match i {
+                Some(i) => {
+                    Error::NonFinite { what: format!("input of stencil `{}`", self.name), index: i, value: u[i] }
+                }
+                None => {
+                    let p = out.iter().position(|v| !v.is_finite()).unwrap_or(0);
+                    Error::NonFinite {
+                        what: format!("output of stencil `{}` (overflow)", self.name),
+                        index: p,
+                        value: out[p],
+                    }
+                }
+            });
+        }
+        Ok(())
+    }
+
+    /// `Q u` into a new vector.
+    pub fn apply_vec(&self, u: &[Real]) -> Result<Vec<Real>> {
+        let mut out = vec![0.0; self.rows()];
+        self.apply(u, &mut out)?;
+        Ok(out)
+    }
+
+    /// The stencil as a CSR matrix, with the diagonal merged in at its sorted position.
+    pub fn to_csr(&self) -> CsrMatrix {
+        let n = self.rows();
+        let mut row_offsets = Vec::with_capacity(n + 1);
+        let mut col_indices = Vec::with_capacity(self.weights.len() + n);
+        let mut values = Vec::with_capacity(self.weights.len() + n);
+        row_offsets.push(0);
+        let offsets = self.list.offsets();
+        for p in 0..n {
+            let (a, b) = (offsets[p], offsets[p + 1]);
+            let mut diag_pending = self.diag.as_ref().map(|d| d[p]);
+            for k in a..b {
+                let q = self.list.indices()[k] as usize;
+                if let Some(d) = diag_pending
+                    && q > p
+                {
+                    col_indices.push(p);
+                    values.push(d);
+                    diag_pending = None;
+                }
+                col_indices.push(q);
+                values.push(self.weights[k]);
+            }
+            if let Some(d) = diag_pending {
+                col_indices.push(p);
+                values.push(d);
+            }
+            row_offsets.push(col_indices.len());
+        }
+        CsrMatrix { nrows: n, ncols: self.cols(), row_offsets, col_indices, values }
+    }
+
+    /// Heap bytes of the weights and diagonal (the shared list not counted).
+    pub fn bytes(&self) -> usize {
+        (self.weights.len() + self.diag.as_ref().map_or(0, |d| d.len())) * std::mem::size_of::<Real>()
+    }
+}
+
+/// A sparse matrix in compressed sparse row form, for export to other solvers.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CsrMatrix {
+    /// Number of rows.
+    pub nrows: usize,
+    /// Number of columns.
+    pub ncols: usize,
+    /// Row `i` occupies `row_offsets[i]..row_offsets[i + 1]`.
+    pub row_offsets: Vec<usize>,
+    /// Column index of every stored entry (sorted within a row).
+    pub col_indices: Vec<usize>,
+    /// Value of every stored entry.
+    pub values: Vec<Real>,
+}
+
+impl CsrMatrix {
+    /// `A x`, sequentially (a reference for tests).
+    pub fn mul_vec(&self, x: &[Real]) -> Result<Vec<Real>> {
+        check_len("vector", self.ncols, x.len())?;
+        Ok((0..self.nrows)
+            .map(|i| {
+                (self.row_offsets[i]..self.row_offsets[i + 1]).map(|k| self.values[k] * x[self.col_indices[k]]).sum()
+            })
+            .collect())
+    }
+}
+
+/// Per-particle diagnostics of stencil construction.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Diagnostics {
+    /// Neighbours used by every particle's stencil.
+    pub support: Vec<u32>,
+    /// 1-norm condition estimate of every particle's weighted Vandermonde factor (the largest over
+    /// the bases built for it).
+    pub condition: Vec<Real>,
+    /// Basis size of every basis built (distinct operator degrees), largest first.
+    pub basis_sizes: Vec<usize>,
+    /// Particles whose support was widened by the opt-in fallback, with the factor applied to
+    /// their metric.
+    pub widened: Vec<(usize, Real)>,
+}
+
+/// A summary of [`Diagnostics`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct DiagnosticsSummary {
+    /// Support sizes.
+    pub support: SupportStats,
+    /// The largest condition estimate.
+    pub cond_max: Real,
+    /// The median condition estimate.
+    pub cond_median: Real,
+    /// The particles with the largest condition estimates, worst first: `(particle, condition)`.
+    pub worst: Vec<(usize, Real)>,
+}
+
+impl Diagnostics {
+    /// Support statistics, condition extremes and the `k` worst-conditioned particles.
+    pub fn summary(&self, k: usize) -> DiagnosticsSummary {
+        let n = self.support.len();
+        let support = if n == 0 {
+            SupportStats { min: 0, mean: 0.0, max: 0 }
+        } else {
+            SupportStats {
+                min: *self.support.iter().min().unwrap() as usize,
+                mean: self.support.iter().map(|&s| s as Real).sum::<Real>() / n as Real,
+                max: *self.support.iter().max().unwrap() as usize,
+            }
+        };
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by(|&a, &b| self.condition[b].total_cmp(&self.condition[a]).then(a.cmp(&b)));
+        let cond_max = order.first().map_or(0.0, |&i| self.condition[i]);
+        let cond_median = if n == 0 { 0.0 } else { self.condition[order[n / 2]] };
+        DiagnosticsSummary {
+            support,
+            cond_max,
+            cond_median,
+            worst: order.iter().take(k).map(|&i| (i, self.condition[i])).collect(),
+        }
+    }
+}
+
+/// Stencils of several operators built together on one neighbour list.
+#[derive(Clone, Debug)]
+pub struct StencilSet {
+    /// One stencil per requested operator, in request order.
+    pub stencils: Vec<Stencil>,
+    /// Per-particle diagnostics.
+    pub diagnostics: Diagnostics,
+}
+
+impl StencilSet {
+    /// Applies every stencil to `u`, one output vector per operator.
+    pub fn apply_all(&self, u: &[Real]) -> Result<Vec<Vec<Real>>> {
+        self.stencils.iter().map(|s| s.apply_vec(u)).collect()
+    }
+}

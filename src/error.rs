@@ -1,0 +1,132 @@
+//! The crate's error type. Every failure on user data names the particle (or parameter) and the
+//! numbers that made it fail, so that the caller can act on it.
+
+/// Errors returned by the library.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum Error {
+    /// Two arrays that must have one entry per particle differ in length.
+    #[error("length mismatch for {what}: expected {expected}, found {found}")]
+    LengthMismatch {
+        /// What was being checked.
+        what: String,
+        /// The expected length.
+        expected: usize,
+        /// The length found.
+        found: usize,
+    },
+    /// A coordinate, field value, tensor entry or parameter is NaN or infinite.
+    #[error("non-finite value in {what} at index {index}: {value}")]
+    NonFinite {
+        /// What held the value ("position", "field u", "tensor", …).
+        what: String,
+        /// The particle (or entry) index.
+        index: usize,
+        /// The offending value.
+        value: f64,
+    },
+    /// A smoothing tensor or metric that does not define a proper ellipsoid.
+    #[error("invalid metric{}: {reason}", fmt_particle(*particle))]
+    InvalidMetric {
+        /// The particle, when the metric belongs to one.
+        particle: Option<usize>,
+        /// Why the metric was rejected.
+        reason: String,
+    },
+    /// A parameter outside its admissible range.
+    #[error("invalid parameter `{name}`: {reason}")]
+    InvalidParameter {
+        /// The parameter's name.
+        name: String,
+        /// Why it was rejected.
+        reason: String,
+    },
+    /// A particle has fewer neighbours than the operator's basis has monomials.
+    #[error("particle {particle}: found {found} neighbours, need at least {needed} for a basis of {needed} monomials")]
+    TooFewNeighbors {
+        /// The particle.
+        particle: usize,
+        /// Neighbours found.
+        found: usize,
+        /// Neighbours needed (the basis size).
+        needed: usize,
+    },
+    /// The weighted Vandermonde system of a particle is numerically rank deficient.
+    #[error(
+        "particle {particle}: moment system is rank deficient (condition estimate {condition:.3e} with {support} neighbours); neighbours may be collinear or coplanar"
+    )]
+    RankDeficient {
+        /// The particle.
+        particle: usize,
+        /// The 1-norm condition estimate of the triangular factor.
+        condition: f64,
+        /// The number of neighbours used.
+        support: usize,
+    },
+    /// Two particles share a position.
+    #[error("particles {first} and {second} have the same position")]
+    DuplicateParticles {
+        /// One of the particles.
+        first: usize,
+        /// The other one.
+        second: usize,
+    },
+    /// An unknown field name.
+    #[error("no field named `{0}`")]
+    UnknownField(String),
+    /// A field with that name exists already.
+    #[error("a field named `{0}` exists already")]
+    DuplicateField(String),
+    /// Reading or writing a file failed.
+    #[error("{0}")]
+    Io(String),
+    /// A malformed input file.
+    #[error("{file}: line {line}, column {column}: {reason}")]
+    Parse {
+        /// The file name.
+        file: String,
+        /// The 1-based line.
+        line: usize,
+        /// The 1-based column.
+        column: usize,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+fn fmt_particle(p: Option<usize>) -> String {
+    p.map(|p| format!(" of particle {p}")).unwrap_or_default()
+}
+
+impl Error {
+    pub(crate) fn param(name: &str, reason: impl Into<String>) -> Self {
+        Error::InvalidParameter { name: name.to_string(), reason: reason.into() }
+    }
+    pub(crate) fn metric(particle: Option<usize>, reason: impl Into<String>) -> Self {
+        Error::InvalidMetric { particle, reason: reason.into() }
+    }
+    /// The same error with a particle index attached (used when a metric is validated inside a set).
+    pub fn at_particle(self, p: usize) -> Self {
+        match self {
+            Error::InvalidMetric { reason, .. } => Error::InvalidMetric { particle: Some(p), reason },
+            Error::NonFinite { what, value, .. } => Error::NonFinite { what, index: p, value },
+            other => other,
+        }
+    }
+}
+
+/// The crate's result type.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// Checks that `len == expected`, naming `what` otherwise.
+pub(crate) fn check_len(what: &str, expected: usize, len: usize) -> Result<()> {
+    if expected == len { Ok(()) } else { Err(Error::LengthMismatch { what: what.to_string(), expected, found: len }) }
+}
+
+/// Checks that every value is finite, naming the first one that is not.
+pub(crate) fn check_finite(what: &str, values: &[f64]) -> Result<()> {
+    match values.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(Error::NonFinite { what: what.to_string(), index: i, value: values[i] }),
+    }
+}

@@ -1,0 +1,159 @@
+//! The paper's operator-convergence experiment (METHOD §7.1), shared by the `convergence`
+//! example, the convergence tests and the benchmarks, so that all three measure the same thing.
+//!
+//! Particles sit on a distorted Cartesian grid (each coordinate moved by up to a quarter of the
+//! spacing `h`). Isotropic runs use `h_p = h`; anisotropic runs use tensors with random rotations
+//! and axis lengths uniform in `[h/1.5, 1.5h]` (METHOD §7.1). The kernel cut-off encloses about
+//! [`default_support`] neighbours; particles near the boundary whose neighbourhood is too small
+//! get a widened support (the opt-in [`SupportFallback::Widen`]). Errors are measured over an
+//! interior region where every stencil is a full neighbourhood, relative to the largest exact
+//! value (max norm) and to the RMS of the exact values (RMS norm).
+
+use std::time::Instant;
+
+use nalgebra::Const;
+
+use crate::dcpse::{DcPse, Operator, SupportFallback};
+use crate::error::Result;
+use crate::kernel::{Kernel, default_support};
+use crate::metric::{Iso, LocalMetric};
+use crate::particles::ParticleSet;
+use crate::sample;
+use crate::space::{Real, SpaceDim};
+
+/// The test function of a convergence study, with its first and second x-derivatives.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TestFunction {
+    /// `sin(2x + 0.3) cos(1.5y − 0.2) [cos(z + 0.1)]` on `[0, 1]^D`, interior `[0.25, 0.75]^D`.
+    Smooth,
+    /// The paper's `exp(−2000 |x|²)` on `[−1, 1]^D`, interior `[−0.5, 0.5]^D`.
+    Paper,
+}
+
+impl TestFunction {
+    /// The domain `[lo, hi]` per axis.
+    pub fn domain(&self) -> (Real, Real) {
+        match self {
+            TestFunction::Smooth => (0.0, 1.0),
+            TestFunction::Paper => (-1.0, 1.0),
+        }
+    }
+    fn interior(&self) -> (Real, Real) {
+        match self {
+            TestFunction::Smooth => (0.25, 0.75),
+            TestFunction::Paper => (-0.5, 0.5),
+        }
+    }
+    /// `(u, ∂u/∂x, ∂²u/∂x²)` at `x`.
+    pub fn eval<const D: usize>(&self, x: &[Real; D]) -> (Real, Real, Real) {
+        match self {
+            TestFunction::Smooth => {
+                let (a, b) = (2.0 * x[0] + 0.3, 1.5 * x[1] - 0.2);
+                let rest = if D == 3 { (x[2] + 0.1).cos() } else { 1.0 };
+                let c = b.cos() * rest;
+                (a.sin() * c, 2.0 * a.cos() * c, -4.0 * a.sin() * c)
+            }
+            TestFunction::Paper => {
+                let r2: Real = x.iter().map(|v| v * v).sum();
+                let u = (-2000.0 * r2).exp();
+                (u, -4000.0 * x[0] * u, (16.0e6 * x[0] * x[0] - 4000.0) * u)
+            }
+        }
+    }
+}
+
+/// One resolution of a convergence study.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ConvergenceRow {
+    /// Grid spacing.
+    pub h: Real,
+    /// Number of particles.
+    pub n: usize,
+    /// Relative max error of ∂x.
+    pub dx_max: Real,
+    /// Relative RMS error of ∂x.
+    pub dx_rms: Real,
+    /// Relative max error of ∂xx.
+    pub dxx_max: Real,
+    /// Relative RMS error of ∂xx.
+    pub dxx_rms: Real,
+    /// Seconds for neighbour lists, stencil construction and both applications.
+    pub seconds: Real,
+    /// Largest condition estimate of any particle.
+    pub cond_max: Real,
+}
+
+/// Runs one resolution: `n_axis` particles per axis, order `order`, isotropic or anisotropic.
+pub fn convergence_row<const D: usize>(
+    function: TestFunction,
+    order: usize,
+    anisotropic: bool,
+    n_axis: usize,
+    seed: u64,
+) -> Result<ConvergenceRow>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let (lo, hi) = function.domain();
+    let (pts, h) = sample::distorted_grid::<D>(n_axis, lo, hi, 0.25, seed)?;
+    if anisotropic {
+        let t = sample::paper_tensors::<D>(pts.len(), h, seed.wrapping_add(7919))?;
+        run(function, order, &ParticleSet::new(pts, t)?, h)
+    } else {
+        run(function, order, &ParticleSet::with_uniform_metric(pts, Iso::new(h)?)?, h)
+    }
+}
+
+fn run<const D: usize, M: LocalMetric<D>>(
+    function: TestFunction,
+    order: usize,
+    set: &ParticleSet<D, M>,
+    h: Real,
+) -> Result<ConvergenceRow>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let ops = [Operator::dx(), Operator::dxx()];
+    let m = ops[1].basis(order, true)?.len();
+    let mut dcpse = DcPse::with_kernel(order, Kernel::with_expected_support(D, default_support(D, m))?)?;
+    dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 20 };
+    let vals: Vec<(Real, Real, Real)> = set.positions().iter().map(|x| function.eval(x)).collect();
+    let u: Vec<Real> = vals.iter().map(|v| v.0).collect();
+    let t0 = Instant::now();
+    let st = dcpse.stencils(set, &ops, None)?;
+    let dx = st.stencils[0].apply_vec(&u)?;
+    let dxx = st.stencils[1].apply_vec(&u)?;
+    let seconds = t0.elapsed().as_secs_f64();
+    let (a, b) = function.interior();
+    let interior: Vec<usize> =
+        (0..set.len()).filter(|&i| set.positions()[i].iter().all(|&c| (a..=b).contains(&c))).collect();
+    let ex: Vec<Real> = vals.iter().map(|v| v.1).collect();
+    let exx: Vec<Real> = vals.iter().map(|v| v.2).collect();
+    let (dx_max, dx_rms) = rel_errors(&dx, &ex, &interior);
+    let (dxx_max, dxx_rms) = rel_errors(&dxx, &exx, &interior);
+    Ok(ConvergenceRow {
+        h,
+        n: set.len(),
+        dx_max,
+        dx_rms,
+        dxx_max,
+        dxx_rms,
+        seconds,
+        cond_max: st.diagnostics.summary(0).cond_max,
+    })
+}
+
+/// Relative max and RMS errors over `rows`: `max|e| / max|exact|` and `rms(e) / rms(exact)`.
+pub fn rel_errors(approx: &[Real], exact: &[Real], rows: &[usize]) -> (Real, Real) {
+    let n = rows.len().max(1) as Real;
+    let emax = rows.iter().map(|&i| (approx[i] - exact[i]).abs()).fold(0.0, Real::max);
+    let xmax = rows.iter().map(|&i| exact[i].abs()).fold(0.0, Real::max).max(Real::MIN_POSITIVE);
+    let erms = (rows.iter().map(|&i| (approx[i] - exact[i]).powi(2)).sum::<Real>() / n).sqrt();
+    let xrms = (rows.iter().map(|&i| exact[i].powi(2)).sum::<Real>() / n).sqrt().max(Real::MIN_POSITIVE);
+    (emax / xmax, erms / xrms)
+}
+
+/// Observed rate between two rows: `log(e₀/e₁) / log(h₀/h₁)`.
+pub fn rate(h: (Real, Real), e: (Real, Real)) -> Real {
+    (e.0 / e.1).ln() / (h.0 / h.1).ln()
+}

@@ -1,0 +1,83 @@
+//! Kernels: a [`LocalMetric`](crate::metric::LocalMetric) per particle composed with a [`Window`].
+//!
+//! The kernel of particle `p` evaluated at neighbour `q` is `φ(z)` with `z = G_p (x_p − x_q)`
+//! (METHOD Eq. 17) and support `|z| < r_c`. The window scale is the metric (`|z| = 1` is one
+//! kernel width); the cut-off `r_c` is a separate parameter, in units of the kernel width
+//! (METHOD §6.5: a sharper kernel over the same neighbourhood gives smaller operator errors).
+
+use std::fmt::Debug;
+
+use crate::error::{Error, Result};
+use crate::space::Real;
+
+/// A radial window `φ(|z|²)`.
+pub trait Window: Copy + Send + Sync + Debug + 'static {
+    /// The window at squared reference distance `r2 = |z|²`.
+    fn weight(&self, r2: Real) -> Real;
+}
+
+/// The Gaussian window `exp(−|z|²)` of DC-PSE (METHOD Eq. 7).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Gaussian;
+
+impl Window for Gaussian {
+    #[inline(always)]
+    fn weight(&self, r2: Real) -> Real {
+        (-r2).exp()
+    }
+}
+
+/// A window composed with a reference-space cut-off.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Kernel<W: Window = Gaussian> {
+    window: W,
+    cutoff: Real,
+}
+
+impl Kernel<Gaussian> {
+    /// A Gaussian kernel with cut-off `r_c` (in kernel widths).
+    pub fn gaussian(cutoff: Real) -> Result<Self> {
+        Self::new(Gaussian, cutoff)
+    }
+
+    /// A Gaussian kernel whose cut-off encloses about `neighbors` particles when the metric's
+    /// axes are about one particle spacing long: `r_c = (n / ω_D)^{1/D}`, `ω_D` the unit-ball
+    /// volume.
+    pub fn with_expected_support(dim: usize, neighbors: Real) -> Result<Self> {
+        let omega = match dim {
+            2 => std::f64::consts::PI,
+            3 => 4.0 * std::f64::consts::PI / 3.0,
+            _ => return Err(Error::param("dim", format!("must be 2 or 3, got {dim}"))),
+        };
+        if !(neighbors.is_finite() && neighbors >= 1.0) {
+            return Err(Error::param("neighbors", format!("must be at least 1, got {neighbors}")));
+        }
+        Self::gaussian((neighbors / omega).powf(1.0 / dim as Real))
+    }
+}
+
+impl<W: Window> Kernel<W> {
+    /// A kernel with the given window and cut-off `r_c > 0`.
+    pub fn new(window: W, cutoff: Real) -> Result<Self> {
+        if cutoff.is_finite() && cutoff > 0.0 {
+            Ok(Kernel { window, cutoff })
+        } else {
+            Err(Error::param("cutoff", format!("must be positive and finite, got {cutoff}")))
+        }
+    }
+    /// The cut-off `r_c` in reference units.
+    pub fn cutoff(&self) -> Real {
+        self.cutoff
+    }
+    /// The window.
+    pub fn window(&self) -> &W {
+        &self.window
+    }
+}
+
+/// The default target neighbour count used to choose a cut-off for a basis of `m` monomials in
+/// `dim` dimensions: `max(2.5 m, 12)` in 2D, `max(2.5 m, 24)` in 3D.
+pub fn default_support(dim: usize, basis_size: usize) -> Real {
+    let floor = if dim == 2 { 12.0 } else { 24.0 };
+    (2.5 * basis_size as Real).max(floor)
+}

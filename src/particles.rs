@@ -1,0 +1,96 @@
+//! Particle sets: positions, one local metric per particle, and named scalar fields, stored as a
+//! structure of arrays. The metric type is a type parameter, so an isotropic set
+//! (`ParticleSet<D, Iso>`) stores one scalar per particle and never a tensor.
+
+use nalgebra::Const;
+
+use crate::error::{Error, Result, check_finite, check_len};
+use crate::metric::LocalMetric;
+use crate::space::{Real, SpaceDim};
+
+/// A set of particles in `D` dimensions with metric type `M`.
+#[derive(Clone, Debug)]
+pub struct ParticleSet<const D: usize, M> {
+    positions: Vec<[Real; D]>,
+    metrics: Vec<M>,
+    fields: Vec<(String, Vec<Real>)>,
+}
+
+impl<const D: usize, M: LocalMetric<D>> ParticleSet<D, M>
+where
+    Const<D>: SpaceDim<D>,
+{
+    /// A set from positions and one metric per particle. Fails on a length mismatch or a
+    /// non-finite coordinate (naming the particle).
+    pub fn new(positions: Vec<[Real; D]>, metrics: Vec<M>) -> Result<Self> {
+        check_len("metrics (one per particle)", positions.len(), metrics.len())?;
+        for (i, p) in positions.iter().enumerate() {
+            if let Some(v) = p.iter().find(|v| !v.is_finite()) {
+                return Err(Error::NonFinite { what: "position".into(), index: i, value: *v });
+            }
+        }
+        Ok(ParticleSet { positions, metrics, fields: Vec::new() })
+    }
+
+    /// A set in which every particle has the same metric.
+    pub fn with_uniform_metric(positions: Vec<[Real; D]>, metric: M) -> Result<Self> {
+        let n = positions.len();
+        Self::new(positions, vec![metric; n])
+    }
+
+    /// Number of particles.
+    pub fn len(&self) -> usize {
+        self.positions.len()
+    }
+    /// `true` for an empty set.
+    pub fn is_empty(&self) -> bool {
+        self.positions.is_empty()
+    }
+    /// The positions.
+    pub fn positions(&self) -> &[[Real; D]] {
+        &self.positions
+    }
+    /// The per-particle metrics.
+    pub fn metrics(&self) -> &[M] {
+        &self.metrics
+    }
+    /// Replaces the metrics (one per particle).
+    pub fn set_metrics(&mut self, metrics: Vec<M>) -> Result<()> {
+        check_len("metrics (one per particle)", self.len(), metrics.len())?;
+        self.metrics = metrics;
+        Ok(())
+    }
+
+    /// Adds a named field; fails on a duplicate name, a length mismatch or a non-finite value.
+    pub fn add_field(&mut self, name: &str, values: Vec<Real>) -> Result<()> {
+        if self.fields.iter().any(|(n, _)| n == name) {
+            return Err(Error::DuplicateField(name.to_string()));
+        }
+        check_len(&format!("field `{name}`"), self.len(), values.len())?;
+        check_finite(&format!("field `{name}`"), &values)?;
+        self.fields.push((name.to_string(), values));
+        Ok(())
+    }
+    /// A field by name.
+    pub fn field(&self, name: &str) -> Result<&[Real]> {
+        self.fields
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, v)| v.as_slice())
+            .ok_or_else(|| Error::UnknownField(name.to_string()))
+    }
+    /// The names of the fields, in the order they were added.
+    pub fn field_names(&self) -> impl Iterator<Item = &str> {
+        self.fields.iter().map(|(n, _)| n.as_str())
+    }
+    /// Removes and returns a field.
+    pub fn take_field(&mut self, name: &str) -> Result<Vec<Real>> {
+        let i = self.fields.iter().position(|(n, _)| n == name).ok_or_else(|| Error::UnknownField(name.to_string()))?;
+        Ok(self.fields.remove(i).1)
+    }
+
+    /// Bytes of heap memory held per particle by positions and metrics (fields excluded).
+    pub fn bytes_per_particle() -> usize {
+        std::mem::size_of::<[Real; D]>() + std::mem::size_of::<M>()
+    }
+}

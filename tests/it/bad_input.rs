@@ -1,0 +1,132 @@
+//! Bad input gets a typed error naming the particle or parameter: never a panic, never a NaN in
+//! the output, never a silently changed input.
+
+use aniso_particles::prelude::*;
+
+fn grid_set(n: usize) -> ParticleSet<2, Iso> {
+    let (pts, h) = sample::distorted_grid::<2>(n, 0.0, 1.0, 0.2, 31).unwrap();
+    ParticleSet::with_uniform_metric(pts, Iso::new(h).unwrap()).unwrap()
+}
+
+fn dcpse() -> DcPse {
+    DcPse::with_kernel(2, Kernel::with_expected_support(2, 20.0).unwrap()).unwrap()
+}
+
+#[test]
+fn nan_and_infinite_coordinates() {
+    let pts = vec![[0.0, 0.0], [0.1, f64::NAN], [0.2, 0.0]];
+    let e = ParticleSet::with_uniform_metric(pts, Iso::new(0.1).unwrap()).unwrap_err();
+    assert!(matches!(e, Error::NonFinite { index: 1, .. }), "{e}");
+    let pts = vec![[0.0, 0.0], [0.1, 0.0], [f64::INFINITY, 0.0]];
+    let e = ParticleSet::with_uniform_metric(pts, Iso::new(0.1).unwrap()).unwrap_err();
+    assert!(matches!(e, Error::NonFinite { index: 2, .. }), "{e}");
+}
+
+#[test]
+fn degenerate_metrics() {
+    assert!(Iso::new(0.0).is_err() && Iso::new(-1.0).is_err() && Iso::new(f64::NAN).is_err());
+    let zero = Tensor::<2>::from_axes([Vector::<2>::new(1.0, 0.0), Vector::<2>::zeros()], [1.0, 1.0]);
+    assert!(matches!(zero, Err(Error::InvalidMetric { .. })));
+    let skew = Tensor::<2>::from_axes([Vector::<2>::new(1.0, 0.0), Vector::<2>::new(1.0, 1.0)], [1.0, 0.5]);
+    let e = skew.unwrap_err();
+    assert!(e.to_string().contains("not orthogonal"), "{e}");
+    let nonpos = Tensor::<3>::from_axes([Vector::<3>::x(), Vector::<3>::y(), Vector::<3>::z()], [1.0, 0.0, 1.0]);
+    assert!(nonpos.is_err());
+    let m = Matrix::<2>::new(1.0, 0.0, 0.0, -1.0);
+    assert!(Tensor::<2>::from_metric(m).is_err());
+    let nan = Matrix::<3>::from_element(f64::NAN);
+    assert!(Tensor::<3>::from_matrix(nan).is_err());
+    let extreme = Tensor::<2>::from_axes([Vector::<2>::x(), Vector::<2>::y()], [1.0, 1e-12]);
+    assert!(extreme.is_err());
+}
+
+#[test]
+fn metric_constructions_agree() {
+    let a = Tensor::<2>::from_axes([Vector::<2>::new(1.0, 1.0), Vector::<2>::new(-2.0, 2.0)], [0.3, 0.1]).unwrap();
+    let b = Tensor::<2>::from_metric(a.metric()).unwrap();
+    assert!((a.metric() - b.metric()).norm() < 1e-9 * a.metric().norm());
+    assert!((a.frame() * a.smoothing_tensor() - Matrix::<2>::identity()).norm() < 1e-14);
+    assert!((a.anisotropy() - 3.0).abs() < 1e-12);
+    let (len, _) = b.axes();
+    assert!((len[0] - 0.3).abs() < 1e-12 && (len[1] - 0.1).abs() < 1e-12);
+}
+
+#[test]
+fn mismatched_lengths() {
+    let e = ParticleSet::new(vec![[0.0, 0.0]; 3], vec![Iso::new(1.0).unwrap(); 2]).unwrap_err();
+    assert!(matches!(e, Error::LengthMismatch { expected: 3, found: 2, .. }));
+    let mut set = grid_set(10);
+    assert!(matches!(set.add_field("u", vec![0.0; 99]), Err(Error::LengthMismatch { .. })));
+    let st = dcpse().stencils(&set, &[Operator::dx()], None).unwrap();
+    assert!(matches!(st.stencils[0].apply_vec(&[1.0; 7]), Err(Error::LengthMismatch { expected: 100, found: 7, .. })));
+}
+
+#[test]
+fn too_few_neighbours_names_the_particle() {
+    let mut pts = grid_set(12).positions().to_vec();
+    pts.push([5.0, 5.0]); // far away from everyone
+    let set = ParticleSet::with_uniform_metric(pts, Iso::new(1.0 / 12.0).unwrap()).unwrap();
+    let e = dcpse().stencils(&set, &Operator::gradient(), None).unwrap_err();
+    assert_eq!(e, Error::TooFewNeighbors { particle: 144, found: 0, needed: 5 });
+    // The opt-in fallback widens that particle's support until it has enough neighbours.
+    let mut d = dcpse();
+    d.fallback = aniso_particles::dcpse::SupportFallback::Widen { factor: 2.0, max_rounds: 12 };
+    let st = d.stencils(&set, &Operator::gradient(), None).unwrap();
+    assert!(st.diagnostics.widened.iter().any(|&(p, f)| p == 144 && f > 1.0));
+    assert!(st.diagnostics.support[144] >= 7);
+    let u: Vec<f64> = set.positions().iter().map(|p| 2.0 * p[0] - p[1]).collect();
+    let g = st.stencils[0].apply_vec(&u).unwrap();
+    assert!((g[144] - 2.0).abs() < 1e-9);
+    // The caller's set keeps its metric.
+    assert_eq!(set.metrics()[144].h(), 1.0 / 12.0);
+}
+
+#[test]
+fn duplicate_particles() {
+    let mut pts = grid_set(10).positions().to_vec();
+    pts.push(pts[37]);
+    let set = ParticleSet::with_uniform_metric(pts, Iso::new(0.1).unwrap()).unwrap();
+    let e = dcpse().stencils(&set, &[Operator::dx()], None).unwrap_err();
+    assert_eq!(e, Error::DuplicateParticles { first: 37, second: 100 });
+}
+
+#[test]
+fn collinear_neighbourhood_is_rank_deficient() {
+    let pts: Vec<[f64; 2]> = (0..40).map(|i| [i as f64 * 0.01, 0.5]).collect();
+    let set = ParticleSet::with_uniform_metric(pts, Iso::new(0.05).unwrap()).unwrap();
+    let e = dcpse().stencils(&set, &Operator::gradient(), None).unwrap_err();
+    assert!(matches!(e, Error::RankDeficient { particle: 0, .. }), "{e}");
+}
+
+#[test]
+fn non_finite_fields() {
+    let mut set = grid_set(10);
+    let mut u = vec![1.0; 100];
+    u[42] = f64::NAN;
+    assert!(matches!(set.add_field("u", u.clone()), Err(Error::NonFinite { index: 42, .. })));
+    let st = dcpse().stencils(&set, &[Operator::dx()], None).unwrap();
+    let e = st.stencils[0].apply_vec(&u).unwrap_err();
+    assert!(matches!(e, Error::NonFinite { index: 42, .. }), "{e}");
+}
+
+#[test]
+fn empty_and_single_particle_sets() {
+    let empty = ParticleSet::<2, Iso>::new(vec![], vec![]).unwrap();
+    let st = dcpse().stencils(&empty, &[Operator::dx()], None).unwrap();
+    assert_eq!(st.stencils[0].apply_vec(&[]).unwrap(), Vec::<f64>::new());
+    let one = ParticleSet::with_uniform_metric(vec![[0.5, 0.5]], Iso::new(0.1).unwrap()).unwrap();
+    assert!(matches!(
+        dcpse().stencils(&one, &[Operator::dx()], None),
+        Err(Error::TooFewNeighbors { particle: 0, found: 0, .. })
+    ));
+}
+
+#[test]
+fn bad_parameters() {
+    assert!(matches!(DcPse::new(0, 1.0), Err(Error::InvalidParameter { .. })));
+    assert!(matches!(DcPse::new(2, -1.0), Err(Error::InvalidParameter { .. })));
+    assert!(matches!(Kernel::gaussian(f64::NAN), Err(Error::InvalidParameter { .. })));
+    assert!(Operator::<2>::partial(2, 1).is_err());
+    assert!(Operator::<2>::linear(vec![(f64::INFINITY, MultiIndex([1, 0]))]).is_err());
+    assert!(dcpse().stencils(&grid_set(5), &[], None).is_err());
+}

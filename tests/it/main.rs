@@ -1,0 +1,9 @@
+//! The integration-test crate: every test compares with mathematics (exactness on polynomials,
+//! convergence rates, brute-force neighbour lists, bitwise determinism, typed errors).
+
+mod bad_input;
+mod common;
+mod convergence;
+mod determinism;
+mod exactness;
+mod neighbors;
