@@ -36,6 +36,7 @@
 pub mod dcpse;
 pub mod error;
 pub mod experiments;
+pub mod io;
 pub mod kernel;
 pub mod metric;
 pub mod neighbors;

@@ -31,12 +31,14 @@ impl<const D: usize> NeighborSearch<D> for KdTree<D> {
 }
 
 impl<const D: usize> KdTree<D> {
-    /// Squared distance from `center` to its `k`-th nearest point (`k ≥ 1`), counting a point at
-    /// `center` itself; `None` when the set has fewer than `k` points.
-    pub fn kth_nearest_distance2(&self, center: &[Real; D], k: usize) -> Option<Real> {
-        let tree = self.tree.as_ref()?;
-        let k = std::num::NonZero::new(k)?;
-        let hits = tree.query(center).nearest_n::<SquaredEuclidean<Real>>(k).execute();
-        if hits.len() < k.get() { None } else { hits.last().map(|h| h.distance) }
+    /// Squared distances from `center` to its `k` nearest points (a point at `center` counts),
+    /// ascending; fewer when the set is smaller.
+    pub fn nearest_distances(&self, center: &[Real; D], k: usize) -> Vec<Real> {
+        match (&self.tree, std::num::NonZero::new(k)) {
+            (Some(tree), Some(k)) => {
+                tree.query(center).nearest_n::<SquaredEuclidean<Real>>(k).execute().iter().map(|h| h.distance).collect()
+            }
+            _ => Vec::new(),
+        }
     }
 }

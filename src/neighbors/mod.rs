@@ -424,3 +424,27 @@ fn for_each_image<const D: usize, F: FnMut(&[Real; D])>(b: &PeriodicBox<D>, x: &
         f(&c);
     }
 }
+
+/// The local particle spacing: the mean distance of every point to its `2D` nearest other points
+/// (exactly `h` on a Cartesian lattice of spacing `h`). Fails for sets of fewer than `2D + 1`
+/// points.
+pub fn local_spacing<const D: usize>(points: &[[Real; D]]) -> Result<Vec<Real>> {
+    let k = 2 * D;
+    if points.len() <= k {
+        return Err(Error::param(
+            "points",
+            format!("need more than {k} points to estimate a spacing, got {}", points.len()),
+        ));
+    }
+    let tree = KdTree::build(points)?;
+    points
+        .par_iter()
+        .enumerate()
+        .map(|(p, x)| {
+            let d = tree.nearest_distances(x, k + 1);
+            // The first hit is the point itself (or a duplicate at distance 0).
+            let h = d.iter().skip(1).map(|d2| d2.sqrt()).sum::<Real>() / k as Real;
+            if h > 0.0 { Ok(h) } else { Err(Error::DuplicateParticles { first: p, second: p }) }
+        })
+        .collect()
+}

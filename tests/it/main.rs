@@ -2,6 +2,7 @@
 //! convergence rates, brute-force neighbour lists, bitwise determinism, typed errors).
 
 mod bad_input;
+mod cli;
 mod common;
 mod convergence;
 mod determinism;
