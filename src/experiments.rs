@@ -26,7 +26,10 @@ use crate::space::{Real, SpaceDim};
 pub enum TestFunction {
     /// `sin(2x + 0.3) cos(1.5y − 0.2) [cos(z + 0.1)]` on `[0, 1]^D`, interior `[0.25, 0.75]^D`.
     Smooth,
-    /// The paper's `exp(−2000 |x|²)` on `[−1, 1]^D`, interior `[−0.5, 0.5]^D`.
+    /// The paper's `exp(−2000 |x|²)`, sampled on `[−0.15, 0.15]^D` with errors over
+    /// `[−0.1, 0.1]^D`. The paper's domain is `[−1, 1]^D`, but `u < 10⁻¹⁹` beyond `|x| = 0.15`,
+    /// and resolving the peak (width `σ ≈ 0.016`) on the whole domain would take 10⁸ particles
+    /// in 3D; the paper's own resolutions (`N ≤ 2025` in 2D) never reach the asymptotic regime.
     Paper,
 }
 
@@ -35,13 +38,13 @@ impl TestFunction {
     pub fn domain(&self) -> (Real, Real) {
         match self {
             TestFunction::Smooth => (0.0, 1.0),
-            TestFunction::Paper => (-1.0, 1.0),
+            TestFunction::Paper => (-0.15, 0.15),
         }
     }
     fn interior(&self) -> (Real, Real) {
         match self {
             TestFunction::Smooth => (0.25, 0.75),
-            TestFunction::Paper => (-0.5, 0.5),
+            TestFunction::Paper => (-0.1, 0.1),
         }
     }
     /// `(u, ∂u/∂x, ∂²u/∂x²)` at `x`.
@@ -156,4 +159,47 @@ pub fn rel_errors(approx: &[Real], exact: &[Real], rows: &[usize]) -> (Real, Rea
 /// Observed rate between two rows: `log(e₀/e₁) / log(h₀/h₁)`.
 pub fn rate(h: (Real, Real), e: (Real, Real)) -> Real {
     (e.0 / e.1).ln() / (h.0 / h.1).ln()
+}
+
+/// The median memory bandwidth (bytes per second) of a STREAM-style triad `a = b + s c` over
+/// arrays of `n` doubles, parallel over the current rayon pool, counting 24 bytes per element.
+pub fn triad_bandwidth(n: usize, reps: usize) -> Real {
+    use rayon::prelude::*;
+    let b = vec![1.0; n];
+    let c = vec![2.0; n];
+    let mut a = vec![0.0; n];
+    let mut times: Vec<Real> = (0..reps.max(1))
+        .map(|r| {
+            let s = 0.5 + r as Real;
+            let t0 = Instant::now();
+            a.par_chunks_mut(1 << 14).zip(b.par_chunks(1 << 14)).zip(c.par_chunks(1 << 14)).for_each(|((a, b), c)| {
+                for i in 0..a.len() {
+                    a[i] = b[i] + s * c[i];
+                }
+            });
+            let t = t0.elapsed().as_secs_f64();
+            std::hint::black_box(&a);
+            t
+        })
+        .collect();
+    median(&mut times).map_or(0.0, |t| 24.0 * n as Real / t)
+}
+
+/// The bytes a [`Stencil::apply`](crate::dcpse::Stencil::apply) streams: per row the offset,
+/// the diagonal, the row's own value and the output (8 bytes each), per entry the weight
+/// (8), the index (4) and the gathered value (8, an upper bound that assumes no cache reuse).
+pub fn apply_bytes(stencil: &crate::dcpse::Stencil) -> Real {
+    let rows = stencil.rows() as Real;
+    let nnz = stencil.weights().len() as Real;
+    let diag = if stencil.diagonal().is_some() { 16.0 } else { 0.0 };
+    rows * (16.0 + diag) + nnz * 20.0
+}
+
+/// The median of a slice of timings (sorted in place); `None` when empty.
+pub fn median(values: &mut [Real]) -> Option<Real> {
+    if values.is_empty() {
+        return None;
+    }
+    values.sort_by(|a, b| a.total_cmp(b));
+    Some(values[values.len() / 2])
 }

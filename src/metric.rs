@@ -42,6 +42,8 @@ where
     fn extent(&self) -> Real;
     /// The shortest semi-axis length.
     fn min_axis(&self) -> Real;
+    /// Half-widths of the ellipsoid's axis-aligned bounding box, `|row_k(T)|` per axis `k`.
+    fn half_widths(&self) -> [Real; D];
     /// The same metric with every axis multiplied by `s > 0`.
     fn scaled(&self, s: Real) -> Self;
 }
@@ -87,6 +89,9 @@ where
     }
     fn min_axis(&self) -> Real {
         self.h
+    }
+    fn half_widths(&self) -> [Real; D] {
+        [self.h; D]
     }
     fn scaled(&self, s: Real) -> Self {
         Iso { h: self.h * s }
@@ -228,6 +233,9 @@ where
     }
     fn min_axis(&self) -> Real {
         self.min_axis
+    }
+    fn half_widths(&self) -> [Real; D] {
+        std::array::from_fn(|k| self.t.row(k).norm())
     }
     fn scaled(&self, s: Real) -> Self {
         Tensor { t: self.t * s, g: self.g / s, extent: self.extent * s, min_axis: self.min_axis * s }

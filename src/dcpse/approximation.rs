@@ -15,6 +15,7 @@
 //! `≤ |β| + r − 1` exactly (up to rounding) and converges as `O(h^r)` for kernels scaled with `h`.
 
 use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use nalgebra::Const;
 use rayon::prelude::*;
@@ -25,7 +26,7 @@ use super::stencil::{Diagnostics, Stencil, StencilSet};
 use crate::error::{Error, Result, check_len};
 use crate::kernel::{Gaussian, Kernel, Window};
 use crate::metric::LocalMetric;
-use crate::neighbors::{NeighborList, PeriodicBox};
+use crate::neighbors::{AutoSearch, NeighborList, PeriodicBox, Rule};
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim, Vector};
 
@@ -103,24 +104,27 @@ impl<W: Window> DcPse<W> {
             .max()
             .unwrap_or(0)
             + 2;
-        let mut work = set.clone();
+        // Search once; then re-query only the particles that are short, with a growing metric.
+        let tree = AutoSearch::for_queries(set.positions(), set.metrics(), rc)?;
+        let mut list = NeighborList::within_set(&tree, set, rc, periodic, Rule::Gather)?;
+        let mut metrics = set.metrics().to_vec();
         let mut scale = vec![1.0; set.len()];
-        let mut list = NeighborList::gather(&work, rc, periodic)?;
+        let reachable = need.min(set.len().saturating_sub(1));
+        let mut short: Vec<usize> = (0..list.len()).filter(|&p| list.row(p).len() < reachable).collect();
         for _ in 0..max_rounds {
-            let short: Vec<usize> = (0..list.len()).filter(|&p| list.row(p).len() < need).collect();
-            if short.is_empty() || short.len() == set.len() && list.nnz() == set.len() * (set.len() - 1) {
+            if short.is_empty() {
                 break;
             }
-            let mut metrics = work.metrics().to_vec();
-            for &p in &short {
-                metrics[p] = metrics[p].scaled(factor);
+            let grown: Vec<M> = short.iter().map(|&p| metrics[p].scaled(factor)).collect();
+            let rows = NeighborList::gather_subset(&tree, set, &short, &grown, rc, periodic)?;
+            list = list.with_rows_replaced(&short, &rows)?;
+            for (&p, m) in short.iter().zip(grown) {
+                metrics[p] = m;
                 scale[p] *= factor;
             }
-            work.set_metrics(metrics)?;
-            list = NeighborList::gather(&work, rc, periodic)?;
+            short.retain(|&p| list.row(p).len() < reachable);
         }
-        let mut out =
-            self.assemble(work.positions(), work.metrics(), work.positions(), Arc::new(list), ops, true, periodic)?;
+        let mut out = self.assemble(set.positions(), &metrics, set.positions(), Arc::new(list), ops, true, periodic)?;
         out.diagnostics.widened = scale.iter().enumerate().filter(|(_, s)| **s > 1.0).map(|(p, s)| (p, *s)).collect();
         Ok(out)
     }
@@ -218,24 +222,69 @@ impl<W: Window> DcPse<W> {
         let rc = self.kernel.cutoff();
         let window = *self.kernel.window();
 
-        struct Chunk {
-            weights: Vec<Vec<Real>>,
-            diag: Vec<Vec<Real>>,
-            support: Vec<u32>,
-            condition: Vec<Real>,
+        // Outputs are allocated once and split into one disjoint slice per chunk of particles,
+        // so every chunk writes its rows in place (no per-chunk buffers, no concatenation).
+        let n_chunks = n.div_ceil(BUILD_CHUNK);
+        let n_diag = if within_set { ops.len() } else { 0 };
+        // Touched once here, sequentially: first-touch page faults from several threads into
+        // one fresh allocation contend in the kernel (measured: 30 % slower on 2 threads).
+        let touched = |len: usize| {
+            let mut v = Vec::with_capacity(len);
+            v.resize(len, 0.0);
+            v
+        };
+        let mut weights: Vec<Vec<Real>> = (0..ops.len()).map(|_| touched(list.nnz())).collect();
+        let mut diag: Vec<Vec<Real>> = (0..n_diag).map(|_| touched(n)).collect();
+        let mut support = vec![0u32; n];
+        let mut condition = vec![0.0; n];
+        struct Out<'a> {
+            weights: Vec<&'a mut [Real]>,
+            diag: Vec<&'a mut [Real]>,
+            support: &'a mut [u32],
+            condition: &'a mut [Real],
+        }
+        let mut outs: Vec<Out<'_>> = Vec::with_capacity(n_chunks);
+        {
+            let mut w_rest: Vec<&mut [Real]> = weights.iter_mut().map(|w| w.as_mut_slice()).collect();
+            let mut d_rest: Vec<&mut [Real]> = diag.iter_mut().map(|d| d.as_mut_slice()).collect();
+            let mut s_rest = support.as_mut_slice();
+            let mut c_rest = condition.as_mut_slice();
+            for c in 0..n_chunks {
+                let (lo, hi) = (c * BUILD_CHUNK, ((c + 1) * BUILD_CHUNK).min(n));
+                let nnz = offsets[hi] - offsets[lo];
+                let mut w_chunk = Vec::with_capacity(ops.len());
+                for r in w_rest.iter_mut() {
+                    let (head, tail) = std::mem::take(r).split_at_mut(nnz);
+                    w_chunk.push(head);
+                    *r = tail;
+                }
+                let mut d_chunk = Vec::with_capacity(n_diag);
+                for r in d_rest.iter_mut() {
+                    let (head, tail) = std::mem::take(r).split_at_mut(hi - lo);
+                    d_chunk.push(head);
+                    *r = tail;
+                }
+                let (sh, st) = std::mem::take(&mut s_rest).split_at_mut(hi - lo);
+                let (ch, ct) = std::mem::take(&mut c_rest).split_at_mut(hi - lo);
+                s_rest = st;
+                c_rest = ct;
+                outs.push(Out { weights: w_chunk, diag: d_chunk, support: sh, condition: ch });
+            }
         }
 
-        let chunks: Vec<Result<Chunk>> = (0..n.div_ceil(BUILD_CHUNK))
+        // The lowest failing particle so far; the reported error is always the lowest one,
+        // whatever the thread count.
+        let first_fail = AtomicUsize::new(usize::MAX);
+        let fail = |p: usize, e: Error| {
+            first_fail.fetch_min(p, Ordering::Relaxed);
+            Err(e)
+        };
+        let results: Vec<Result<()>> = outs
             .into_par_iter()
-            .map(|c| {
+            .enumerate()
+            .map(|(c, mut out)| {
                 let range = c * BUILD_CHUNK..((c + 1) * BUILD_CHUNK).min(n);
-                let nnz = offsets[range.end] - offsets[range.start];
-                let mut out = Chunk {
-                    weights: vec![Vec::with_capacity(nnz); ops.len()],
-                    diag: vec![Vec::with_capacity(range.len()); if within_set { ops.len() } else { 0 }],
-                    support: Vec::with_capacity(range.len()),
-                    condition: Vec::with_capacity(range.len()),
-                };
+                let base = offsets[range.start];
                 let mut bmat: Vec<Real> = Vec::new();
                 let mut wq: Vec<Real> = Vec::new();
                 let mut zs: Vec<[Real; D]> = Vec::new();
@@ -246,8 +295,13 @@ impl<W: Window> DcPse<W> {
                 let mut cbuf = vec![0.0; m_max];
                 let mut work = vec![0.0; m_max];
                 let mut y: Vec<Real> = Vec::new();
-                for p in range {
-                    let row = &indices[offsets[p]..offsets[p + 1]];
+                for p in range.clone() {
+                    // A particle before this one failed: nothing here can be the first error.
+                    if p > first_fail.load(Ordering::Relaxed) {
+                        break;
+                    }
+                    let (r0, r1) = (offsets[p], offsets[p + 1]);
+                    let row = &indices[r0..r1];
                     let nq = row.len();
                     let g_hat = metrics[p].frame() / rc;
                     let xp = targets[p];
@@ -260,10 +314,8 @@ impl<W: Window> DcPse<W> {
                             dx = b.min_image(dx);
                         }
                         if within_set && dx.iter().all(|&v| v == 0.0) {
-                            return Err(Error::DuplicateParticles {
-                                first: p.min(q as usize),
-                                second: p.max(q as usize),
-                            });
+                            let (a, b) = (p.min(q as usize), p.max(q as usize));
+                            return fail(p, Error::DuplicateParticles { first: a, second: b });
                         }
                         let z: Vector<D> = g_hat * Vector::<D>::from(dx);
                         wq.push(window.weight(rc * rc * z.norm_squared()).sqrt());
@@ -274,7 +326,7 @@ impl<W: Window> DcPse<W> {
                     for (basis, members, compiled) in &groups {
                         let m = basis.len();
                         if nq < m {
-                            return Err(Error::TooFewNeighbors { particle: p, found: nq, needed: m });
+                            return fail(p, Error::TooFewNeighbors { particle: p, found: nq, needed: m });
                         }
                         bmat.resize(nq * m, 0.0);
                         for (i, z) in zs.iter().enumerate() {
@@ -286,49 +338,35 @@ impl<W: Window> DcPse<W> {
                         qr::factorize(&mut bmat, nq, m, &mut tau, &mut rdiag);
                         let cond = qr::condition(&bmat, nq, m, &rdiag, &mut work);
                         if cond.is_nan() || cond > self.max_condition {
-                            return Err(Error::RankDeficient { particle: p, condition: cond, support: nq });
+                            return fail(p, Error::RankDeficient { particle: p, condition: cond, support: nq });
                         }
                         cond_p = cond_p.max(cond);
-                        for (op_i, cop) in members.iter().zip(compiled) {
+                        for (&op_i, cop) in members.iter().zip(compiled) {
                             if M::ISOTROPIC {
                                 cop.rhs_iso(g_hat[(0, 0)], &mut rhs[..m]);
                             } else {
                                 cop.rhs_tensor(&g_hat, &mut rhs[..m]);
                             }
                             qr::min_norm_solve(&bmat, nq, m, &tau, &rdiag, &rhs[..m], &mut cbuf, &mut y);
-                            let wout = &mut out.weights[*op_i];
+                            let wout = &mut out.weights[op_i][r0 - base..r1 - base];
                             let mut sum = 0.0;
-                            for i in 0..nq {
-                                let k = wq[i] * y[i];
-                                sum += k;
-                                wout.push(k);
+                            for ((w, &wi), &yi) in wout.iter_mut().zip(&wq).zip(&y) {
+                                *w = wi * yi;
+                                sum += *w;
                             }
                             if within_set {
-                                out.diag[*op_i].push(cop.identity - sum);
+                                out.diag[op_i][p - range.start] = cop.identity - sum;
                             }
                         }
                     }
-                    out.support.push(nq as u32);
-                    out.condition.push(cond_p);
+                    out.support[p - range.start] = nq as u32;
+                    out.condition[p - range.start] = cond_p;
                 }
-                Ok(out)
+                Ok(())
             })
             .collect();
-
-        let mut weights: Vec<Vec<Real>> = vec![Vec::with_capacity(list.nnz()); ops.len()];
-        let mut diag: Vec<Vec<Real>> = vec![Vec::with_capacity(n); if within_set { ops.len() } else { 0 }];
-        let mut support = Vec::with_capacity(n);
-        let mut condition = Vec::with_capacity(n);
-        for chunk in chunks {
-            let chunk = chunk?;
-            for (w, cw) in weights.iter_mut().zip(&chunk.weights) {
-                w.extend_from_slice(cw);
-            }
-            for (d, cd) in diag.iter_mut().zip(&chunk.diag) {
-                d.extend_from_slice(cd);
-            }
-            support.extend_from_slice(&chunk.support);
-            condition.extend_from_slice(&chunk.condition);
+        for r in results {
+            r?;
         }
         let mut diag_iter = diag.into_iter();
         let stencils = ops

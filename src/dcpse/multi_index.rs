@@ -81,6 +81,9 @@ pub struct Basis<const D: usize> {
     min_degree: usize,
     max_degree: usize,
     lookup: Vec<u32>,
+    /// For every term `γ`: `(parent, axis)` with `z^γ = z^{parent} · z_axis`, where `parent`
+    /// indexes an earlier term or is `u32::MAX` for the constant 1 (one product per monomial).
+    recurrence: Option<Vec<(u32, u8)>>,
 }
 
 impl<const D: usize> Basis<D> {
@@ -98,7 +101,25 @@ impl<const D: usize> Basis<D> {
         for (i, t) in terms.iter().enumerate() {
             lookup[Self::encode(t, base)] = i as u32;
         }
-        Ok(Basis { terms, min_degree, max_degree, lookup })
+        let recurrence = (min_degree <= 1).then(|| {
+            terms
+                .iter()
+                .map(|t| {
+                    let Some(k) = (0..D).find(|&k| t.0[k] > 0) else {
+                        return (u32::MAX, 0);
+                    };
+                    let mut parent = *t;
+                    parent.0[k] -= 1;
+                    let pi = if parent.degree() == 0 && min_degree == 1 {
+                        u32::MAX
+                    } else {
+                        lookup[Self::encode(&parent, base)]
+                    };
+                    (pi, k as u8)
+                })
+                .collect()
+        });
+        Ok(Basis { terms, min_degree, max_degree, lookup, recurrence })
     }
     fn encode(t: &MultiIndex<D>, base: usize) -> usize {
         t.0.iter().fold(0, |a, &e| a * base + e as usize)
@@ -134,6 +155,14 @@ impl<const D: usize> Basis<D> {
     /// Writes every monomial's value at `z` into `out` (length [`Basis::len`]).
     #[inline]
     pub fn eval_into(&self, z: &[Real; D], out: &mut [Real]) {
+        if let Some(rec) = &self.recurrence {
+            for j in 0..self.terms.len() {
+                let (parent, axis) = rec[j];
+                let base = if parent == u32::MAX { 1.0 } else { out[parent as usize] };
+                out[j] = if self.terms[j].degree() == 0 { 1.0 } else { base * z[axis as usize] };
+            }
+            return;
+        }
         let mut pw = [[1.0; 24]; D];
         for k in 0..D {
             for e in 1..=self.max_degree {

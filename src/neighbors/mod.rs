@@ -18,9 +18,11 @@
 //! allocates nothing. Periodic boxes use the minimum image convention ([`PeriodicBox`]).
 
 mod brute;
+mod cells;
 mod kdtree;
 
 pub use brute::BruteForce;
+pub use cells::CellList;
 pub use kdtree::KdTree;
 
 use nalgebra::Const;
@@ -38,6 +40,69 @@ pub trait NeighborSearch<const D: usize>: Sized + Sync {
     /// Calls `f` with the index of every point within squared Euclidean distance `r2` of
     /// `center` (points at exactly `r2` may or may not be reported; callers filter exactly).
     fn for_each_within<F: FnMut(u32)>(&self, center: &[Real; D], r2: Real, f: F);
+    /// Calls `f` with (at least) every point inside both the axis-aligned box `center ± half`
+    /// and the ball of squared radius `r2` around `center`; callers filter exactly. The default
+    /// queries the ball; structures with cheap box queries (a cell list) use the box.
+    fn for_each_candidate<F: FnMut(u32)>(&self, center: &[Real; D], half: &[Real; D], r2: Real, f: F) {
+        let _ = half;
+        self.for_each_within(center, r2, f)
+    }
+}
+
+/// The search a list builder picks for a query set: a [`CellList`] when the query boxes are of
+/// similar size (the 10th and 90th percentiles of their half-widths within a factor of 3, the
+/// quasi-uniform case), with cells of half the median half-width (measured fastest among 0.35,
+/// 0.5, 0.7 and 1: 2D gathers 2–3× faster than the kd-tree), else a [`KdTree`], which adapts to
+/// resolutions that vary by orders of magnitude. Both give the same lists.
+pub enum AutoSearch<const D: usize> {
+    /// Uniform binning.
+    Cells(CellList<D>),
+    /// kd-tree.
+    Tree(KdTree<D>),
+}
+
+impl<const D: usize> AutoSearch<D> {
+    /// The search for queries with these metrics and cut-off over `sources`.
+    pub fn for_queries<M: LocalMetric<D>>(sources: &[[Real; D]], metrics: &[M], cutoff: Real) -> Result<Self>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let step = metrics.len().div_ceil(2048).max(1);
+        let mut w: Vec<Real> = metrics
+            .iter()
+            .step_by(step)
+            .map(|m| m.half_widths().iter().cloned().fold(0.0, Real::max) * cutoff)
+            .filter(|w| w.is_finite() && *w > 0.0)
+            .collect();
+        if w.len() >= 8 && sources.len() >= 64 {
+            w.sort_by(|a, b| a.total_cmp(b));
+            let (p10, p50, p90) = (w[w.len() / 10], w[w.len() / 2], w[9 * w.len() / 10]);
+            if p90 <= 3.0 * p10 {
+                return Ok(AutoSearch::Cells(CellList::with_cell_size(sources, 0.5 * p50)?));
+            }
+        }
+        Ok(AutoSearch::Tree(KdTree::build(sources)?))
+    }
+}
+
+impl<const D: usize> NeighborSearch<D> for AutoSearch<D> {
+    fn build(points: &[[Real; D]]) -> Result<Self> {
+        Ok(AutoSearch::Tree(KdTree::build(points)?))
+    }
+    #[inline]
+    fn for_each_within<F: FnMut(u32)>(&self, center: &[Real; D], r2: Real, f: F) {
+        match self {
+            AutoSearch::Cells(c) => c.for_each_within(center, r2, f),
+            AutoSearch::Tree(t) => t.for_each_within(center, r2, f),
+        }
+    }
+    #[inline]
+    fn for_each_candidate<F: FnMut(u32)>(&self, center: &[Real; D], half: &[Real; D], r2: Real, f: F) {
+        match self {
+            AutoSearch::Cells(c) => c.for_each_candidate(center, half, r2, f),
+            AutoSearch::Tree(t) => t.for_each_candidate(center, half, r2, f),
+        }
+    }
 }
 
 /// An axis-aligned box `[lo, hi)` with periodicity per axis (minimum image convention).
@@ -147,7 +212,7 @@ pub struct SupportStats {
 const CHUNK: usize = 256;
 
 impl NeighborList {
-    /// Gather lists within one set, with each particle's own metric, using a kd-tree.
+    /// Gather lists within one set, with each particle's own metric ([`AutoSearch`]).
     pub fn gather<const D: usize, M: LocalMetric<D>>(
         set: &ParticleSet<D, M>,
         cutoff: Real,
@@ -156,11 +221,11 @@ impl NeighborList {
     where
         Const<D>: SpaceDim<D>,
     {
-        let tree = KdTree::build(set.positions())?;
-        Self::within_set(&tree, set, cutoff, periodic, Rule::Gather)
+        let search = AutoSearch::for_queries(set.positions(), set.metrics(), cutoff)?;
+        Self::within_set(&search, set, cutoff, periodic, Rule::Gather)
     }
 
-    /// Symmetric lists within one set (both metrics must accept the pair), using a kd-tree.
+    /// Symmetric lists within one set (both metrics must accept the pair), [`AutoSearch`].
     pub fn symmetric<const D: usize, M: LocalMetric<D>>(
         set: &ParticleSet<D, M>,
         cutoff: Real,
@@ -169,12 +234,12 @@ impl NeighborList {
     where
         Const<D>: SpaceDim<D>,
     {
-        let tree = KdTree::build(set.positions())?;
-        Self::within_set(&tree, set, cutoff, periodic, Rule::Symmetric)
+        let search = AutoSearch::for_queries(set.positions(), set.metrics(), cutoff)?;
+        Self::within_set(&search, set, cutoff, periodic, Rule::Symmetric)
     }
 
     /// Cross-set lists: for every target point (with its own metric) the source particles inside
-    /// its ellipsoid, using a kd-tree over the sources.
+    /// its ellipsoid ([`AutoSearch`] over the sources).
     pub fn cross<const D: usize, M: LocalMetric<D>>(
         targets: &[[Real; D]],
         target_metrics: &[M],
@@ -185,8 +250,8 @@ impl NeighborList {
     where
         Const<D>: SpaceDim<D>,
     {
-        let tree = KdTree::build(sources)?;
-        Self::cross_with(&tree, targets, target_metrics, sources, cutoff, periodic)
+        let search = AutoSearch::for_queries(sources, target_metrics, cutoff)?;
+        Self::cross_with(&search, targets, target_metrics, sources, cutoff, periodic)
     }
 
     /// Within-set lists with a given search structure (for example [`BruteForce`]).
@@ -201,7 +266,7 @@ impl NeighborList {
         Const<D>: SpaceDim<D>,
     {
         let sym = (rule == Rule::Symmetric).then_some(set.metrics());
-        build(search, set.positions(), set.positions(), set.metrics(), sym, cutoff, periodic, true)
+        build(search, set.positions(), set.positions(), set.metrics(), sym, cutoff, periodic, SelfIndex::Identity)
     }
 
     /// Cross-set lists with a given search structure built over `sources`.
@@ -222,7 +287,61 @@ impl NeighborList {
                 return Err(Error::NonFinite { what: "target position".into(), index: i, value: *v });
             }
         }
-        build(search, targets, sources, target_metrics, None, cutoff, periodic, false)
+        build(search, targets, sources, target_metrics, None, cutoff, periodic, SelfIndex::None)
+    }
+
+    /// Gather rows, within `set`, for the particles `ids` only, each with the metric given in
+    /// `metrics` (one per id) instead of its own: what a support-widening fallback needs.
+    /// Returns one sorted row per id.
+    pub fn gather_subset<const D: usize, M: LocalMetric<D>, S: NeighborSearch<D>>(
+        search: &S,
+        set: &ParticleSet<D, M>,
+        ids: &[usize],
+        metrics: &[M],
+        cutoff: Real,
+        periodic: Option<&PeriodicBox<D>>,
+    ) -> Result<Vec<Vec<u32>>>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        check_len("subset metrics (one per id)", ids.len(), metrics.len())?;
+        if let Some(&p) = ids.iter().find(|&&p| p >= set.len()) {
+            return Err(Error::param("ids", format!("particle {p} of {}", set.len())));
+        }
+        let targets: Vec<[Real; D]> = ids.iter().map(|&p| set.positions()[p]).collect();
+        let l = build(search, &targets, set.positions(), metrics, None, cutoff, periodic, SelfIndex::Ids(ids))?;
+        Ok((0..l.len()).map(|i| l.row(i).to_vec()).collect())
+    }
+
+    /// The same list with the rows `ids[i]` replaced by `rows[i]` (each sorted here).
+    pub fn with_rows_replaced(&self, ids: &[usize], rows: &[Vec<u32>]) -> Result<Self> {
+        check_len("replacement rows", ids.len(), rows.len())?;
+        let mut replace: Vec<Option<usize>> = vec![None; self.len()];
+        for (i, &p) in ids.iter().enumerate() {
+            if p >= self.len() {
+                return Err(Error::param("ids", format!("row {p} of {}", self.len())));
+            }
+            if let Some(&q) = rows[i].iter().find(|&&q| q as usize >= self.n_sources) {
+                return Err(Error::param("rows", format!("row {p} names source {q} of {}", self.n_sources)));
+            }
+            replace[p] = Some(i);
+        }
+        let extra: usize = rows.iter().map(|r| r.len()).sum();
+        let mut offsets = Vec::with_capacity(self.offsets.len());
+        let mut indices = Vec::with_capacity(self.indices.len() + extra);
+        offsets.push(0);
+        for p in 0..self.len() {
+            match replace[p] {
+                Some(i) => {
+                    let start = indices.len();
+                    indices.extend_from_slice(&rows[i]);
+                    indices[start..].sort_unstable();
+                }
+                None => indices.extend_from_slice(self.row(p)),
+            }
+            offsets.push(indices.len());
+        }
+        Ok(NeighborList { offsets, indices, n_sources: self.n_sources })
     }
 
     /// Assembles a list from rows (each row's indices are sorted here). For tests and adapters.
@@ -301,6 +420,14 @@ impl NeighborList {
     }
 }
 
+/// Which source index, if any, is the target itself (and so not its own neighbour).
+#[derive(Clone, Copy)]
+enum SelfIndex<'a> {
+    None,
+    Identity,
+    Ids(&'a [usize]),
+}
+
 fn build<const D: usize, M: LocalMetric<D>, S: NeighborSearch<D>>(
     search: &S,
     targets: &[[Real; D]],
@@ -309,7 +436,7 @@ fn build<const D: usize, M: LocalMetric<D>, S: NeighborSearch<D>>(
     symmetric: Option<&[M]>,
     cutoff: Real,
     periodic: Option<&PeriodicBox<D>>,
-    exclude_self: bool,
+    self_index: SelfIndex<'_>,
 ) -> Result<NeighborList>
 where
     Const<D>: SpaceDim<D>,
@@ -350,16 +477,26 @@ where
                 let start = idx.len();
                 let xp = targets[p];
                 let mp = &metrics[p];
-                let r = cutoff * mp.extent();
+                // The query box: the ellipsoid's bounding box, or for the kd-tree the ball of
+                // radius r_c · (longest axis) (METHOD §3), whichever the search supports.
+                let r = cutoff * mp.extent() * (1.0 + 1e-12);
+                let half: [Real; D] = {
+                    let hw = mp.half_widths();
+                    std::array::from_fn(|k| (cutoff * hw[k] * (1.0 + 1e-12)).min(r))
+                };
                 let mut visit = |center: &[Real; D]| {
-                    search.for_each_within(center, r * r * (1.0 + 1e-12), |q| {
-                        if exclude_self && q as usize == p {
-                            return;
+                    search.for_each_candidate(center, &half, r * r, |q| {
+                        match self_index {
+                            SelfIndex::Identity if q as usize == p => return,
+                            SelfIndex::Ids(ids) if q as usize == ids[p] => return,
+                            _ => {}
                         }
                         let xq = &sources[q as usize];
-                        let mut dx: [Real; D] = std::array::from_fn(|k| xp[k] - xq[k]);
-                        if let Some(b) = periodic {
-                            dx = b.min_image(dx);
+                        // Displacement from this image of x_p; the box test keeps each pair to
+                        // the one image whose box holds it (half-widths are below L/2).
+                        let dx: [Real; D] = std::array::from_fn(|k| center[k] - xq[k]);
+                        if (0..D).any(|k| dx[k].abs() > half[k]) {
+                            return;
                         }
                         let dxv = Vector::<D>::from(dx);
                         if mp.to_reference(&dxv).norm_squared() >= rc2 {
@@ -375,7 +512,7 @@ where
                 };
                 match periodic {
                     None => visit(&xp),
-                    Some(b) => for_each_image(b, &xp, r, &mut visit),
+                    Some(b) => for_each_image(b, &xp, &half, &mut visit),
                 }
                 idx[start..].sort_unstable();
                 counts.push(idx.len() - start);
@@ -396,18 +533,23 @@ where
 }
 
 /// Calls `f` with every periodic image of `x` whose ball of radius `r` reaches into the box.
-fn for_each_image<const D: usize, F: FnMut(&[Real; D])>(b: &PeriodicBox<D>, x: &[Real; D], r: Real, f: &mut F) {
+fn for_each_image<const D: usize, F: FnMut(&[Real; D])>(
+    b: &PeriodicBox<D>,
+    x: &[Real; D],
+    half: &[Real; D],
+    f: &mut F,
+) {
     // Shifts per axis: 0 always; ±L where the ball crosses the opposite face.
     let mut shifts = [[0.0; 3]; D];
     let mut counts = [1usize; D];
     for k in 0..D {
         if b.periodic[k] {
             let l = b.hi[k] - b.lo[k];
-            if x[k] - r < b.lo[k] {
+            if x[k] - half[k] < b.lo[k] {
                 shifts[k][counts[k]] = l;
                 counts[k] += 1;
             }
-            if x[k] + r >= b.hi[k] {
+            if x[k] + half[k] >= b.hi[k] {
                 shifts[k][counts[k]] = -l;
                 counts[k] += 1;
             }

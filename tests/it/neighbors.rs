@@ -2,7 +2,7 @@
 //! sets, for isotropic, anisotropic, symmetric, cross-set and periodic cases; the kd-tree and the
 //! brute-force search give identical lists.
 
-use aniso_particles::neighbors::{BruteForce, KdTree, NeighborSearch, Rule};
+use aniso_particles::neighbors::{AutoSearch, BruteForce, CellList, KdTree, NeighborSearch, Rule};
 use aniso_particles::prelude::*;
 use nalgebra::Const;
 use rand::Rng;
@@ -57,6 +57,12 @@ where
 {
     let kd = KdTree::build(set.positions()).unwrap();
     let bf = BruteForce::build(set.positions()).unwrap();
+    // Cell lists with cells far smaller and far larger than the queries, and the default.
+    let cells: Vec<CellList<D>> = [0.003, 0.05, 0.7]
+        .iter()
+        .map(|&s| CellList::with_cell_size(set.positions(), s).unwrap())
+        .chain(std::iter::once(CellList::build(set.positions()).unwrap()))
+        .collect();
     for rule in [Rule::Gather, Rule::Symmetric] {
         let sm = (rule == Rule::Symmetric).then_some(set.metrics());
         let expect = NeighborList::from_rows(
@@ -68,6 +74,10 @@ where
         let b = NeighborList::within_set(&bf, set, rc, periodic, rule).unwrap();
         assert_eq!(a, expect, "{rule:?} kd-tree list differs from the definition");
         assert_eq!(b, expect, "{rule:?} brute-force list differs from the definition");
+        for c in &cells {
+            let l = NeighborList::within_set(c, set, rc, periodic, rule).unwrap();
+            assert_eq!(l, expect, "{rule:?} cell list (cell {}) differs from the definition", c.cell_size());
+        }
         assert!(a.nnz() > 3 * set.len(), "lists too sparse to test anything: {}", a.nnz());
         if rule == Rule::Symmetric {
             assert!(a.is_symmetric());
@@ -143,4 +153,20 @@ fn periodic_radius_must_fit_the_box() {
     assert!(matches!(NeighborList::gather(&set, 2.0, Some(&b)), Err(Error::InvalidParameter { .. })));
     let outside = ParticleSet::with_uniform_metric(vec![[0.5, 0.5], [1.5, 0.2]], Iso::new(0.1).unwrap()).unwrap();
     assert!(matches!(NeighborList::gather(&outside, 1.0, Some(&b)), Err(Error::InvalidParameter { .. })));
+}
+
+/// Resolutions spanning a factor of 40: the automatic choice is the kd-tree, and it is exact.
+#[test]
+fn strongly_varying_resolution_uses_the_tree() {
+    let pts = random_points::<2>(3000, 17);
+    let mut r = sample::rng(18);
+    let metrics: Vec<Iso> = (0..3000).map(|_| Iso::new(0.005 * 40f64.powf(r.random::<f64>())).unwrap()).collect();
+    let set = ParticleSet::new(pts, metrics).unwrap();
+    assert!(matches!(AutoSearch::for_queries(set.positions(), set.metrics(), 1.0).unwrap(), AutoSearch::Tree(_)));
+    check_all(&set, 1.0, None);
+    let uniform = ParticleSet::with_uniform_metric(random_points::<2>(3000, 19), Iso::new(0.03).unwrap()).unwrap();
+    assert!(matches!(
+        AutoSearch::for_queries(uniform.positions(), uniform.metrics(), 1.0).unwrap(),
+        AutoSearch::Cells(_)
+    ));
 }

@@ -1,0 +1,163 @@
+//! Speed against error for the foundation: neighbour search, stencil build and apply for an
+//! order-2 gradient on distorted grids, 2D up to 10⁶ and 3D up to 3·10⁵ particles, isotropic and
+//! anisotropic, with the error of the result and a STREAM-style triad measured in the same run.
+//!
+//! ```text
+//! cargo run --release --example throughput [-- --quick] [--out DIR]
+//! ```
+//! Times are medians of 3 runs (apply: of 10). Writes `throughput.csv`.
+
+mod support;
+
+use std::time::Instant;
+
+use aniso_particles::dcpse::SupportFallback;
+use aniso_particles::experiments::{apply_bytes, median, triad_bandwidth};
+use aniso_particles::kernel::default_support;
+use aniso_particles::prelude::*;
+use nalgebra::Const;
+
+struct Row {
+    dim: usize,
+    metric: &'static str,
+    n: usize,
+    support: f64,
+    t_nb: f64,
+    t_st: f64,
+    t_ap: f64,
+    err: f64,
+    bw: f64,
+}
+
+fn time<T>(reps: usize, mut f: impl FnMut() -> T) -> (f64, T) {
+    let mut ts = Vec::new();
+    let mut last = None;
+    for _ in 0..reps {
+        let t0 = Instant::now();
+        last = Some(f());
+        ts.push(t0.elapsed().as_secs_f64());
+    }
+    (median(&mut ts).unwrap_or(0.0), last.expect("reps ≥ 1"))
+}
+
+fn case<const D: usize, M: LocalMetric<D>>(set: &ParticleSet<D, M>, metric: &'static str) -> Row
+where
+    Const<D>: SpaceDim<D>,
+{
+    let ops = Operator::<D>::gradient();
+    let m = ops[0].basis(2, true).expect("basis").len();
+    let mut dcpse =
+        DcPse::with_kernel(2, Kernel::with_expected_support(D, default_support(D, m)).expect("kernel")).expect("dcpse");
+    dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
+    let rc = dcpse.kernel.cutoff();
+    // Search alone, then search + build (with the support fallback for wall particles);
+    // the build time is the difference.
+    let (t_nb, list) = time(3, || NeighborList::gather(set, rc, None).expect("list"));
+    let (t_all, st) = time(3, || dcpse.stencils(set, &ops, None).expect("stencils"));
+    let t_st = (t_all - t_nb).max(0.0);
+    let tau = std::f64::consts::TAU;
+    let u: Vec<f64> = set.positions().iter().map(|p| (tau * p[0]).sin() * (tau * p[1]).cos()).collect();
+    let mut out = vec![0.0; set.len()];
+    let (t_ap, _) = time(10, || st.stencils[0].apply(&u, &mut out).expect("apply"));
+    let err = set
+        .positions()
+        .iter()
+        .zip(&out)
+        .filter(|(p, _)| p.iter().all(|c| (0.1..0.9).contains(c)))
+        .map(|(p, d)| (d - tau * (tau * p[0]).cos() * (tau * p[1]).cos()).abs() / tau)
+        .fold(0.0, f64::max);
+    Row {
+        dim: D,
+        metric,
+        n: set.len(),
+        support: list.support_stats().mean,
+        t_nb,
+        t_st,
+        t_ap,
+        err,
+        bw: apply_bytes(&st.stencils[0]) / t_ap,
+    }
+}
+
+fn run<const D: usize>(n_axis: usize, rows: &mut Vec<Row>)
+where
+    Const<D>: SpaceDim<D>,
+{
+    let (pts, h) = sample::distorted_grid::<D>(n_axis, 0.0, 1.0, 0.25, 5).expect("grid");
+    let iso = ParticleSet::with_uniform_metric(pts.clone(), Iso::new(h).expect("h")).expect("set");
+    rows.push(case(&iso, "iso"));
+    let t = sample::random_tensors::<D>(pts.len(), h, 4.0, 6).expect("tensors");
+    rows.push(case(&ParticleSet::new(pts, t).expect("set"), "aniso"));
+}
+
+fn main() {
+    let quick = support::flag("quick");
+    let dir = support::out_dir("throughput");
+    let triad = triad_bandwidth(if quick { 1 << 22 } else { 1 << 25 }, 10);
+    println!("threads: {}, STREAM-style triad: {:.2} GB/s", rayon::current_num_threads(), triad / 1e9);
+    let mut rows = Vec::new();
+    let (n2, n3): (&[usize], &[usize]) =
+        if quick { (&[100, 316], &[22, 46]) } else { (&[100, 316, 1000], &[22, 46, 67]) };
+    for &n in n2 {
+        run::<2>(n, &mut rows);
+    }
+    for &n in n3 {
+        run::<3>(n, &mut rows);
+    }
+    println!(
+        "\n{:>2} {:>6} {:>8} {:>6} | {:>9} {:>9} {:>9} | {:>11} {:>11} | {:>8} {:>6} | {:>9}",
+        "D",
+        "metric",
+        "N",
+        "nbrs",
+        "search s",
+        "build s",
+        "apply s",
+        "all Mp/s",
+        "apply Mp/s",
+        "GB/s",
+        "triad",
+        "max err"
+    );
+    let mut csv = String::from(
+        "dim,metric,n,mean_support,neighbors_s,stencil_s,apply_s,particles_per_s,apply_gb_s,triad_fraction,max_rel_error\n",
+    );
+    for r in &rows {
+        let all = r.n as f64 / (r.t_nb + r.t_st + r.t_ap);
+        println!(
+            "{:>2} {:>6} {:>8} {:>6.1} | {:>9.4} {:>9.4} {:>9.5} | {:>11.2} {:>11.1} | {:>8.2} {:>5.0}% | {:>9.2e}",
+            r.dim,
+            r.metric,
+            r.n,
+            r.support,
+            r.t_nb,
+            r.t_st,
+            r.t_ap,
+            all / 1e6,
+            r.n as f64 / r.t_ap / 1e6,
+            r.bw / 1e9,
+            100.0 * r.bw / triad,
+            r.err
+        );
+        csv += &format!(
+            "{},{},{},{},{},{},{},{},{},{},{}\n",
+            r.dim,
+            r.metric,
+            r.n,
+            r.support,
+            r.t_nb,
+            r.t_st,
+            r.t_ap,
+            all,
+            r.bw / 1e9,
+            r.bw / triad,
+            r.err
+        );
+    }
+    let path = dir.join("throughput.csv");
+    std::fs::write(&path, csv).unwrap_or_else(|e| eprintln!("cannot write {}: {e}", path.display()));
+    println!("\nwrote {}", path.display());
+    println!(
+        "(Mp/s = million particles per second; GB/s of apply counts the bytes it streams, see experiments::apply_bytes)"
+    );
+}

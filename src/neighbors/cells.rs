@@ -1,0 +1,153 @@
+//! A cell list (uniform binning): for quasi-uniform sets the fastest search, visiting only the
+//! cells that overlap a query's bounding box.
+
+use super::NeighborSearch;
+use crate::error::{Error, Result};
+use crate::space::Real;
+
+/// Points binned into cubic cells of one size, stored cell by cell.
+pub struct CellList<const D: usize> {
+    lo: [Real; D],
+    inv: Real,
+    dims: [usize; D],
+    start: Vec<u32>,
+    idx: Vec<u32>,
+    pts: Vec<[Real; D]>,
+}
+
+impl<const D: usize> CellList<D> {
+    /// Bins `points` into cells of edge `cell` (enlarged where the bounding box would need more
+    /// than about two cells per point).
+    pub fn with_cell_size(points: &[[Real; D]], cell: Real) -> Result<Self> {
+        if !(cell.is_finite() && cell > 0.0) {
+            return Err(Error::param("cell size", format!("must be positive and finite, got {cell}")));
+        }
+        let mut lo = [Real::INFINITY; D];
+        let mut hi = [Real::NEG_INFINITY; D];
+        for p in points {
+            for k in 0..D {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+        if points.is_empty() {
+            lo = [0.0; D];
+            hi = [0.0; D];
+        }
+        let max_cells = (2 * points.len()).max(1) as Real;
+        let mut cell = cell;
+        let count = |c: Real| (0..D).map(|k| ((hi[k] - lo[k]) / c).floor() + 1.0).product::<Real>();
+        while count(cell) > max_cells {
+            cell *= 1.25;
+        }
+        let dims: [usize; D] = std::array::from_fn(|k| ((hi[k] - lo[k]) / cell).floor() as usize + 1);
+        let inv = 1.0 / cell;
+        let ncell: usize = dims.iter().product();
+        let cell_of = |p: &[Real; D]| {
+            let mut c = 0;
+            for k in (0..D).rev() {
+                let i = (((p[k] - lo[k]) * inv) as usize).min(dims[k] - 1);
+                c = c * dims[k] + i;
+            }
+            c
+        };
+        let mut start = vec![0u32; ncell + 1];
+        let cells: Vec<usize> = points.iter().map(cell_of).collect();
+        for &c in &cells {
+            start[c + 1] += 1;
+        }
+        for c in 0..ncell {
+            start[c + 1] += start[c];
+        }
+        let mut fill = start.clone();
+        let mut idx = vec![0u32; points.len()];
+        let mut pts = vec![[0.0; D]; points.len()];
+        for (i, &c) in cells.iter().enumerate() {
+            let slot = fill[c] as usize;
+            fill[c] += 1;
+            idx[slot] = i as u32;
+            pts[slot] = points[i];
+        }
+        Ok(CellList { lo, inv, dims, start, idx, pts })
+    }
+
+    /// The cell edge length in use.
+    pub fn cell_size(&self) -> Real {
+        1.0 / self.inv
+    }
+
+    #[inline]
+    fn visit_box<F: FnMut(u32, &[Real; D])>(&self, center: &[Real; D], half: &[Real; D], mut f: F) {
+        if self.pts.is_empty() {
+            return;
+        }
+        let mut a = [0usize; D];
+        let mut b = [0usize; D];
+        for k in 0..D {
+            let lo = (center[k] - half[k] - self.lo[k]) * self.inv;
+            let hi = (center[k] + half[k] - self.lo[k]) * self.inv;
+            if hi < 0.0 || lo >= self.dims[k] as Real {
+                return;
+            }
+            a[k] = lo.max(0.0) as usize;
+            b[k] = (hi as usize).min(self.dims[k] - 1);
+        }
+        let mut cur = a;
+        loop {
+            let mut c = 0;
+            for k in (1..D).rev() {
+                c = (c + cur[k]) * self.dims[k - 1];
+            }
+            // Cells along axis 0 are contiguous: one run per line of cells.
+            let first = c + a[0];
+            let last = c + b[0];
+            let (s, e) = (self.start[first] as usize, self.start[last + 1] as usize);
+            for j in s..e {
+                f(self.idx[j], &self.pts[j]);
+            }
+            let mut k = 1;
+            loop {
+                if k >= D {
+                    return;
+                }
+                if cur[k] < b[k] {
+                    cur[k] += 1;
+                    break;
+                }
+                cur[k] = a[k];
+                k += 1;
+            }
+        }
+    }
+}
+
+impl<const D: usize> NeighborSearch<D> for CellList<D> {
+    /// Cells of about twice the mean spacing of the points' bounding box.
+    fn build(points: &[[Real; D]]) -> Result<Self> {
+        let mut lo = [Real::INFINITY; D];
+        let mut hi = [Real::NEG_INFINITY; D];
+        for p in points {
+            for k in 0..D {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+        let vol: Real = (0..D).map(|k| (hi[k] - lo[k]).max(Real::MIN_POSITIVE)).product();
+        let cell = if points.len() > 1 { 2.0 * (vol / points.len() as Real).powf(1.0 / D as Real) } else { 1.0 };
+        Self::with_cell_size(points, if cell.is_finite() && cell > 0.0 { cell } else { 1.0 })
+    }
+
+    fn for_each_within<F: FnMut(u32)>(&self, center: &[Real; D], r2: Real, mut f: F) {
+        let r = r2.sqrt();
+        self.visit_box(center, &[r; D], |i, p| {
+            let d2: Real = (0..D).map(|k| (p[k] - center[k]).powi(2)).sum();
+            if d2 <= r2 {
+                f(i)
+            }
+        });
+    }
+
+    fn for_each_candidate<F: FnMut(u32)>(&self, center: &[Real; D], half: &[Real; D], _r2: Real, mut f: F) {
+        self.visit_box(center, half, |i, _| f(i));
+    }
+}
