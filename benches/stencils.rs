@@ -1,1 +1,70 @@
-fn main() {}
+//! Criterion benchmarks of the foundation: neighbour lists, stencil construction (order-2
+//! gradient) and stencil application, over D ∈ {2, 3}, N from 10⁴ to 10⁶ (3D to 3·10⁵),
+//! isotropic and anisotropic, reported as particles per second.
+//!
+//! `cargo bench --bench stencils` (all), or e.g. `cargo bench --bench stencils -- "2D/iso"`.
+
+use std::hint::black_box;
+
+use aniso_particles::dcpse::SupportFallback;
+use aniso_particles::kernel::default_support;
+use aniso_particles::prelude::*;
+use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use nalgebra::Const;
+
+fn dcpse<const D: usize>() -> DcPse
+where
+    Const<D>: SpaceDim<D>,
+{
+    let m = Operator::<D>::dx().basis(2, true).expect("basis").len();
+    let mut d =
+        DcPse::with_kernel(2, Kernel::with_expected_support(D, default_support(D, m)).expect("kernel")).expect("dcpse");
+    d.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
+    d
+}
+
+fn bench_set<const D: usize, M: LocalMetric<D>>(c: &mut Criterion, label: &str, set: &ParticleSet<D, M>)
+where
+    Const<D>: SpaceDim<D>,
+{
+    let n = set.len();
+    let d = dcpse::<D>();
+    let ops = Operator::<D>::gradient();
+    let mut g = c.benchmark_group(format!("{D}D/{label}"));
+    g.throughput(Throughput::Elements(n as u64));
+    g.sample_size(10);
+    g.bench_with_input(BenchmarkId::new("neighbors", n), set, |b, s| {
+        b.iter(|| black_box(NeighborList::gather(s, d.kernel.cutoff(), None).expect("list")))
+    });
+    g.bench_with_input(BenchmarkId::new("neighbors+stencil", n), set, |b, s| {
+        b.iter(|| black_box(d.stencils(s, &ops, None).expect("stencils")))
+    });
+    let st = d.stencils(set, &ops, None).expect("stencils");
+    let u: Vec<f64> = set.positions().iter().map(|p| p[0].sin() + p[1]).collect();
+    let mut out = vec![0.0; n];
+    g.bench_with_input(BenchmarkId::new("apply", n), &u, |b, u| {
+        b.iter(|| st.stencils[0].apply(black_box(u), &mut out).expect("apply"))
+    });
+    g.finish();
+}
+
+fn grid<const D: usize>(c: &mut Criterion, sizes: &[usize])
+where
+    Const<D>: SpaceDim<D>,
+{
+    for &n_axis in sizes {
+        let (pts, h) = sample::distorted_grid::<D>(n_axis, 0.0, 1.0, 0.25, 1).expect("grid");
+        let iso = ParticleSet::with_uniform_metric(pts.clone(), Iso::new(h).expect("h")).expect("set");
+        bench_set(c, "iso", &iso);
+        let t = sample::random_tensors::<D>(pts.len(), h, 4.0, 2).expect("tensors");
+        bench_set(c, "aniso", &ParticleSet::new(pts, t).expect("set"));
+    }
+}
+
+fn benches(c: &mut Criterion) {
+    grid::<2>(c, &[100, 316, 1000]);
+    grid::<3>(c, &[22, 46, 67]);
+}
+
+criterion_group!(stencil_benches, benches);
+criterion_main!(stencil_benches);
