@@ -5,6 +5,22 @@ use super::NeighborSearch;
 use crate::error::{Error, Result};
 use crate::space::Real;
 
+/// The corners of the points' bounding box (the origin twice for an empty set).
+fn bounding_box<const D: usize>(points: &[[Real; D]]) -> ([Real; D], [Real; D]) {
+    if points.is_empty() {
+        return ([0.0; D], [0.0; D]);
+    }
+    let mut lo = [Real::INFINITY; D];
+    let mut hi = [Real::NEG_INFINITY; D];
+    for p in points {
+        for k in 0..D {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    (lo, hi)
+}
+
 /// Points binned into cubic cells of one size, stored cell by cell.
 pub struct CellList<const D: usize> {
     lo: [Real; D],
@@ -22,18 +38,7 @@ impl<const D: usize> CellList<D> {
         if !(cell.is_finite() && cell > 0.0) {
             return Err(Error::param("cell size", format!("must be positive and finite, got {cell}")));
         }
-        let mut lo = [Real::INFINITY; D];
-        let mut hi = [Real::NEG_INFINITY; D];
-        for p in points {
-            for k in 0..D {
-                lo[k] = lo[k].min(p[k]);
-                hi[k] = hi[k].max(p[k]);
-            }
-        }
-        if points.is_empty() {
-            lo = [0.0; D];
-            hi = [0.0; D];
-        }
+        let (lo, hi) = bounding_box(points);
         let max_cells = (2 * points.len()).max(1) as Real;
         let mut cell = cell;
         let count = |c: Real| (0..D).map(|k| ((hi[k] - lo[k]) / c).floor() + 1.0).product::<Real>();
@@ -124,14 +129,7 @@ impl<const D: usize> CellList<D> {
 impl<const D: usize> NeighborSearch<D> for CellList<D> {
     /// Cells of about twice the mean spacing of the points' bounding box.
     fn build(points: &[[Real; D]]) -> Result<Self> {
-        let mut lo = [Real::INFINITY; D];
-        let mut hi = [Real::NEG_INFINITY; D];
-        for p in points {
-            for k in 0..D {
-                lo[k] = lo[k].min(p[k]);
-                hi[k] = hi[k].max(p[k]);
-            }
-        }
+        let (lo, hi) = bounding_box(points);
         let vol: Real = (0..D).map(|k| (hi[k] - lo[k]).max(Real::MIN_POSITIVE)).product();
         let cell = if points.len() > 1 { 2.0 * (vol / points.len() as Real).powf(1.0 / D as Real) } else { 1.0 };
         Self::with_cell_size(points, if cell.is_finite() && cell > 0.0 { cell } else { 1.0 })

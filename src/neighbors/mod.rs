@@ -221,8 +221,7 @@ impl NeighborList {
     where
         Const<D>: SpaceDim<D>,
     {
-        let search = AutoSearch::for_queries(set.positions(), set.metrics(), cutoff)?;
-        Self::within_set(&search, set, cutoff, periodic, Rule::Gather)
+        Self::within_set_auto(set, cutoff, periodic, Rule::Gather)
     }
 
     /// Symmetric lists within one set (both metrics must accept the pair), [`AutoSearch`].
@@ -234,8 +233,20 @@ impl NeighborList {
     where
         Const<D>: SpaceDim<D>,
     {
+        Self::within_set_auto(set, cutoff, periodic, Rule::Symmetric)
+    }
+
+    fn within_set_auto<const D: usize, M: LocalMetric<D>>(
+        set: &ParticleSet<D, M>,
+        cutoff: Real,
+        periodic: Option<&PeriodicBox<D>>,
+        rule: Rule,
+    ) -> Result<Self>
+    where
+        Const<D>: SpaceDim<D>,
+    {
         let search = AutoSearch::for_queries(set.positions(), set.metrics(), cutoff)?;
-        Self::within_set(&search, set, cutoff, periodic, Rule::Symmetric)
+        Self::within_set(&search, set, cutoff, periodic, rule)
     }
 
     /// Cross-set lists: for every target point (with its own metric) the source particles inside
