@@ -40,6 +40,8 @@ pub mod io;
 pub mod kernel;
 pub mod metric;
 pub mod neighbors;
+pub mod observe;
+pub mod optim;
 pub mod particles;
 pub mod sample;
 pub mod space;

@@ -8,3 +8,4 @@ mod convergence;
 mod determinism;
 mod exactness;
 mod neighbors;
+mod optim;
