@@ -42,6 +42,7 @@ pub mod metric;
 pub mod neighbors;
 pub mod observe;
 pub mod optim;
+pub mod organize;
 pub mod particles;
 pub mod sample;
 pub mod space;

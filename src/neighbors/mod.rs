@@ -418,6 +418,59 @@ impl NeighborList {
         }
         SupportStats { min, mean: self.nnz() as Real / n as Real, max }
     }
+    /// The transposed list: row `q` lists every `p` with `q` in row `p` (square lists and cross
+    /// lists alike; the result has `n_sources` rows).
+    pub fn transpose(&self) -> Self {
+        let mut counts = vec![0usize; self.n_sources + 1];
+        for &q in &self.indices {
+            counts[q as usize + 1] += 1;
+        }
+        for i in 0..self.n_sources {
+            counts[i + 1] += counts[i];
+        }
+        let offsets = counts.clone();
+        let mut fill = counts;
+        let mut indices = vec![0u32; self.indices.len()];
+        // Rows are visited in increasing p, so every transposed row comes out sorted.
+        for p in 0..self.len() {
+            for &q in self.row(p) {
+                indices[fill[q as usize]] = p as u32;
+                fill[q as usize] += 1;
+            }
+        }
+        NeighborList { offsets, indices, n_sources: self.len() }
+    }
+
+    /// Row-wise union with another list of the same shape (rows stay sorted, no repeats).
+    pub fn union(&self, other: &Self) -> Result<Self> {
+        check_len("rows of the lists to unite", self.len(), other.len())?;
+        check_len("sources of the lists to unite", self.n_sources, other.n_sources)?;
+        let mut offsets = Vec::with_capacity(self.len() + 1);
+        let mut indices = Vec::with_capacity(self.nnz() + other.nnz());
+        offsets.push(0);
+        for p in 0..self.len() {
+            let (a, b) = (self.row(p), other.row(p));
+            let (mut i, mut j) = (0, 0);
+            while i < a.len() && j < b.len() {
+                let (x, y) = (a[i], b[j]);
+                indices.push(x.min(y));
+                i += usize::from(x <= y);
+                j += usize::from(y <= x);
+            }
+            indices.extend_from_slice(&a[i..]);
+            indices.extend_from_slice(&b[j..]);
+            offsets.push(indices.len());
+        }
+        Ok(NeighborList { offsets, indices, n_sources: self.n_sources })
+    }
+
+    /// The pair list of a within-set gather list: `q ∈ U(p)` iff `q ∈ N(p)` or `p ∈ N(q)`
+    /// (either metric accepts the pair). Symmetric by construction; what a pair energy whose terms
+    /// use each particle's own metric needs to evaluate every gradient locally.
+    pub fn symmetrized(&self) -> Result<Self> {
+        self.union(&self.transpose())
+    }
+
     /// `true` when the list is square and `q ∈ N(p) ⇔ p ∈ N(q)`.
     pub fn is_symmetric(&self) -> bool {
         if self.len() != self.n_sources {

@@ -6,6 +6,7 @@ mod cli;
 mod common;
 mod convergence;
 mod determinism;
+mod energy;
 mod exactness;
 mod neighbors;
 mod optim;

@@ -1,0 +1,200 @@
+//! The pair potential and the particle energy (METHOD §6.1–6.2).
+//!
+//! The generalized Morse potential `V(s) = 0.8 · 2.5^{1 − 5s} − 2.5^{−4s}` has its minimum at
+//! `s = 1`. It is truncated at `s_c` (default `r* = 2`) with the shifted-force correction
+//! `V_c(s) = V(s) − V(s_c) − (s − s_c) V'(s_c)`, so the energy is C¹ when pairs enter or leave
+//! the cut-off.
+//!
+//! For particles `p, q` with `r = x_p − x_q` and `p`'s target resolution tensor `D_p` (frozen
+//! during a minimization; `M = D_p⁻¹`): `s = |M r|`, `ℓ = |r| / s` (`p`'s length scale towards
+//! `q`, METHOD Eq. 27), `V_pq = ℓ² V_c(s)`, and the energy is `W = Σ_p Σ_{q ≠ p} V_pq`. The exact
+//! gradient is
+//! `∂V_pq/∂r = 2 ℓ V_c(s) ∂ℓ/∂r + ℓ² V_c'(s) Mᵀ M r / s`,
+//! `∂ℓ/∂r = r / (|r| s) − |r| Mᵀ M r / s³`; the paper's Eqs. 29–30 drop the `∂ℓ/∂r` term, which
+//! is zero only for isotropic tensors. Every particle evaluates both `V_pq` and `V_qp` of its pairs
+//! (on the symmetrized list), so its gradient is computed locally, in parallel, and the value is
+//! summed in a fixed order: the result does not depend on the thread count.
+
+use nalgebra::Const;
+use rayon::prelude::*;
+
+use crate::error::{Error, Result, check_len};
+use crate::metric::LocalMetric;
+use crate::neighbors::{NeighborList, PeriodicBox};
+use crate::optim::Objective;
+use crate::space::{Real, SpaceDim, Vector};
+
+/// The truncated, shifted-force generalized Morse potential.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Morse {
+    cutoff: Real,
+    v_c: Real,
+    dv_c: Real,
+}
+
+const LN25: Real = 0.916_290_731_874_155; // ln 2.5
+
+fn raw(s: Real) -> (Real, Real) {
+    let a = 0.8 * (LN25 * (1.0 - 5.0 * s)).exp();
+    let b = (-4.0 * LN25 * s).exp();
+    (a - b, -5.0 * LN25 * a + 4.0 * LN25 * b)
+}
+
+impl Morse {
+    /// The potential truncated at `s_c > 1`.
+    pub fn new(cutoff: Real) -> Result<Self> {
+        if !(cutoff > 1.0 && cutoff.is_finite()) {
+            return Err(Error::param("potential cutoff", format!("must exceed 1 (the minimum), got {cutoff}")));
+        }
+        let (v_c, dv_c) = raw(cutoff);
+        Ok(Morse { cutoff, v_c, dv_c })
+    }
+    /// The cut-off `s_c`.
+    pub fn cutoff(&self) -> Real {
+        self.cutoff
+    }
+    /// `(V_c(s), V_c'(s))`; zero beyond the cut-off.
+    #[inline]
+    pub fn eval(&self, s: Real) -> (Real, Real) {
+        if s >= self.cutoff {
+            return (0.0, 0.0);
+        }
+        let (v, dv) = raw(s);
+        (v - self.v_c - (s - self.cutoff) * self.dv_c, dv - self.dv_c)
+    }
+    /// The untruncated `V(s)`.
+    pub fn untruncated(s: Real) -> Real {
+        raw(s).0
+    }
+}
+
+/// The particle energy `W(x)` for frozen per-particle target tensors, as an [`Objective`] over
+/// the flat positions `[x_0, y_0, (z_0,) x_1, …]`.
+pub struct PairEnergy<'a, const D: usize, M> {
+    metrics: &'a [M],
+    pairs: &'a NeighborList,
+    domain: Option<&'a PeriodicBox<D>>,
+    potential: Morse,
+    max_move: Real,
+}
+
+impl<'a, const D: usize, M: LocalMetric<D>> PairEnergy<'a, D, M>
+where
+    Const<D>: SpaceDim<D>,
+{
+    /// The energy with target tensors `metrics` (the smoothing tensor of each is `D_p`), a
+    /// symmetric pair list (see [`NeighborList::symmetrized`]; build it with a skin beyond the
+    /// cut-off so that pairs entering during the minimization are present), an optional domain
+    /// (walls project, periodic axes wrap and use the minimum image), and the largest move of a
+    /// particle per step as a fraction of its shortest axis.
+    pub fn new(
+        metrics: &'a [M],
+        pairs: &'a NeighborList,
+        domain: Option<&'a PeriodicBox<D>>,
+        potential: Morse,
+        max_move: Real,
+    ) -> Result<Self> {
+        check_len("pair list rows", metrics.len(), pairs.len())?;
+        check_len("pair list sources", metrics.len(), pairs.n_sources())?;
+        if !(max_move > 0.0) {
+            return Err(Error::param("max_move", format!("must be positive, got {max_move}")));
+        }
+        Ok(PairEnergy { metrics, pairs, domain, potential, max_move })
+    }
+
+    /// `(V_pq, ∂V_pq/∂r)` for `r = x_p − x_q` seen with `p`'s metric.
+    #[inline]
+    fn pair(&self, m: &M, r: &Vector<D>) -> (Real, Vector<D>) {
+        let z = m.to_reference(r);
+        let s = z.norm();
+        if s >= self.potential.cutoff() {
+            return (0.0, Vector::<D>::zeros());
+        }
+        let rn = r.norm();
+        if rn == 0.0 || s == 0.0 {
+            // Coincident particles: the value of the limit along the shortest axis, no force.
+            let l = m.min_axis();
+            return (l * l * self.potential.eval(0.0).0, Vector::<D>::zeros());
+        }
+        let (v, dv) = self.potential.eval(s);
+        let l = rn / s;
+        let mtmr = m.frame().transpose() * z; // Mᵀ M r
+        let ds = mtmr / s;
+        let dl = r / (rn * s) - mtmr * (rn / (s * s * s));
+        (l * l * v, dl * (2.0 * l * v) + ds * (l * l * dv))
+    }
+
+    fn displacement(&self, xp: &[Real], xq: &[Real]) -> Vector<D> {
+        let mut dx: [Real; D] = std::array::from_fn(|k| xp[k] - xq[k]);
+        if let Some(b) = self.domain {
+            dx = b.min_image(dx);
+        }
+        Vector::<D>::from(dx)
+    }
+}
+
+const CHUNK: usize = 512;
+
+impl<const D: usize, M: LocalMetric<D>> Objective for PairEnergy<'_, D, M>
+where
+    Const<D>: SpaceDim<D>,
+{
+    fn dim(&self) -> usize {
+        self.metrics.len() * D
+    }
+
+    fn value_and_gradient(&mut self, x: &[Real], g: &mut [Real]) -> Real {
+        let this = &*self;
+        let parts: Vec<Real> = g
+            .par_chunks_mut(CHUNK * D)
+            .enumerate()
+            .map(|(c, gc)| {
+                let mut e = 0.0;
+                for (i, gp) in gc.chunks_mut(D).enumerate() {
+                    let p = c * CHUNK + i;
+                    let xp = &x[p * D..(p + 1) * D];
+                    let mut acc = Vector::<D>::zeros();
+                    for &q in this.pairs.row(p) {
+                        let q = q as usize;
+                        let r = this.displacement(xp, &x[q * D..(q + 1) * D]);
+                        let (v, dv) = this.pair(&this.metrics[p], &r);
+                        // V_qp uses q's metric and r_qp = −r, so ∂V_qp/∂x_p = −∂V_qp/∂r_qp.
+                        let (_, dv_q) = this.pair(&this.metrics[q], &(-r));
+                        e += v;
+                        acc += dv - dv_q;
+                    }
+                    gp.copy_from_slice(acc.as_slice());
+                }
+                e
+            })
+            .collect();
+        parts.iter().sum()
+    }
+
+    fn max_step(&self, _x: &[Real], d: &[Real]) -> Real {
+        let mut a = Real::INFINITY;
+        for (p, dp) in d.chunks(D).enumerate() {
+            let n = dp.iter().map(|v| v * v).sum::<Real>().sqrt();
+            if n > 0.0 {
+                a = a.min(self.max_move * self.metrics[p].min_axis() / n);
+            }
+        }
+        a
+    }
+
+    fn project(&self, x: &mut [Real]) {
+        if let Some(b) = self.domain {
+            let (lo, hi, per) = (b.lo(), b.hi(), b.periodic());
+            for xp in x.chunks_mut(D) {
+                let mut pt: [Real; D] = std::array::from_fn(|k| xp[k]);
+                pt = b.wrap(pt);
+                for k in 0..D {
+                    if !per[k] {
+                        pt[k] = pt[k].clamp(lo[k], hi[k]);
+                    }
+                }
+                xp.copy_from_slice(&pt);
+            }
+        }
+    }
+}
