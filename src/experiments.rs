@@ -203,3 +203,152 @@ pub fn median(values: &mut [Real]) -> Option<Real> {
     values.sort_by(|a, b| a.total_cmp(b));
     Some(values[values.len() / 2])
 }
+
+/// The 2D ridge of the paper's §5.3: `u = exp(−50 (x − 0.5)²)` on `[0, 1]²` and its gradient.
+pub fn ridge(x: &[Real; 2]) -> (Real, [Real; 2]) {
+    let a = x[0] - 0.5;
+    let u = (-50.0 * a * a).exp();
+    (u, [-100.0 * a * u, 0.0])
+}
+
+/// The DC-PSE gradient error of a particle set on an exactly known field: relative max and RMS of
+/// `|∇u − ∇_h u|₂` against `max |∇u|`, with kernels given by the particles' own metrics, cut-off
+/// `cutoff`, order `order` and the support-widening fallback. Returns `(max, rms)`.
+pub fn gradient_error<const D: usize, M: LocalMetric<D>>(
+    set: &ParticleSet<D, M>,
+    exact: impl Fn(&[Real; D]) -> (Real, [Real; D]),
+    order: usize,
+    cutoff: Real,
+    periodic: Option<&crate::neighbors::PeriodicBox<D>>,
+) -> Result<(Real, Real)>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let mut dcpse = DcPse::with_kernel(order, Kernel::gaussian(cutoff)?)?;
+    dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 20 };
+    let st = dcpse.stencils(set, &Operator::<D>::gradient(), periodic)?;
+    let vals: Vec<(Real, [Real; D])> = set.positions().iter().map(&exact).collect();
+    let u: Vec<Real> = vals.iter().map(|v| v.0).collect();
+    let g = st.apply_all(&u)?;
+    let gmax = vals
+        .iter()
+        .map(|v| v.1.iter().map(|c| c * c).sum::<Real>().sqrt())
+        .fold(0.0, Real::max)
+        .max(Real::MIN_POSITIVE);
+    let errs: Vec<Real> =
+        (0..set.len()).map(|p| (0..D).map(|k| (g[k][p] - vals[p].1[k]).powi(2)).sum::<Real>().sqrt()).collect();
+    let max = errs.iter().cloned().fold(0.0, Real::max) / gmax;
+    let rms = (errs.iter().map(|e| e * e).sum::<Real>() / errs.len().max(1) as Real).sqrt() / gmax;
+    Ok((max, rms))
+}
+
+/// One self-organized distribution for the ridge (METHOD §7.3).
+#[derive(Clone, Debug)]
+pub struct RidgeRun {
+    /// `Dmax` of the run.
+    pub dmax: Real,
+    /// Final particle count.
+    pub n: usize,
+    /// Relative max gradient error (against `max |∇u| = 6.07`).
+    pub max_error: Real,
+    /// Relative RMS gradient error.
+    pub rms_error: Real,
+    /// Wall time of self-organization (without the error evaluation).
+    pub seconds: Real,
+    /// Why it stopped.
+    pub termination: crate::organize::OrganizeTermination,
+    /// Outer iterations.
+    pub outer: usize,
+    /// Descent steps.
+    pub steps: usize,
+    /// Particles short of their neighbour requirement at the end.
+    pub short: usize,
+    /// Final positions.
+    pub positions: Vec<[Real; 2]>,
+    /// Final target tensors (`D_p`, row-major 2×2).
+    pub tensors: Vec<[[Real; 2]; 2]>,
+    /// The interpolated field on the final particles.
+    pub values: Vec<Real>,
+}
+
+/// The paper's start set for the ridge: a 40 × 40 isotropic lattice (spacing 0.025) carrying
+/// `u`.
+pub fn ridge_start() -> Result<ParticleSet<2, Iso>> {
+    let n = 40;
+    let h = 1.0 / n as Real;
+    let pts: Vec<[Real; 2]> = (0..n * n).map(|i| [((i % n) as Real + 0.5) * h, ((i / n) as Real + 0.5) * h]).collect();
+    let u = pts.iter().map(|p| ridge(p).0).collect();
+    let mut set = ParticleSet::with_uniform_metric(pts, Iso::new(h)?)?;
+    set.add_field("u", u)?;
+    Ok(set)
+}
+
+/// Self-organizes the ridge at `dmax` (`Dmin = 0.001`, `r* = 2`, order 2) with the isotropic
+/// monitor, or the gradient-aligned one with anisotropy cap `max_anisotropy`, and measures the
+/// gradient error of the result.
+pub fn organize_ridge<Min: crate::optim::Minimizer>(
+    dmax: Real,
+    max_anisotropy: Option<Real>,
+    minimizer: Min,
+    seed: u64,
+) -> Result<RidgeRun> {
+    use crate::monitor::{GradientAligned, Isotropic, Resolution};
+    use crate::organize::{OrganizeOptions, SelfOrganizer};
+    let start = ridge_start()?;
+    let domain = crate::neighbors::PeriodicBox::new([0.0; 2], [1.0; 2], [false; 2])?;
+    let mut opts = OrganizeOptions::new(domain);
+    opts.seed = seed;
+    let res = Resolution::new(0.001, dmax, 2.0)?;
+    fn finish<M: LocalMetric<2>>(dmax: Real, r: crate::organize::Organized<2, M>, seconds: Real) -> Result<RidgeRun> {
+        let (max_error, rms_error) = gradient_error(&r.set, ridge, 2, 2.0, None)?;
+        let tensors = r
+            .set
+            .metrics()
+            .iter()
+            .map(|m| {
+                let t = m.smoothing_tensor();
+                [[t[(0, 0)], t[(0, 1)]], [t[(1, 0)], t[(1, 1)]]]
+            })
+            .collect();
+        Ok(RidgeRun {
+            dmax,
+            n: r.set.len(),
+            max_error,
+            rms_error,
+            seconds,
+            termination: r.termination,
+            outer: r.history.len(),
+            steps: r.descent_steps,
+            short: r.short,
+            positions: r.set.positions().to_vec(),
+            tensors,
+            values: r.set.field("u")?.to_vec(),
+        })
+    }
+    let t0 = Instant::now();
+    match max_anisotropy {
+        None => {
+            let r = SelfOrganizer::new(Isotropic { resolution: res }, minimizer, opts).run(&start, "u", &mut ())?;
+            finish(dmax, r, t0.elapsed().as_secs_f64())
+        }
+        Some(cap) => {
+            let r = SelfOrganizer::new(GradientAligned::new(res, cap)?, minimizer, opts).run(&start, "u", &mut ())?;
+            finish(dmax, r, t0.elapsed().as_secs_f64())
+        }
+    }
+}
+
+/// The particle count the isotropic runs would need for error `e`: log-log interpolation of
+/// `(error, n)` pairs (extrapolated with the end slopes). `None` with fewer than two runs.
+pub fn count_at_error(runs: &[(Real, usize)], e: Real) -> Option<Real> {
+    let mut pts: Vec<(Real, Real)> = runs.iter().map(|&(err, n)| (err.ln(), (n as Real).ln())).collect();
+    if pts.len() < 2 {
+        return None;
+    }
+    pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let le = e.ln();
+    let i = pts.iter().position(|p| p.0 >= le).unwrap_or(pts.len() - 1).clamp(1, pts.len() - 1);
+    let (a, b) = (pts[i - 1], pts[i]);
+    let t = (le - a.0) / (b.0 - a.0);
+    Some((a.1 + t * (b.1 - a.1)).exp())
+}

@@ -39,6 +39,7 @@ pub mod experiments;
 pub mod io;
 pub mod kernel;
 pub mod metric;
+pub mod monitor;
 pub mod neighbors;
 pub mod observe;
 pub mod optim;

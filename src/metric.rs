@@ -46,6 +46,13 @@ where
     fn half_widths(&self) -> [Real; D];
     /// The same metric with every axis multiplied by `s > 0`.
     fn scaled(&self, s: Real) -> Self;
+    /// The SPD metric `M = Gᵀ G`.
+    fn metric(&self) -> Matrix<D> {
+        let g = self.frame();
+        g.transpose() * g
+    }
+    /// The metric of this type closest to an SPD matrix `m` (for [`Iso`]: `h = (tr m / D)^{−1/2}`).
+    fn from_metric(m: &Matrix<D>) -> Result<Self>;
 }
 
 /// An isotropic metric: `T = h I`, one scalar per particle.
@@ -95,6 +102,9 @@ where
     }
     fn scaled(&self, s: Real) -> Self {
         Iso { h: self.h * s }
+    }
+    fn from_metric(m: &Matrix<D>) -> Result<Self> {
+        Iso::new((m.trace() / D as Real).powf(-0.5))
     }
 }
 
@@ -239,5 +249,8 @@ where
     }
     fn scaled(&self, s: Real) -> Self {
         Tensor { t: self.t * s, g: self.g / s, extent: self.extent * s, min_axis: self.min_axis * s }
+    }
+    fn from_metric(m: &Matrix<D>) -> Result<Self> {
+        Tensor::from_metric(*m)
     }
 }

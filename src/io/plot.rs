@@ -117,3 +117,90 @@ fn draw<DB: DrawingBackend>(
     root.present().map_err(|x| e(x.to_string()))?;
     Ok(())
 }
+
+/// Writes `stem.png` and `stem.svg`: 2D particles as dots coloured by `values` (blue → red), and,
+/// when given, the ellipse `{x_p + T_p y : |y| ≤ scale}` of each particle's tensor (the paper's
+/// Figs. 7 and 9). Returns both paths.
+pub fn particles_2d(
+    stem: &Path,
+    title: &str,
+    positions: &[[f64; 2]],
+    values: &[f64],
+    tensors: Option<&[[[f64; 2]; 2]]>,
+    scale: f64,
+    bounds: ([f64; 2], [f64; 2]),
+) -> Result<(PathBuf, PathBuf)> {
+    ensure_font();
+    if values.len() != positions.len() || tensors.is_some_and(|t| t.len() != positions.len()) {
+        return Err(Error::LengthMismatch { what: "plot data".into(), expected: positions.len(), found: values.len() });
+    }
+    let png = stem.with_extension("png");
+    let svg = stem.with_extension("svg");
+    let size = (900, 940);
+    draw_particles(
+        BitMapBackend::new(&png, size).into_drawing_area(),
+        title,
+        positions,
+        values,
+        tensors,
+        scale,
+        bounds,
+    )?;
+    draw_particles(SVGBackend::new(&svg, size).into_drawing_area(), title, positions, values, tensors, scale, bounds)?;
+    Ok((png, svg))
+}
+
+fn color_of(t: f64) -> RGBColor {
+    let t = if t.is_finite() { t.clamp(0.0, 1.0) } else { 0.0 };
+    // A blue–white–red diverging map.
+    let (r, g, b) = if t < 0.5 {
+        let s = t / 0.5;
+        (59.0 + s * (221.0 - 59.0), 76.0 + s * (221.0 - 76.0), 192.0 + s * (221.0 - 192.0))
+    } else {
+        let s = (t - 0.5) / 0.5;
+        (221.0 + s * (180.0 - 221.0), 221.0 - s * (221.0 - 4.0), 221.0 - s * (221.0 - 38.0))
+    };
+    RGBColor(r as u8, g as u8, b as u8)
+}
+
+fn draw_particles<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    positions: &[[f64; 2]],
+    values: &[f64],
+    tensors: Option<&[[[f64; 2]; 2]]>,
+    scale: f64,
+    bounds: ([f64; 2], [f64; 2]),
+) -> Result<()> {
+    let e = |x: String| Error::Io(format!("plot: {x}"));
+    root.fill(&WHITE).map_err(|x| e(x.to_string()))?;
+    let (lo, hi) = bounds;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 20))
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(lo[0]..hi[0], lo[1]..hi[1])
+        .map_err(|x| e(x.to_string()))?;
+    chart.configure_mesh().disable_mesh().label_style(("sans-serif", 13)).draw().map_err(|x| e(x.to_string()))?;
+    let (vmin, vmax) = values.iter().fold((f64::MAX, f64::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+    let span = if vmax > vmin { vmax - vmin } else { 1.0 };
+    if let Some(ts) = tensors {
+        let ell = ts.iter().zip(positions).map(|(t, p)| {
+            let pts: Vec<(f64, f64)> = (0..=24)
+                .map(|k| {
+                    let a = k as f64 * std::f64::consts::TAU / 24.0;
+                    let (c, s) = (a.cos() * scale, a.sin() * scale);
+                    (p[0] + t[0][0] * c + t[0][1] * s, p[1] + t[1][0] * c + t[1][1] * s)
+                })
+                .collect();
+            PathElement::new(pts, RGBColor(120, 120, 120).stroke_width(1))
+        });
+        chart.draw_series(ell).map_err(|x| e(x.to_string()))?;
+    }
+    let dots =
+        positions.iter().zip(values).map(|(p, v)| Circle::new((p[0], p[1]), 2, color_of((v - vmin) / span).filled()));
+    chart.draw_series(dots).map_err(|x| e(x.to_string()))?;
+    root.present().map_err(|x| e(x.to_string()))?;
+    Ok(())
+}

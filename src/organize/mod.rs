@@ -1,6 +1,9 @@
 //! Particle self-organization (METHOD §6): the pair potential and energy, insertion and
 //! removal, and the driver of Algorithm 1.
 
+pub mod adapt;
+pub mod driver;
 pub mod potential;
 
+pub use driver::{OrganizeOptions, OrganizeTermination, Organized, SelfOrganizer, Timings};
 pub use potential::{Morse, PairEnergy};

@@ -1,0 +1,144 @@
+//! Self-organized particles for the paper's 2D ridge (§5.3, Figs. 6–7; METHOD §7.3):
+//! `u = exp(−50 (x − 0.5)²)` on `[0, 1]²`, `Dmin = 0.001`, `r* = 2`, order-2 operators, `Dmax`
+//! swept over `[0.014, 0.25]`, isotropic against anisotropic (gradient-aligned monitor, cap 5),
+//! L-BFGS with Armijo backtracking. Prints particle count, max and RMS gradient error and time for
+//! each, and the particle ratio at equal max error; writes a CSV, an error-against-N plot and the
+//! distributions with their ellipses (PNG and SVG).
+//!
+//! ```text
+//! cargo run --release --example self_organize             # the sweep (a few minutes)
+//! cargo run --release --example self_organize -- --quick  # three coarse Dmax values
+//!                                                          [--out DIR]
+//! ```
+
+mod support;
+
+use aniso_particles::experiments::{RidgeRun, count_at_error, organize_ridge};
+use aniso_particles::io::plot::{Series, loglog, particles_2d};
+use aniso_particles::optim::{Backtracking, Lbfgs};
+
+fn run(dmax: f64, cap: Option<f64>) -> RidgeRun {
+    organize_ridge(dmax, cap, Lbfgs::new(Backtracking::default()), 7).unwrap_or_else(|e| {
+        eprintln!("Dmax = {dmax}: {e}");
+        std::process::exit(2)
+    })
+}
+
+fn main() {
+    let quick = support::flag("quick");
+    let dir = support::out_dir("self_organize");
+    let dmaxes: &[f64] = if quick { &[0.25, 0.14, 0.08] } else { &[0.25, 0.14, 0.08, 0.045, 0.025, 0.014] };
+    let mut iso = Vec::new();
+    let mut aniso = Vec::new();
+    for &d in dmaxes {
+        let i = run(d, None);
+        let a = run(d, Some(5.0));
+        eprintln!("Dmax {d}: iso N {} ({:.1} s), aniso N {} ({:.1} s)", i.n, i.seconds, a.n, a.seconds);
+        iso.push(i);
+        aniso.push(a);
+    }
+    let iso_pts: Vec<(f64, usize)> = iso.iter().map(|r| (r.max_error, r.n)).collect();
+    println!(
+        "\n{:>6} | {:>7} {:>9} {:>9} {:>7} {:>12} | {:>7} {:>9} {:>9} {:>7} {:>12} | {:>10} {:>10}",
+        "Dmax",
+        "iso N",
+        "max err",
+        "rms err",
+        "time s",
+        "stop",
+        "aniso N",
+        "max err",
+        "rms err",
+        "time s",
+        "stop",
+        "N ratio",
+        "N ratio@err"
+    );
+    let mut csv = String::from("dmax,method,n,max_error,rms_error,seconds,outer,steps,short,termination\n");
+    let mut ratios = Vec::new();
+    for (i, a) in iso.iter().zip(&aniso) {
+        let at_err = count_at_error(&iso_pts, a.max_error).map(|n| n / a.n as f64);
+        if let Some(r) = at_err {
+            ratios.push(r);
+        }
+        println!(
+            "{:>6} | {:>7} {:>9.3e} {:>9.3e} {:>7.2} {:>12} | {:>7} {:>9.3e} {:>9.3e} {:>7.2} {:>12} | {:>10.2} {:>10}",
+            i.dmax,
+            i.n,
+            i.max_error,
+            i.rms_error,
+            i.seconds,
+            format!("{:?}", i.termination),
+            a.n,
+            a.max_error,
+            a.rms_error,
+            a.seconds,
+            format!("{:?}", a.termination),
+            i.n as f64 / a.n as f64,
+            at_err.map_or("-".into(), |r| format!("{r:.2}")),
+        );
+        for (m, r) in [("iso", i), ("aniso", a)] {
+            csv += &format!(
+                "{},{m},{},{},{},{},{},{},{},{:?}\n",
+                r.dmax, r.n, r.max_error, r.rms_error, r.seconds, r.outer, r.steps, r.short, r.termination
+            );
+        }
+    }
+    ratios.sort_by(|a, b| a.total_cmp(b));
+    if let Some(m) = ratios.get(ratios.len() / 2) {
+        println!(
+            "\nanisotropic particles need {m:.2}× fewer particles than isotropic ones for the same max gradient error (median over the sweep; paper: about 3.8× at the coarse end)"
+        );
+    }
+    let path = dir.join("self_organize.csv");
+    std::fs::write(&path, csv).unwrap_or_else(|e| eprintln!("cannot write {}: {e}", path.display()));
+    println!("wrote {}", path.display());
+    let series = vec![
+        Series {
+            label: "isotropic".into(),
+            points: iso.iter().map(|r| (r.n as f64, r.max_error)).collect(),
+            reference: false,
+        },
+        Series {
+            label: "anisotropic".into(),
+            points: aniso.iter().map(|r| (r.n as f64, r.max_error)).collect(),
+            reference: false,
+        },
+        Series {
+            label: "N^-1 (h^2)".into(),
+            points: {
+                let r = &iso[0];
+                let l = &iso[iso.len() - 1];
+                vec![(r.n as f64, r.max_error), (l.n as f64, r.max_error * r.n as f64 / l.n as f64)]
+            },
+            reference: true,
+        },
+    ];
+    match loglog(
+        &dir.join("error_vs_n"),
+        "Ridge: max gradient error against particle count",
+        "N",
+        "relative max error",
+        &series,
+    ) {
+        Ok((png, svg)) => println!("wrote {} and {}", png.display(), svg.display()),
+        Err(e) => eprintln!("{e}"),
+    }
+    // The distributions at one Dmax (the paper's Fig. 7).
+    let k = dmaxes.iter().position(|&d| d == 0.08).unwrap_or(0);
+    for (name, r) in [("iso", &iso[k]), ("aniso", &aniso[k])] {
+        let title = format!("{name}, Dmax = {}: N = {}, max error {:.2e}", r.dmax, r.n, r.max_error);
+        match particles_2d(
+            &dir.join(format!("particles_{name}")),
+            &title,
+            &r.positions,
+            &r.values,
+            Some(&r.tensors),
+            0.5,
+            ([0.0; 2], [1.0; 2]),
+        ) {
+            Ok((png, svg)) => println!("wrote {} and {}", png.display(), svg.display()),
+            Err(e) => eprintln!("{e}"),
+        }
+    }
+}

@@ -1,0 +1,555 @@
+//! The self-organizer: Algorithm 1 of the paper (METHOD §6.4) with the choices of §6.5.
+//!
+//! From a particle set carrying a field `u` (the *old* set):
+//! 1. `∇u` (and the Hessian, if the monitor asks) by DC-PSE of order `r` on the old set;
+//! 2. the monitor gives the target resolution `D` of every old particle;
+//! 3. the new set starts as a copy of the old one with metrics `D`; then, per outer iteration:
+//!    remove close pairs, insert around particles short of neighbours, rebuild lists,
+//!    interpolate `D` from the old set (Gaussian-weighted average of the metrics `D⁻ᵀD⁻¹`, which
+//!    stays SPD), and take `steps_per_outer` minimizer steps on the pair energy with the metrics
+//!    frozen;
+//! 4. stop when at least `min_steps` descent steps are done, an iteration inserts and removes
+//!    nothing and the energy changed by less than `energy_tolerance`; or when insertions and
+//!    removals cycle (the count stays within 0.2 % over 10 churning iterations); or at
+//!    `max_outer`; the reason is reported; a last removal pass then guarantees that no two
+//!    particles are closer than the removal bound, and the particles still short of their
+//!    neighbour count are reported ([`Organized::short`]; anisotropic runs that end by cycling
+//!    leave about 1 % of the particles a few neighbours short);
+//! 5. interpolate every field from the old set to the new by DC-PSE interpolation of order `r`
+//!    (METHOD §4.4), widening thin ellipses until they hold `3m` old particles.
+//!
+//! Particles stay in the box: steps are projected onto it (walls) or wrapped (periodic axes);
+//! insertion reflects at walls. At walls the neighbour requirement is reduced to the part of the
+//! neighbourhood inside the box (see [`adapt`](super::adapt)).
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use nalgebra::Const;
+
+use super::adapt::{insertion_candidates, needed_neighbors, removal_mask};
+use super::potential::{Morse, PairEnergy};
+use crate::dcpse::{DcPse, Operator, SupportFallback};
+use crate::error::{Error, Result, check_len};
+use crate::kernel::{Kernel, default_support};
+use crate::metric::LocalMetric;
+use crate::monitor::{FieldSample, Monitor};
+use crate::neighbors::{NeighborList, PeriodicBox};
+use crate::observe::{Event, Observer, OuterInfo};
+use crate::optim::{MinimizeOptions, Minimizer};
+use crate::particles::ParticleSet;
+use crate::space::{Matrix, Real, SpaceDim, Vector};
+
+/// Parameters of self-organization.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct OrganizeOptions<const D: usize> {
+    /// The box: walls, or periodic along chosen axes.
+    pub domain: PeriodicBox<D>,
+    /// Neighbourhood radius in units of the target spacing, `r*` (also the potential's cut-off).
+    pub r_star: Real,
+    /// Neighbours every interior particle needs, `N*`.
+    pub n_star: usize,
+    /// Neighbours every particle needs, even in a corner, `N_abs`.
+    pub n_abs: usize,
+    /// Order of the DC-PSE operators (gradient, interpolation).
+    pub order: usize,
+    /// Most outer iterations.
+    pub max_outer: usize,
+    /// Minimizer steps per outer iteration.
+    pub steps_per_outer: usize,
+    /// Descent steps before convergence may be declared.
+    pub min_steps: usize,
+    /// Relative energy change per outer iteration below which the energy counts as converged.
+    pub energy_tolerance: Real,
+    /// The largest particle count allowed (a monitor asking for more is an error).
+    pub max_particles: usize,
+    /// Seed of every random choice.
+    pub seed: u64,
+    /// Verlet skin of the pair lists, as a fraction of `r*`.
+    pub skin: Real,
+    /// Largest move of a particle per step, as a fraction of its shortest axis.
+    pub max_move: Real,
+}
+
+impl<const D: usize> OrganizeOptions<D> {
+    /// METHOD §6.5's defaults in `domain`: `r* = 2`, `N* = 15` (2D) or 25 (3D), `N_abs = 8` or
+    /// 12, order 2, 150 outer iterations of 5 steps, at least 60 steps.
+    pub fn new(domain: PeriodicBox<D>) -> Self {
+        OrganizeOptions {
+            domain,
+            r_star: 2.0,
+            n_star: if D == 2 { 15 } else { 25 },
+            n_abs: if D == 2 { 8 } else { 12 },
+            order: 2,
+            max_outer: 150,
+            steps_per_outer: 5,
+            min_steps: 60,
+            energy_tolerance: 1e-3,
+            max_particles: 5_000_000,
+            seed: 1,
+            skin: 0.3,
+            max_move: 0.3,
+        }
+    }
+}
+
+/// Why self-organization stopped.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OrganizeTermination {
+    /// No insertion or removal, energy converged.
+    Converged,
+    /// Insertions and removals kept cycling at a steady count.
+    Cycling,
+    /// `max_outer` reached.
+    MaxIterations,
+    /// The observer asked to stop.
+    Stopped,
+}
+
+/// Seconds spent per phase.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Timings {
+    /// DC-PSE derivatives of the field on the old set.
+    pub derivatives: Real,
+    /// The monitor.
+    pub monitor: Real,
+    /// Removal and insertion.
+    pub adapt: Real,
+    /// Neighbour and pair lists.
+    pub lists: Real,
+    /// Interpolating the target metric from the old set.
+    pub metric_interpolation: Real,
+    /// Energy minimization.
+    pub minimize: Real,
+    /// Interpolating the fields onto the new set.
+    pub field_interpolation: Real,
+    /// Everything.
+    pub total: Real,
+}
+
+/// The result of self-organization.
+#[derive(Clone, Debug)]
+pub struct Organized<const D: usize, M> {
+    /// The new particles with their target tensors and every field of the start set.
+    pub set: ParticleSet<D, M>,
+    /// One entry per outer iteration.
+    pub history: Vec<OuterInfo>,
+    /// Why it stopped.
+    pub termination: OrganizeTermination,
+    /// Descent steps taken.
+    pub descent_steps: usize,
+    /// Particles still short of their required neighbours at the end.
+    pub short: usize,
+    /// Time per phase.
+    pub timings: Timings,
+}
+
+/// Algorithm 1, composed at compile time from a monitor and a minimizer.
+pub struct SelfOrganizer<const D: usize, Mon, Min> {
+    /// The monitor.
+    pub monitor: Mon,
+    /// The minimizer.
+    pub minimizer: Min,
+    /// The parameters.
+    pub options: OrganizeOptions<D>,
+}
+
+fn flat<const D: usize>(p: &[[Real; D]]) -> Vec<Real> {
+    p.iter().flat_map(|x| x.iter().copied()).collect()
+}
+
+fn unflat<const D: usize>(x: &[Real]) -> Vec<[Real; D]> {
+    x.chunks(D).map(|c| std::array::from_fn(|k| c[k])).collect()
+}
+
+impl<const D: usize, Mon: Monitor<D>, Min: Minimizer> SelfOrganizer<D, Mon, Min>
+where
+    Const<D>: SpaceDim<D>,
+{
+    /// A self-organizer.
+    pub fn new(monitor: Mon, minimizer: Min, options: OrganizeOptions<D>) -> Self {
+        SelfOrganizer { monitor, minimizer, options }
+    }
+
+    fn validate<M0: LocalMetric<D>>(&self, start: &ParticleSet<D, M0>, field: &str) -> Result<()> {
+        let o = &self.options;
+        let (dmin, dmax) = self.monitor.bounds();
+        if !(dmin > 0.0 && dmin <= dmax) {
+            return Err(Error::param("dmin", format!("need 0 < dmin <= dmax, got dmin = {dmin}, dmax = {dmax}")));
+        }
+        let m = Operator::<D>::dx().basis(o.order, true)?.len();
+        if o.n_star < m + 2 || o.n_abs < m {
+            return Err(Error::param(
+                "n_star",
+                format!(
+                    "N* = {} and N_abs = {} must be at least the basis size {m} (+2 for N*) of order-{} gradients",
+                    o.n_star, o.n_abs, o.order
+                ),
+            ));
+        }
+        if !(o.r_star > 1.0) || !(o.skin >= 0.0) || !(o.max_move > 0.0) || o.steps_per_outer == 0 {
+            return Err(Error::param("options", "need r* > 1, skin ≥ 0, max_move > 0, steps_per_outer ≥ 1"));
+        }
+        if start.is_empty() {
+            return Err(Error::param("particles", "the start set is empty"));
+        }
+        start.field(field)?;
+        let (lo, hi) = (o.domain.lo(), o.domain.hi());
+        for (i, p) in start.positions().iter().enumerate() {
+            if (0..D).any(|k| p[k] < lo[k] || p[k] > hi[k]) {
+                return Err(Error::param("particles", format!("particle {i} at {p:?} is outside the box")));
+            }
+        }
+        Ok(())
+    }
+
+    /// Runs Algorithm 1 on `start` for the field named `field`; every field of `start` is carried
+    /// to the new set.
+    pub fn run<M0: LocalMetric<D>, Obs: Observer>(
+        &mut self,
+        start: &ParticleSet<D, M0>,
+        field: &str,
+        observer: &mut Obs,
+    ) -> Result<Organized<D, Mon::Metric>> {
+        let t_total = Instant::now();
+        self.validate(start, field)?;
+        let o = self.options;
+        let domain = &o.domain;
+        let periodic = domain.periodic().iter().any(|&p| p).then_some(domain);
+        let mut timings = Timings::default();
+
+        // 1. Derivatives on the old set.
+        let t = Instant::now();
+        let u = start.field(field)?;
+        let mut ops = Operator::<D>::gradient();
+        let needs_h = self.monitor.needs_hessian();
+        if needs_h {
+            ops.extend(Operator::<D>::hessian());
+        }
+        let m_max = ops
+            .iter()
+            .map(|op| op.basis(o.order, true).map(|b| b.len()))
+            .collect::<Result<Vec<_>>>()?
+            .into_iter()
+            .max()
+            .unwrap_or(1);
+        let mut dcpse = DcPse::with_kernel(o.order, Kernel::with_expected_support(D, default_support(D, m_max))?)?;
+        dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 20 };
+        let st = dcpse.stencils(start, &ops, periodic)?;
+        let d = st.apply_all(u)?;
+        let gradient: Vec<[Real; D]> = (0..start.len()).map(|p| std::array::from_fn(|k| d[k][p])).collect();
+        let hessian: Option<Vec<Matrix<D>>> = needs_h.then(|| {
+            (0..start.len())
+                .map(|p| {
+                    let mut h = Matrix::<D>::zeros();
+                    let mut idx = D;
+                    for i in 0..D {
+                        for j in i..D {
+                            h[(i, j)] = d[idx][p];
+                            h[(j, i)] = d[idx][p];
+                            idx += 1;
+                        }
+                    }
+                    h
+                })
+                .collect()
+        });
+        timings.derivatives = t.elapsed().as_secs_f64();
+
+        // 2. Target resolution on the old set.
+        let t = Instant::now();
+        let sample = FieldSample {
+            positions: start.positions(),
+            values: u,
+            gradient: &gradient,
+            hessian: hessian.as_deref(),
+            domain: periodic,
+        };
+        let d_old = self.monitor.resolution(&sample)?;
+        check_len("monitor output", start.len(), d_old.len())?;
+        timings.monitor = t.elapsed().as_secs_f64();
+        let old_pos = start.positions();
+
+        // 3. The new set starts as the old one, coarsened where it is denser than the target
+        // (no pair closer than 0.9 target spacings), so that the final count does not depend on
+        // how dense the start set was (METHOD §6.5).
+        let t = Instant::now();
+        let mut pos: Vec<[Real; D]> = old_pos.to_vec();
+        let mut met: Vec<Mon::Metric> = d_old.clone();
+        for round in 0..20u64 {
+            let work = ParticleSet::new(pos.clone(), met.clone())?;
+            let nn = NeighborList::gather(&work, o.r_star, periodic)?;
+            let close = NeighborList::gather(&work, 0.9, periodic)?.symmetrized()?;
+            if close.nnz() == 0 {
+                break;
+            }
+            let keep = removal_mask(&pos, &met, &nn, &close, periodic, o.seed, u64::MAX - round);
+            let (p2, m2): (Vec<_>, Vec<_>) =
+                pos.iter().zip(&met).zip(&keep).filter(|(_, k)| **k).map(|((p, m), _)| (*p, *m)).unzip();
+            pos = p2;
+            met = m2;
+        }
+        timings.adapt += t.elapsed().as_secs_f64();
+        let morse = Morse::new(o.r_star)?;
+        let mut history: Vec<OuterInfo> = Vec::new();
+        let mut steps = 0;
+        let mut last_energy: Option<Real> = None;
+        let mut termination = OrganizeTermination::MaxIterations;
+        let mut last_n = 0;
+        let mut short_now = 0;
+        for it in 1..=o.max_outer {
+            // Removal.
+            let t = Instant::now();
+            let work = ParticleSet::new(pos.clone(), met.clone())?;
+            let nn = NeighborList::gather(&work, o.r_star, periodic)?;
+            let close = NeighborList::gather(&work, 0.5, periodic)?.symmetrized()?;
+            timings.lists += t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let keep = removal_mask(&pos, &met, &nn, &close, periodic, o.seed, it as u64);
+            let removed = keep.iter().filter(|k| !**k).count();
+            let (mut p2, mut m2) = (Vec::with_capacity(pos.len()), Vec::with_capacity(pos.len()));
+            for i in 0..pos.len() {
+                if keep[i] {
+                    p2.push(pos[i]);
+                    m2.push(met[i]);
+                }
+            }
+            pos = p2;
+            met = m2;
+            timings.adapt += t.elapsed().as_secs_f64();
+            // Insertion around particles short of neighbours.
+            let t = Instant::now();
+            let work = ParticleSet::new(pos.clone(), met.clone())?;
+            let nn = NeighborList::gather(&work, o.r_star, periodic)?;
+            timings.lists += t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let counts: Vec<usize> = nn.support_sizes().collect();
+            let need = needed_neighbors(&pos, &met, o.r_star, o.n_star, o.n_abs, domain);
+            short_now = counts.iter().zip(&need).filter(|(c, n)| c < n).count();
+            let (new_p, new_m) = insertion_candidates(&pos, &met, &counts, &need, domain, o.seed, it as u64)?;
+            let inserted = new_p.len();
+            pos.extend(new_p);
+            met.extend(new_m);
+            if pos.len() > o.max_particles {
+                return Err(Error::param(
+                    "max_particles",
+                    format!(
+                        "the monitor asks for more than {} particles (reached {} at outer iteration {it})",
+                        o.max_particles,
+                        pos.len()
+                    ),
+                ));
+            }
+            timings.adapt += t.elapsed().as_secs_f64();
+            // Target metric at the new positions, from the old set.
+            let t = Instant::now();
+            met = interpolate_metric(&pos, &met, old_pos, &d_old, o.r_star, periodic)?;
+            timings.metric_interpolation += t.elapsed().as_secs_f64();
+            // Minimization with frozen metrics.
+            let t = Instant::now();
+            let work = ParticleSet::new(pos.clone(), met.clone())?;
+            let pairs = NeighborList::gather(&work, o.r_star * (1.0 + o.skin), periodic)?.symmetrized()?;
+            timings.lists += t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            if pos.len() != last_n {
+                self.minimizer.reset();
+                last_n = pos.len();
+            }
+            let mut energy = PairEnergy::new(&met, &pairs, Some(domain), morse, o.max_move)?;
+            let mut x = flat(&pos);
+            let opts =
+                MinimizeOptions { max_iterations: o.steps_per_outer, gradient_tolerance: 1e-12, value_tolerance: 0.0 };
+            let rep = self.minimizer.minimize(&mut energy, &mut x, &opts, &mut ())?;
+            steps += rep.iterations;
+            pos = unflat(&x);
+            timings.minimize += t.elapsed().as_secs_f64();
+            let min_neighbors = counts.iter().copied().min().unwrap_or(0);
+            let info = OuterInfo {
+                iteration: it,
+                n: pos.len(),
+                inserted,
+                removed,
+                energy: rep.value,
+                gradient_norm: rep.gradient_norm,
+                min_neighbors,
+                short: short_now,
+            };
+            history.push(info);
+            if observer.observe(&Event::Outer(info)).is_break() {
+                termination = OrganizeTermination::Stopped;
+                break;
+            }
+            let de =
+                last_energy.map_or(Real::INFINITY, |e: Real| (rep.value - e).abs() / e.abs().max(Real::MIN_POSITIVE));
+            last_energy = Some(rep.value);
+            if steps >= o.min_steps && inserted == 0 && removed == 0 && de < o.energy_tolerance {
+                termination = OrganizeTermination::Converged;
+                break;
+            }
+            if history.len() > 10 && steps >= o.min_steps {
+                let w = &history[history.len() - 10..];
+                let n0 = history[history.len() - 11].n as Real;
+                let steady = w.iter().all(|h| (h.n as Real - n0).abs() <= 0.002 * n0 + 2.0);
+                if steady && w.iter().all(|h| h.inserted + h.removed > 0) {
+                    termination = OrganizeTermination::Cycling;
+                    break;
+                }
+            }
+        }
+
+        // A last removal pass, so that no two particles of the result are closer than the
+        // removal bound (a churning run ends with a minimization that may have just made some).
+        let t = Instant::now();
+        {
+            let work = ParticleSet::new(pos.clone(), met.clone())?;
+            let nn = NeighborList::gather(&work, o.r_star, periodic)?;
+            let close = NeighborList::gather(&work, 0.5, periodic)?.symmetrized()?;
+            if close.nnz() > 0 {
+                let keep = removal_mask(&pos, &met, &nn, &close, periodic, o.seed, 0);
+                let (p2, m2): (Vec<_>, Vec<_>) =
+                    pos.iter().zip(&met).zip(&keep).filter(|(_, k)| **k).map(|((p, m), _)| (*p, *m)).unzip();
+                pos = p2;
+                met = m2;
+            }
+        }
+        timings.adapt += t.elapsed().as_secs_f64();
+
+        // 5. Fields from the old set to the new.
+        let t = Instant::now();
+        let mut set = ParticleSet::new(pos, met)?;
+        let fields: Vec<String> = start.field_names().map(|s| s.to_string()).collect();
+        if !fields.is_empty() {
+            let interp = interpolation_stencil(set.positions(), set.metrics(), old_pos, o.order, o.r_star, periodic)?;
+            for name in &fields {
+                let v = interp.apply_vec(start.field(name)?)?;
+                set.add_field(name, v)?;
+            }
+        }
+        timings.field_interpolation = t.elapsed().as_secs_f64();
+        timings.total = t_total.elapsed().as_secs_f64();
+        let short = {
+            let nn = NeighborList::gather(&set, o.r_star, periodic)?;
+            let need = needed_neighbors(set.positions(), set.metrics(), o.r_star, o.n_star, o.n_abs, domain);
+            nn.support_sizes().zip(&need).filter(|(c, n)| c < n).count()
+        };
+        let _ = short_now;
+        Ok(Organized { set, history, termination, descent_steps: steps, short, timings })
+    }
+}
+
+/// The target metric at `targets` (current estimates `current`) as the Gaussian-weighted mean of
+/// the old particles' metrics `D⁻ᵀD⁻¹` within `r*` (METHOD §6.5); SPD by construction. A target
+/// with no old particle in reach keeps its current metric.
+pub fn interpolate_metric<const D: usize, M: LocalMetric<D>>(
+    targets: &[[Real; D]],
+    current: &[M],
+    sources: &[[Real; D]],
+    source_metrics: &[M],
+    r_star: Real,
+    periodic: Option<&PeriodicBox<D>>,
+) -> Result<Vec<M>>
+where
+    Const<D>: SpaceDim<D>,
+{
+    use rayon::prelude::*;
+    let list = NeighborList::cross(targets, current, sources, r_star, periodic)?;
+    (0..targets.len())
+        .into_par_iter()
+        .map(|p| {
+            let row = list.row(p);
+            if row.is_empty() {
+                return Ok(current[p]);
+            }
+            let mut acc = Matrix::<D>::zeros();
+            let mut wsum = 0.0;
+            for &q in row {
+                let q = q as usize;
+                let mut dx: [Real; D] = std::array::from_fn(|k| targets[p][k] - sources[q][k]);
+                if let Some(b) = periodic {
+                    dx = b.min_image(dx);
+                }
+                let z = current[p].to_reference(&Vector::<D>::from(dx));
+                let w = (-z.norm_squared()).exp();
+                acc += source_metrics[q].metric() * w;
+                wsum += w;
+            }
+            M::from_metric(&(acc / wsum)).map_err(|e| e.at_particle(p))
+        })
+        .collect()
+}
+
+/// A DC-PSE interpolation stencil from `sources` to `targets` (METHOD §4.4). Each target's
+/// ellipse is widened by the local source spacing `h` (`T Tᵀ + h² I`, METHOD §6.5: a thin new
+/// ellipse across a coarse old set holds too few, or collinear, old particles), then by ×1.25 until
+/// it holds at least `3m` sources (`m` the basis size); a target whose sources are still in a
+/// degenerate position is widened ×2 until its moment system is well posed.
+pub fn interpolation_stencil<const D: usize, M: LocalMetric<D>>(
+    targets: &[[Real; D]],
+    metrics: &[M],
+    sources: &[[Real; D]],
+    order: usize,
+    cutoff: Real,
+    periodic: Option<&PeriodicBox<D>>,
+) -> Result<crate::dcpse::Stencil>
+where
+    Const<D>: SpaceDim<D>,
+{
+    use crate::neighbors::local_spacing;
+    let op = Operator::<D>::interpolation();
+    let m = op.basis(order, false)?.len();
+    let need = (3 * m).min(sources.len());
+    // Widen by the spacing of the nearest sources (those in reach of the unwidened ellipse, else
+    // the largest source spacing).
+    let h_src = if sources.len() > 2 * D { local_spacing(sources)? } else { vec![1.0; sources.len()] };
+    let h_max = h_src.iter().cloned().fold(0.0, Real::max);
+    let first = NeighborList::cross(targets, metrics, sources, cutoff, periodic)?;
+    let mut metrics: Vec<M> = metrics
+        .iter()
+        .enumerate()
+        .map(|(p, mt)| {
+            let h = first.row(p).iter().map(|&q| h_src[q as usize]).fold(Real::INFINITY, Real::min);
+            let h = if h.is_finite() { h } else { h_max };
+            let t = mt.smoothing_tensor();
+            let widened = t * t.transpose() + Matrix::<D>::identity() * (h * h);
+            let inv = <Const<D> as SpaceDim<D>>::inverse(&widened)
+                .ok_or_else(|| Error::metric(Some(p), "singular widened tensor"))?;
+            M::from_metric(&inv).map_err(|e| e.at_particle(p))
+        })
+        .collect::<Result<_>>()?;
+    let mut list = NeighborList::cross(targets, &metrics, sources, cutoff, periodic)?;
+    let widen = |list: &NeighborList, metrics: &mut [M], ids: &[usize], f: Real| -> Result<NeighborList> {
+        let tp: Vec<[Real; D]> = ids.iter().map(|&p| targets[p]).collect();
+        let tm: Vec<M> = ids.iter().map(|&p| metrics[p].scaled(f)).collect();
+        let sub = NeighborList::cross(&tp, &tm, sources, cutoff, periodic)?;
+        let rows: Vec<Vec<u32>> = (0..sub.len()).map(|i| sub.row(i).to_vec()).collect();
+        for (&p, mm) in ids.iter().zip(tm) {
+            metrics[p] = mm;
+        }
+        list.with_rows_replaced(ids, &rows)
+    };
+    for _ in 0..12 {
+        let short: Vec<usize> = (0..list.len()).filter(|&p| list.row(p).len() < need).collect();
+        if short.is_empty() {
+            break;
+        }
+        list = widen(&list, &mut metrics, &short, 1.25)?;
+    }
+    let dcpse = DcPse::with_kernel(order, Kernel::gaussian(cutoff)?)?;
+    for _ in 0..64 {
+        match dcpse.cross_stencils_on(
+            targets,
+            &metrics,
+            sources,
+            Arc::new(list.clone()),
+            std::slice::from_ref(&op),
+            periodic,
+        ) {
+            Ok(st) => return Ok(st.stencils.into_iter().next().expect("one operator")),
+            Err(Error::RankDeficient { particle, .. }) | Err(Error::TooFewNeighbors { particle, .. }) => {
+                list = widen(&list, &mut metrics, &[particle], 2.0)?;
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    Err(Error::param("interpolation", "more than 64 targets with degenerate source neighbourhoods"))
+}
