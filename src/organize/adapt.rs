@@ -5,15 +5,18 @@
 //!   smaller scaled nearest-neighbour distance (ties broken by a seeded random priority); the
 //!   other member of that pair stays.
 //! - **Insertion**: a particle with fewer neighbours (`|D_p⁻¹(x_p − x_q)| < r*`) than it needs
-//!   gets one new particle at scaled distance 1, `x_p + D_p y` with `y` a seeded random unit
-//!   vector, reflected into the box at walls and wrapped on periodic axes; up to 8 directions are
-//!   tried (at scaled distances 1, 1.1, …, 1.7, so a crowded ring does not block insertion) and a
-//!   candidate that removal would delete at once (closer than 1/2 to an existing
-//!   particle or an earlier accepted candidate, in the mother's metric) is rejected. The new
-//!   particle inherits the mother's tensor.
-//! - **Need at walls**: a particle needs `max(⌈N* f_p⌉, N_abs)` neighbours, `f_p` the fraction of
-//!   its neighbourhood ellipsoid inside the box (walls only; periodic axes count as inside),
-//!   estimated on a fixed quadrature pattern. A wall or corner particle can never reach `N*`.
+//!   gets one new particle in the largest hole near it: of 32 seeded points `x_p + 1.6 D_p y`
+//!   (`y` uniform in the unit ball outside radius 0.3; reflected into the box at walls, wrapped on
+//!   periodic axes) the one farthest, in scaled distance, from every existing particle. It is
+//!   accepted only if removal would not delete it at once: at least 1/2 from every existing
+//!   particle and every earlier accepted candidate, in both metrics. (METHOD's rule, a random
+//!   point at scaled distance 1, misses the holes of a near-hexagonal arrangement, which lie at
+//!   1/√3, and left runs with short particles that no attempt could serve.) The new particle
+//!   inherits the mother's tensor.
+//! - **Need at walls**: a particle farther than one resolution length (its longest axis) from
+//!   every wall needs `N*` neighbours; one closer needs `max(⌈N* f_p⌉, N_abs)`, `f_p` the fraction
+//!   of its neighbourhood ellipsoid inside the box (periodic axes count as inside), estimated on a
+//!   fixed quadrature pattern. A wall or corner particle can never reach `N*`.
 //!
 //! Random choices come from a generator seeded by `(seed, iteration, particle, try)`, so they do
 //! not depend on the thread count.
@@ -27,6 +30,9 @@ use crate::metric::LocalMetric;
 use crate::neighbors::{AutoSearch, CellList, NeighborList, NeighborSearch, PeriodicBox};
 use crate::sample;
 use crate::space::{Real, SpaceDim, Vector};
+
+/// Insertion attempts per short particle.
+const TRIES: u64 = 32;
 
 /// A generator for one `(seed, iteration, particle, try)`.
 pub(crate) fn rng_for(seed: u64, a: u64, b: u64, c: u64) -> sample::SeededRng {
@@ -140,6 +146,11 @@ where
                     (0..D).all(|k| per[k] || (z[k] >= lo[k] && z[k] <= hi[k]))
                 })
                 .count();
+            // One resolution length (the longest axis) or more from every wall: the full N*.
+            let e = metrics[p].extent();
+            if (0..D).all(|k| per[k] || (x[k] - lo[k] > e && hi[k] - x[k] > e)) {
+                return n_star;
+            }
             let f = inside as Real / pattern.len() as Real;
             ((n_star as Real * f).ceil() as usize).max(n_abs.min(n_star))
         })
@@ -177,19 +188,31 @@ where
     Const<D>: SpaceDim<D>,
 {
     let search = AutoSearch::for_queries(positions, metrics, 0.5)?;
-    let too_close = |x: &[Real; D], m: &M, pts: &[[Real; D]], s: &dyn Fn(&mut dyn FnMut(u32))| {
-        let mut close = false;
-        s(&mut |q| {
-            let dx: [Real; D] = std::array::from_fn(|k| x[k] - pts[q as usize][k]);
+    // The clearance of a candidate: its smallest scaled distance to an existing particle, in the
+    // candidate's (the mother's) metric or the other particle's, whichever is smaller (Eq. 26).
+    let clearance = |x: &[Real; D], m: &M, half: &[Real; D], r2: Real| {
+        let mut c = Real::INFINITY;
+        let mut visit = |q: u32| {
+            let dx: [Real; D] = std::array::from_fn(|k| x[k] - positions[q as usize][k]);
             let dx = Vector::<D>::from(domain.min_image(dx));
-            // Close in either metric is what removal would act on (Eq. 26).
-            if m.to_reference(&dx).norm() < 0.5 || metrics[q as usize].to_reference(&dx).norm() < 0.5 {
-                close = true;
+            c = c.min(m.to_reference(&dx).norm()).min(metrics[q as usize].to_reference(&dx).norm());
+        };
+        search.for_each_candidate(x, half, r2, &mut visit);
+        for k in 0..D {
+            if domain.periodic()[k] {
+                for shift in [-1.0, 1.0] {
+                    let mut cs = *x;
+                    cs[k] += shift * (domain.hi()[k] - domain.lo()[k]);
+                    search.for_each_candidate(&cs, half, r2, &mut visit);
+                }
             }
-        });
-        close
+        }
+        c
     };
-    // Candidates in parallel against the existing particles.
+    // Candidates in parallel against the existing particles: of TRIES seeded points in the
+    // mother's ellipse of scaled radius 1.6, the one with the largest clearance, if it is at
+    // least 1/2 (a hole-seeking rule: random points at exactly distance 1 miss the holes of a
+    // near-hexagonal arrangement, whose centres lie at distance 1/√3).
     let cands: Vec<Option<([Real; D], usize)>> = (0..positions.len())
         .into_par_iter()
         .map(|p| {
@@ -201,37 +224,23 @@ where
             // Neighbours up to twice as large as the mother can see the candidate as close.
             let half: [Real; D] = [m.extent() * (1.0 + 1e-9); D];
             let r2 = m.extent().powi(2) * (1.0 + 1e-9);
-            for attempt in 0..8u64 {
+            let mut best: Option<([Real; D], Real)> = None;
+            for attempt in 0..TRIES {
                 let mut rng = rng_for(seed, iteration, p as u64, attempt);
                 let y = loop {
                     let v = Vector::<D>::from_fn(|_, _| rng.random_range(-1.0..1.0));
                     let n = v.norm();
-                    if n > 1e-3 && n <= 1.0 {
-                        break v / n;
+                    if n > 0.3 && n <= 1.0 {
+                        break v;
                     }
                 };
-                // Scaled distance 1 (the potential's minimum) first, then further out.
-                let radius = 1.0 + 0.1 * attempt as Real;
-                let x = reflect((Vector::<D>::from(positions[p]) + t * y * radius).into(), domain);
-                let query = |f: &mut dyn FnMut(u32)| {
-                    // Periodic images of the candidate's small ball.
-                    let c = x;
-                    search.for_each_candidate(&c, &half, r2, &mut *f);
-                    for k in 0..D {
-                        if domain.periodic()[k] {
-                            for shift in [-1.0, 1.0] {
-                                let mut cs = c;
-                                cs[k] += shift * (domain.hi()[k] - domain.lo()[k]);
-                                search.for_each_candidate(&cs, &half, r2, &mut *f);
-                            }
-                        }
-                    }
-                };
-                if !too_close(&x, m, positions, &query) {
-                    return Some((x, p));
+                let x = reflect((Vector::<D>::from(positions[p]) + t * y * 1.6).into(), domain);
+                let c = clearance(&x, m, &half, r2);
+                if best.is_none_or(|b| c > b.1) {
+                    best = Some((x, c));
                 }
             }
-            None
+            best.filter(|b| b.1 >= 0.5).map(|b| (b.0, p))
         })
         .collect();
     let cands: Vec<([Real; D], usize)> = cands.into_iter().flatten().collect();
@@ -242,13 +251,13 @@ where
     let mut accepted = vec![false; cands.len()];
     for (i, (x, p)) in cands.iter().enumerate() {
         let m = &metrics[*p];
-        let half: [Real; D] = m.half_widths().map(|h| 0.5 * h * (1.0 + 1e-9));
+        let half: [Real; D] = [m.extent() * (1.0 + 1e-9); D];
         let mut close = false;
         grid.for_each_candidate(x, &half, Real::INFINITY, |j| {
             let j = j as usize;
             if j < i && accepted[j] {
-                let dx = domain.min_image(std::array::from_fn(|k| x[k] - pts[j][k]));
-                if m.to_reference(&Vector::<D>::from(dx)).norm() < 0.5 {
+                let dx = Vector::<D>::from(domain.min_image(std::array::from_fn(|k| x[k] - pts[j][k])));
+                if m.to_reference(&dx).norm() < 0.5 || metrics[cands[j].1].to_reference(&dx).norm() < 0.5 {
                     close = true;
                 }
             }

@@ -294,6 +294,7 @@ where
         let mut history: Vec<OuterInfo> = Vec::new();
         let mut steps = 0;
         let mut last_energy: Option<Real> = None;
+        let mut energy_settled = false;
         let mut termination = OrganizeTermination::MaxIterations;
         let mut last_n = 0;
         let mut short_now = 0;
@@ -341,6 +342,12 @@ where
                 ));
             }
             timings.adapt += t.elapsed().as_secs_f64();
+            // Converged: the energy settled in the previous iteration and the state it left needs
+            // no removal and no insertion (so the result is checked after its last move).
+            if energy_settled && inserted == 0 && removed == 0 {
+                termination = OrganizeTermination::Converged;
+                break;
+            }
             // Target metric at the new positions, from the old set.
             let t = Instant::now();
             met = interpolate_metric(&pos, &met, old_pos, &d_old, o.r_star, periodic)?;
@@ -382,10 +389,7 @@ where
             let de =
                 last_energy.map_or(Real::INFINITY, |e: Real| (rep.value - e).abs() / e.abs().max(Real::MIN_POSITIVE));
             last_energy = Some(rep.value);
-            if steps >= o.min_steps && inserted == 0 && removed == 0 && de < o.energy_tolerance {
-                termination = OrganizeTermination::Converged;
-                break;
-            }
+            energy_settled = steps >= o.min_steps && de < o.energy_tolerance;
             if history.len() > 10 && steps >= o.min_steps {
                 let w = &history[history.len() - 10..];
                 let n0 = history[history.len() - 11].n as Real;
@@ -397,20 +401,36 @@ where
             }
         }
 
-        // A last removal pass, so that no two particles of the result are closer than the
-        // removal bound (a churning run ends with a minimization that may have just made some).
+        // Final passes without moving anything: remove close pairs, then insert where particles
+        // are short (candidates that pass the removal test in both metrics), so that no two
+        // particles of the result are closer than the removal bound and as few as possible are
+        // short (a churning run ends with a minimization that may have just changed both).
         let t = Instant::now();
-        {
+        for round in 0..4u64 {
             let work = ParticleSet::new(pos.clone(), met.clone())?;
             let nn = NeighborList::gather(&work, o.r_star, periodic)?;
             let close = NeighborList::gather(&work, 0.5, periodic)?.symmetrized()?;
             if close.nnz() > 0 {
-                let keep = removal_mask(&pos, &met, &nn, &close, periodic, o.seed, 0);
+                let keep = removal_mask(&pos, &met, &nn, &close, periodic, o.seed, round);
                 let (p2, m2): (Vec<_>, Vec<_>) =
                     pos.iter().zip(&met).zip(&keep).filter(|(_, k)| **k).map(|((p, m), _)| (*p, *m)).unzip();
                 pos = p2;
                 met = m2;
             }
+            if termination == OrganizeTermination::Converged || termination == OrganizeTermination::Stopped {
+                break;
+            }
+            let work = ParticleSet::new(pos.clone(), met.clone())?;
+            let nn = NeighborList::gather(&work, o.r_star, periodic)?;
+            let counts: Vec<usize> = nn.support_sizes().collect();
+            let need = needed_neighbors(&pos, &met, o.r_star, o.n_star, o.n_abs, domain);
+            let seed_round = (o.max_outer as u64 + 1) * 1000 + round;
+            let (new_p, new_m) = insertion_candidates(&pos, &met, &counts, &need, domain, o.seed, seed_round)?;
+            if new_p.is_empty() {
+                break;
+            }
+            pos.extend(new_p);
+            met.extend(new_m);
         }
         timings.adapt += t.elapsed().as_secs_f64();
 

@@ -10,3 +10,4 @@ mod energy;
 mod exactness;
 mod neighbors;
 mod optim;
+mod organize;

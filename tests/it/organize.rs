@@ -1,0 +1,228 @@
+//! Self-organization on the paper's ridge at test-sized resolutions: the properties Algorithm 1
+//! promises (neighbour counts, no close pairs, well-posed stencils), convergence with refinement,
+//! the anisotropic saving at equal error, monotone minimizers on the particle energy,
+//! determinism across thread counts, and typed errors for bad parameters.
+
+use std::ops::ControlFlow;
+
+use aniso_particles::experiments::{RidgeRun, count_at_error, organize_ridge, ridge, ridge_start};
+use aniso_particles::monitor::{FieldSample, GradientAligned, HessianMetric, Isotropic, Monitor, Resolution};
+use aniso_particles::neighbors::PeriodicBox;
+use aniso_particles::observe::Event;
+use aniso_particles::optim::*;
+use aniso_particles::organize::adapt::needed_neighbors;
+use aniso_particles::organize::{Morse, OrganizeOptions, OrganizeTermination, PairEnergy, SelfOrganizer};
+use aniso_particles::prelude::*;
+
+fn lbfgs() -> Lbfgs<Backtracking> {
+    Lbfgs::new(Backtracking::default())
+}
+
+/// Neighbour counts, close pairs and interior deficits of a result.
+fn check_properties(r: &RidgeRun, max_interior_short: f64, label: &str) {
+    let metrics: Vec<Tensor<2>> = r
+        .tensors
+        .iter()
+        .map(|t| Tensor::from_matrix(Matrix::<2>::new(t[0][0], t[0][1], t[1][0], t[1][1])).unwrap())
+        .collect();
+    let set = ParticleSet::new(r.positions.clone(), metrics).unwrap();
+    let nn = NeighborList::gather(&set, 2.0, None).unwrap();
+    let close = NeighborList::gather(&set, 0.5, None).unwrap().symmetrized().unwrap();
+    assert_eq!(close.nnz(), 0, "{label}: particles closer than the removal bound");
+    let m = Operator::<2>::dx().basis(2, true).unwrap().len();
+    let min = nn.support_sizes().min().unwrap();
+    assert!(min >= m, "{label}: a particle has {min} neighbours, the basis has {m}");
+    let domain = PeriodicBox::new([0.0; 2], [1.0; 2], [false; 2]).unwrap();
+    let need = needed_neighbors(set.positions(), set.metrics(), 2.0, 15, 8, &domain);
+    let (mut interior, mut short) = (0, 0);
+    for p in 0..set.len() {
+        let e = set.metrics()[p].extent();
+        if set.positions()[p].iter().all(|&c| c > e && c < 1.0 - e) {
+            interior += 1;
+            if nn.row(p).len() < 15.max(need[p]) {
+                short += 1;
+            }
+        }
+    }
+    assert!(
+        short as f64 <= max_interior_short * interior as f64,
+        "{label}: {short} of {interior} interior particles have fewer than N* = 15 neighbours"
+    );
+    assert!(r.positions.iter().all(|p| p.iter().all(|c| (0.0..=1.0).contains(c))), "{label}: particle outside the box");
+}
+
+#[test]
+fn ridge_iso_and_aniso() {
+    let iso: Vec<RidgeRun> = [0.25, 0.14, 0.08].iter().map(|&d| organize_ridge(d, None, lbfgs(), 7).unwrap()).collect();
+    let aniso: Vec<RidgeRun> =
+        [0.25, 0.14].iter().map(|&d| organize_ridge(d, Some(5.0), lbfgs(), 7).unwrap()).collect();
+    for r in &iso {
+        check_properties(r, 0.0, &format!("iso Dmax {}", r.dmax));
+    }
+    for r in &aniso {
+        // Anisotropic runs end by cycling with about 1 % of the particles a few neighbours short.
+        check_properties(r, 0.03, &format!("aniso Dmax {}", r.dmax));
+    }
+    // Refinement: max error against h = N^{-1/2}, order-2 operators.
+    let (a, b) = (&iso[0], &iso[2]);
+    let slope = (a.max_error / b.max_error).ln() / (0.5 * (b.n as f64 / a.n as f64).ln());
+    assert!((1.5..=3.0).contains(&slope), "iso error slope {slope:.2}");
+    // The anisotropic saving at equal max error.
+    let pts: Vec<(f64, usize)> = iso.iter().map(|r| (r.max_error, r.n)).collect();
+    for r in &aniso {
+        let ratio = count_at_error(&pts, r.max_error).unwrap() / r.n as f64;
+        assert!(ratio >= 3.0, "Dmax {}: only {ratio:.2}× fewer particles", r.dmax);
+    }
+}
+
+#[test]
+fn minimizers_lower_the_particle_energy_monotonically() {
+    let start = ridge_start().unwrap();
+    let res = Resolution::new(0.001, 0.1, 2.0).unwrap();
+    let grad: Vec<[f64; 2]> = start.positions().iter().map(|p| ridge(p).1).collect();
+    let sample = FieldSample {
+        positions: start.positions(),
+        values: start.field("u").unwrap(),
+        gradient: &grad,
+        hessian: None,
+        domain: None,
+    };
+    let metrics = GradientAligned::new(res, 5.0).unwrap().resolution(&sample).unwrap();
+    let set = ParticleSet::new(start.positions().to_vec(), metrics.clone()).unwrap();
+    let pairs = NeighborList::gather(&set, 2.6, None).unwrap().symmetrized().unwrap();
+    let domain = PeriodicBox::new([0.0; 2], [1.0; 2], [false; 2]).unwrap();
+    let x0: Vec<f64> = start.positions().iter().flat_map(|p| p.iter().copied()).collect();
+    let opts = MinimizeOptions { max_iterations: 15, gradient_tolerance: 0.0, value_tolerance: 0.0 };
+    fn run<M: Minimizer>(
+        m: &mut M,
+        e: &mut PairEnergy<'_, 2, Tensor<2>>,
+        x0: &[f64],
+        o: &MinimizeOptions,
+    ) -> (f64, Vec<f64>) {
+        let mut x = x0.to_vec();
+        let mut g = vec![0.0; x.len()];
+        let f0 = e.value_and_gradient(&x, &mut g);
+        let mut values = vec![f0];
+        let mut obs = |ev: &Event| {
+            if let Event::Iteration(i) = ev {
+                values.push(i.value);
+            }
+            ControlFlow::Continue(())
+        };
+        m.minimize(e, &mut x, o, &mut obs).unwrap();
+        (f0, values)
+    }
+    let mut e = PairEnergy::new(&metrics, &pairs, Some(&domain), Morse::new(2.0).unwrap(), 0.3).unwrap();
+    let results = [
+        ("sd", run(&mut SteepestDescent::new(Backtracking::default()), &mut e, &x0, &opts)),
+        ("cg", run(&mut NonlinearCg::new(StrongWolfe::for_cg()), &mut e, &x0, &opts)),
+        ("bfgs", run(&mut Bfgs::new(StrongWolfe::default()), &mut e, &x0, &opts)),
+        ("lbfgs", run(&mut Lbfgs::new(Backtracking::default()), &mut e, &x0, &opts)),
+    ];
+    for (name, (f0, values)) in results {
+        assert!(values.len() > 5, "{name}: only {} steps", values.len() - 1);
+        assert!(values.windows(2).all(|w| w[1] <= w[0]), "{name}: energy rose");
+        assert!(*values.last().unwrap() < f0, "{name}: no decrease");
+    }
+}
+
+#[test]
+fn same_seed_same_result_on_one_and_two_threads() {
+    let run = |threads| {
+        rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(|| {
+            let r = organize_ridge(0.14, Some(5.0), lbfgs(), 3).unwrap();
+            let bits: Vec<u64> = r.positions.iter().flat_map(|p| p.iter().map(|v| v.to_bits())).collect();
+            (r.n, bits, r.max_error.to_bits())
+        })
+    };
+    assert!(run(1) == run(2), "results differ between 1 and 2 threads");
+}
+
+#[test]
+fn periodic_box_keeps_particles_inside() {
+    let n = 24;
+    let h = 1.0 / n as f64;
+    let pts: Vec<[f64; 2]> = (0..n * n).map(|i| [((i % n) as f64 + 0.5) * h, ((i / n) as f64 + 0.5) * h]).collect();
+    let tau = std::f64::consts::TAU;
+    let mut set = ParticleSet::with_uniform_metric(pts.clone(), Iso::new(h).unwrap()).unwrap();
+    set.add_field("u", pts.iter().map(|p| (tau * p[0]).sin() * (tau * p[1]).cos()).collect()).unwrap();
+    let domain = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2]).unwrap();
+    let mut opts = OrganizeOptions::new(domain);
+    opts.max_outer = 40;
+    let res = Resolution::new(0.01, 0.1, 2.0).unwrap();
+    let r = SelfOrganizer::new(Isotropic { resolution: res }, lbfgs(), opts).run(&set, "u", &mut ()).unwrap();
+    assert!(r.set.positions().iter().all(|p| p.iter().all(|c| (0.0..1.0).contains(c))));
+    // No wall: every particle needs N*, and the interpolated field stays accurate across the seam.
+    let u = r.set.field("u").unwrap();
+    let err = r
+        .set
+        .positions()
+        .iter()
+        .zip(u)
+        .map(|(p, v)| (v - (tau * p[0]).sin() * (tau * p[1]).cos()).abs())
+        .fold(0.0, f64::max);
+    assert!(err < 0.05, "interpolated field error {err}");
+}
+
+#[test]
+fn monitors_on_known_fields() {
+    let res = Resolution::new(0.001, 0.2, 2.0).unwrap();
+    let (pts, _) = sample::distorted_grid::<3>(6, 0.0, 1.0, 0.2, 5).unwrap();
+    // ∇u ∥ e_z: the 3D fall-back completes the frame.
+    let grad: Vec<[f64; 3]> = vec![[0.0, 0.0, 10.0]; pts.len()];
+    let vals = vec![0.0; pts.len()];
+    let s = FieldSample { positions: &pts, values: &vals, gradient: &grad, hessian: None, domain: None };
+    let t = GradientAligned::new(res, 5.0).unwrap().resolution(&s).unwrap();
+    let h1 = res.spacing(10.0);
+    for m in &t {
+        let (len, dirs) = m.axes();
+        assert!((len[2] - h1).abs() < 1e-12 && dirs[2][2].abs() > 1.0 - 1e-9, "{len:?} {dirs:?}");
+        assert!(len[0] <= 5.0 * h1 + 1e-12);
+    }
+    // Zero gradient: isotropic Dmax.
+    let zero = vec![[0.0; 3]; pts.len()];
+    let s = FieldSample { gradient: &zero, ..s };
+    let t = GradientAligned::new(res, 5.0).unwrap().resolution(&s).unwrap();
+    assert!(t.iter().all(|m| (m.extent() - 0.2).abs() < 1e-12 && (m.min_axis() - 0.2).abs() < 1e-12));
+    // Hessian metric: u = 50 x² + 2 y² + z²/2 has eigenvalues 100, 4, 1.
+    let hess = vec![Matrix::<3>::from_diagonal(&Vector::<3>::new(100.0, 4.0, 1.0)); pts.len()];
+    let s = FieldSample { hessian: Some(&hess), ..s };
+    let hm = HessianMetric { resolution: res, c: 0.1, max_anisotropy: 100.0 };
+    let t = hm.resolution(&s).unwrap();
+    let (len, _) = t[0].axes();
+    assert!((len[2] - 0.01).abs() < 1e-12 && (len[1] - 0.05).abs() < 1e-12 && (len[0] - 0.1).abs() < 1e-12, "{len:?}");
+    assert!(hm.resolution(&FieldSample { hessian: None, ..s }).is_err());
+}
+
+#[test]
+fn bad_parameters_and_unreachable_targets() {
+    assert!(Resolution::new(0.1, 0.01, 2.0).is_err(), "Dmin > Dmax");
+    assert!(Resolution::new(f64::NAN, 0.1, 2.0).is_err());
+    let start = ridge_start().unwrap();
+    let domain = PeriodicBox::new([0.0; 2], [1.0; 2], [false; 2]).unwrap();
+    let res = Resolution::new(0.001, 0.1, 2.0).unwrap();
+    let mut opts = OrganizeOptions::new(domain);
+    opts.n_star = 4;
+    let e = SelfOrganizer::new(Isotropic { resolution: res }, lbfgs(), opts).run(&start, "u", &mut ()).unwrap_err();
+    assert!(e.to_string().contains("basis size"), "{e}");
+    let empty = ParticleSet::<2, Iso>::new(vec![], vec![]).unwrap();
+    let opts = OrganizeOptions::new(domain);
+    assert!(SelfOrganizer::new(Isotropic { resolution: res }, lbfgs(), opts).run(&empty, "u", &mut ()).is_err());
+    assert!(matches!(
+        SelfOrganizer::new(Isotropic { resolution: res }, lbfgs(), opts).run(&start, "missing", &mut ()),
+        Err(Error::UnknownField(_))
+    ));
+    // A monitor asking for more particles than allowed: a typed error, not a runaway.
+    let mut capped = OrganizeOptions::new(domain);
+    capped.max_particles = 2000;
+    let fine = Resolution::new(0.001, 0.01, 2.0).unwrap();
+    let e = SelfOrganizer::new(Isotropic { resolution: fine }, lbfgs(), capped).run(&start, "u", &mut ()).unwrap_err();
+    assert!(e.to_string().contains("max_particles"), "{e}");
+    // A run cut short stops with a report saying so.
+    let mut short = OrganizeOptions::new(domain);
+    short.max_outer = 2;
+    let r = SelfOrganizer::new(Isotropic { resolution: fine }, lbfgs(), short).run(&start, "u", &mut ()).unwrap();
+    assert_eq!(r.termination, OrganizeTermination::MaxIterations);
+    assert_eq!(r.history.len(), 2);
+    assert!(r.short > 0);
+}
