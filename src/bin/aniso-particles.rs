@@ -35,7 +35,21 @@ const USAGE: &str = "usage:
   --widen    widen the support of particles with too few neighbours instead of failing
   --report   JSON with n, dim, op, order, timings_s, support, cond_max
 
-  The output CSV has one column per operator, named as given (d[2,1] becomes d_2_1).";
+  The output CSV has one column per operator, named as given (d[2,1] becomes d_2_1).
+
+  aniso-particles organize (--case ridge2d | --points P.csv --field u [--box lo,hi,lo,hi[,lo,hi]])
+                           --dmax D [--dmin 0.001] [--monitor iso|aniso|hessian]
+                           [--minimizer sd|cg|bfgs|lbfgs] [--max-anisotropy 5] [--c C]
+                           [--periodic] [--seed S] [--max-outer K] [--out particles.csv]
+                           [--report R.json] [--progress]
+
+  --case ridge2d  the paper's u = exp(-50 (x - 0.5)^2) on [0,1]^2 from a 40 x 40 lattice
+  --points        start particles (x,y[,z] and fields); isotropic, h = local spacing
+  --box           the domain (default: the points' bounding box); --periodic on every axis
+  --monitor       iso (Eqs. 10-11), aniso (gradient-aligned, Eqs. 20-25), hessian (c / sqrt|lambda|)
+  --out           CSV: x,y[,z], every field, the target tensor D row by row (d00,d01,...)
+  --report        JSON with n, max_error, rms_error (cases with a known gradient, else null),
+                  timings_s per phase, iterations, descent_steps, short, termination";
 
 fn main() -> ExitCode {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -98,6 +112,7 @@ impl Options {
 fn run(args: &[String]) -> Result<(), String> {
     match args.first().map(|s| s.as_str()) {
         Some("derive") => derive(&args[1..]),
+        Some("organize") => organize(&args[1..]),
         Some("-h") | Some("--help") | Some("help") => {
             println!("{USAGE}");
             Ok(())
@@ -320,4 +335,236 @@ where
         t_stencil,
         t_apply,
     })
+}
+
+fn organize(args: &[String]) -> Result<(), String> {
+    let o = Options::parse(
+        args,
+        &[
+            "case",
+            "points",
+            "field",
+            "box",
+            "dmax",
+            "dmin",
+            "monitor",
+            "minimizer",
+            "max-anisotropy",
+            "c",
+            "seed",
+            "max-outer",
+            "out",
+            "report",
+        ],
+        &["periodic", "progress"],
+    )?;
+    match (o.get("case"), o.get("points")) {
+        (Some(_), Some(_)) => Err("give either `--case` or `--points`, not both".into()),
+        (Some("ridge2d"), None) => {
+            let start = aniso_particles::experiments::ridge_start().map_err(|e| e.to_string())?;
+            let exact = |x: &[f64; 2]| aniso_particles::experiments::ridge(x);
+            organize_dim::<2>(&o, start, "u", ([0.0; 2], [1.0; 2]), Some(&exact))
+        }
+        (Some(c), None) => Err(format!("unknown case `{c}` (available: ridge2d)")),
+        (None, Some(path)) => {
+            let table = csv::read(std::path::Path::new(path)).map_err(|e| e.to_string())?;
+            let has = |c: &str| table.header.iter().any(|h| h == c);
+            if !has("x") || !has("y") {
+                return Err(format!("{path}: the header must name columns x and y (and z in 3D)"));
+            }
+            if has("z") { organize_points::<3>(&o, &table) } else { organize_points::<2>(&o, &table) }
+        }
+        (None, None) => Err(format!("give `--case ridge2d` or `--points P.csv --field u`\n{USAGE}")),
+    }
+}
+
+fn organize_points<const D: usize>(o: &Options, table: &csv::Table) -> Result<(), String>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let names = ["x", "y", "z"];
+    let n = table.rows();
+    let positions: Vec<[f64; D]> =
+        (0..n).map(|i| std::array::from_fn(|k| table.column(names[k]).expect("checked")[i])).collect();
+    let field = o.need("field")?;
+    if table.column(field).is_none() {
+        return Err(format!("no column `{field}` in the points file"));
+    }
+    let h = local_spacing(&positions).map_err(|e| e.to_string())?;
+    let metrics = h.into_iter().map(Iso::new).collect::<Result<Vec<_>>>().map_err(|e| e.to_string())?;
+    let mut start = ParticleSet::new(positions.clone(), metrics).map_err(|e| e.to_string())?;
+    for (name, col) in table.header.iter().zip(&table.columns) {
+        if !names[..D].contains(&name.as_str()) {
+            start.add_field(name, col.clone()).map_err(|e| e.to_string())?;
+        }
+    }
+    let bounds = match o.get("box") {
+        Some(b) => {
+            let v: Vec<f64> = b
+                .split(',')
+                .map(|s| s.trim().parse::<f64>())
+                .collect::<Result<_, _>>()
+                .map_err(|_| format!("`--box` must be {} numbers, got `{b}`", 2 * D))?;
+            if v.len() != 2 * D {
+                return Err(format!("`--box` must be {} numbers lo,hi per axis, got {}", 2 * D, v.len()));
+            }
+            (std::array::from_fn(|k| v[2 * k]), std::array::from_fn(|k| v[2 * k + 1]))
+        }
+        None => {
+            let mut lo = [f64::INFINITY; D];
+            let mut hi = [f64::NEG_INFINITY; D];
+            for p in &positions {
+                for k in 0..D {
+                    lo[k] = lo[k].min(p[k]);
+                    hi[k] = hi[k].max(p[k]);
+                }
+            }
+            (lo, hi)
+        }
+    };
+    organize_dim::<D>(o, start, field, bounds, None)
+}
+
+type Exact<'a, const D: usize> = Option<&'a dyn Fn(&[f64; D]) -> (f64, [f64; D])>;
+
+fn organize_dim<const D: usize>(
+    o: &Options,
+    start: ParticleSet<D, Iso>,
+    field: &str,
+    bounds: ([f64; D], [f64; D]),
+    exact: Exact<'_, D>,
+) -> Result<(), String>
+where
+    Const<D>: SpaceDim<D>,
+{
+    use aniso_particles::monitor::{GradientAligned, HessianMetric, Isotropic, Resolution};
+    use aniso_particles::optim::{Backtracking, Bfgs, Lbfgs, NonlinearCg, SteepestDescent, StrongWolfe};
+    let s = |e: Error| e.to_string();
+    let dmax = o.number("dmax")?.ok_or_else(|| format!("missing `--dmax`\n{USAGE}"))?;
+    let dmin = o.number("dmin")?.unwrap_or(0.001);
+    let res = Resolution::new(dmin, dmax, 2.0).map_err(s)?;
+    let periodic = o.switches.iter().any(|x| x == "periodic");
+    let domain = PeriodicBox::new(bounds.0, bounds.1, [periodic; D]).map_err(s)?;
+    let mut opts = aniso_particles::organize::OrganizeOptions::new(domain);
+    if let Some(v) = o.get("seed") {
+        opts.seed = v.parse().map_err(|_| format!("`--seed` must be an integer, got `{v}`"))?;
+    }
+    if let Some(v) = o.get("max-outer") {
+        opts.max_outer = v
+            .parse()
+            .ok()
+            .filter(|&k: &usize| k > 0)
+            .ok_or_else(|| format!("`--max-outer` must be a positive integer, got `{v}`"))?;
+    }
+    let cap = o.number("max-anisotropy")?.unwrap_or(5.0);
+    let job = Job { o, start: &start, field, exact, periodic: periodic.then_some(domain) };
+    let minimizer = o.get("minimizer").unwrap_or("lbfgs");
+    macro_rules! with_minimizer {
+        ($mon:expr) => {
+            match minimizer {
+                "sd" => job.run($mon, SteepestDescent::new(Backtracking::default()), opts),
+                "cg" => job.run($mon, NonlinearCg::new(StrongWolfe::for_cg()), opts),
+                "bfgs" => job.run($mon, Bfgs::new(StrongWolfe::default()), opts),
+                "lbfgs" => job.run($mon, Lbfgs::new(Backtracking::default()), opts),
+                m => Err(format!("unknown minimizer `{m}` (sd, cg, bfgs, lbfgs)")),
+            }
+        };
+    }
+    match o.get("monitor").unwrap_or("aniso") {
+        "iso" => with_minimizer!(Isotropic { resolution: res }),
+        "aniso" => with_minimizer!(GradientAligned::new(res, cap).map_err(s)?),
+        "hessian" => {
+            let c = o.number("c")?.unwrap_or(dmax);
+            with_minimizer!(HessianMetric { resolution: res, c, max_anisotropy: cap })
+        }
+        m => Err(format!("unknown monitor `{m}` (iso, aniso, hessian)")),
+    }
+}
+
+struct Job<'a, const D: usize> {
+    o: &'a Options,
+    start: &'a ParticleSet<D, Iso>,
+    field: &'a str,
+    exact: Exact<'a, D>,
+    periodic: Option<PeriodicBox<D>>,
+}
+
+impl<const D: usize> Job<'_, D>
+where
+    Const<D>: SpaceDim<D>,
+{
+    fn run<Mon, Min>(
+        &self,
+        monitor: Mon,
+        minimizer: Min,
+        opts: aniso_particles::organize::OrganizeOptions<D>,
+    ) -> Result<(), String>
+    where
+        Mon: aniso_particles::monitor::Monitor<D>,
+        Min: aniso_particles::optim::Minimizer,
+    {
+        let s = |e: Error| e.to_string();
+        let mut so = aniso_particles::organize::SelfOrganizer::new(monitor, minimizer, opts);
+        let r = if self.o.switches.iter().any(|x| x == "progress") {
+            so.run(self.start, self.field, &mut aniso_particles::observe::Progress::default())
+        } else {
+            so.run(self.start, self.field, &mut ())
+        }
+        .map_err(s)?;
+        let errors = match self.exact {
+            Some(f) => Some(
+                aniso_particles::experiments::gradient_error(&r.set, f, 2, 2.0, self.periodic.as_ref()).map_err(s)?,
+            ),
+            None => None,
+        };
+        if let Some(out) = self.o.get("out") {
+            let names = ["x", "y", "z"];
+            let mut header: Vec<String> = names[..D].iter().map(|s| s.to_string()).collect();
+            let mut cols: Vec<Vec<f64>> = (0..D).map(|k| r.set.positions().iter().map(|p| p[k]).collect()).collect();
+            for f in r.set.field_names() {
+                header.push(f.to_string());
+                cols.push(r.set.field(f).map_err(s)?.to_vec());
+            }
+            for i in 0..D {
+                for j in 0..D {
+                    header.push(format!("d{i}{j}"));
+                    cols.push(r.set.metrics().iter().map(|m| m.smoothing_tensor()[(i, j)]).collect());
+                }
+            }
+            csv::write(std::path::Path::new(out), &header, &cols).map_err(s)?;
+        }
+        if let Some(path) = self.o.get("report") {
+            let t = r.timings;
+            let num = |v: Option<f64>| v.map_or("null".to_string(), |x| format!("{x:.6e}"));
+            let json = format!(
+                "{{\n  \"n\": {},\n  \"dim\": {D},\n  \"max_error\": {},\n  \"rms_error\": {},\n  \"timings_s\": {{\"derivatives\": {:.6}, \"monitor\": {:.6}, \"adapt\": {:.6}, \"lists\": {:.6}, \"metric_interpolation\": {:.6}, \"minimize\": {:.6}, \"field_interpolation\": {:.6}, \"total\": {:.6}}},\n  \"iterations\": {},\n  \"descent_steps\": {},\n  \"short\": {},\n  \"termination\": \"{:?}\"\n}}\n",
+                r.set.len(),
+                num(errors.map(|e| e.0)),
+                num(errors.map(|e| e.1)),
+                t.derivatives,
+                t.monitor,
+                t.adapt,
+                t.lists,
+                t.metric_interpolation,
+                t.minimize,
+                t.field_interpolation,
+                t.total,
+                r.history.len(),
+                r.descent_steps,
+                r.short,
+                r.termination
+            );
+            std::fs::write(path, json).map_err(|e| format!("cannot write {path}: {e}"))?;
+        }
+        match errors {
+            Some((mx, rms)) => println!(
+                "N = {}, max gradient error {mx:.3e}, rms {rms:.3e}, {:.2} s, {:?}",
+                r.set.len(),
+                r.timings.total,
+                r.termination
+            ),
+            None => println!("N = {}, {:.2} s, {:?}", r.set.len(), r.timings.total, r.termination),
+        }
+        Ok(())
+    }
 }

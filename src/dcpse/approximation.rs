@@ -124,7 +124,33 @@ impl<W: Window> DcPse<W> {
             }
             short.retain(|&p| list.row(p).len() < reachable);
         }
-        let mut out = self.assemble(set.positions(), &metrics, set.positions(), Arc::new(list), ops, true, periodic)?;
+        // Particles whose moment system is still rank deficient (collinear or coplanar
+        // neighbours) are widened too, round by round; what remains fails with its error.
+        let mut rounds = 0;
+        let mut out = loop {
+            let last = rounds >= max_rounds;
+            let (st, failed) = self.assemble(
+                set.positions(),
+                &metrics,
+                set.positions(),
+                Arc::new(list.clone()),
+                ops,
+                true,
+                periodic,
+                !last,
+            )?;
+            if failed.is_empty() {
+                break st;
+            }
+            let grown: Vec<M> = failed.iter().map(|&p| metrics[p].scaled(factor)).collect();
+            let rows = NeighborList::gather_subset(&tree, set, &failed, &grown, rc, periodic)?;
+            list = list.with_rows_replaced(&failed, &rows)?;
+            for (&p, m) in failed.iter().zip(grown) {
+                metrics[p] = m;
+                scale[p] *= factor;
+            }
+            rounds += 1;
+        };
         out.diagnostics.widened = scale.iter().enumerate().filter(|(_, s)| **s > 1.0).map(|(p, s)| (p, *s)).collect();
         Ok(out)
     }
@@ -142,7 +168,7 @@ impl<W: Window> DcPse<W> {
     {
         check_len("neighbour list rows", set.len(), list.len())?;
         check_len("neighbour list sources", set.len(), list.n_sources())?;
-        self.assemble(set.positions(), set.metrics(), set.positions(), list, ops, true, periodic)
+        Ok(self.assemble(set.positions(), set.metrics(), set.positions(), list, ops, true, periodic, false)?.0)
     }
 
     /// Rectangular stencils evaluating `ops` at target points (with their own metrics) from the
@@ -179,7 +205,7 @@ impl<W: Window> DcPse<W> {
         check_len("target metrics", targets.len(), target_metrics.len())?;
         check_len("neighbour list rows", targets.len(), list.len())?;
         check_len("neighbour list sources", sources.len(), list.n_sources())?;
-        self.assemble(targets, target_metrics, sources, list, ops, false, periodic)
+        Ok(self.assemble(targets, target_metrics, sources, list, ops, false, periodic, false)?.0)
     }
 
     fn assemble<const D: usize, M: LocalMetric<D>>(
@@ -191,7 +217,8 @@ impl<W: Window> DcPse<W> {
         ops: &[Operator<D>],
         within_set: bool,
         periodic: Option<&PeriodicBox<D>>,
-    ) -> Result<StencilSet>
+        collect_failures: bool,
+    ) -> Result<(StencilSet, Vec<usize>)>
     where
         Const<D>: SpaceDim<D>,
     {
@@ -279,7 +306,7 @@ impl<W: Window> DcPse<W> {
             first_fail.fetch_min(p, Ordering::Relaxed);
             Err(e)
         };
-        let results: Vec<Result<()>> = outs
+        let results: Vec<Result<Vec<usize>>> = outs
             .into_par_iter()
             .enumerate()
             .map(|(c, mut out)| {
@@ -295,7 +322,8 @@ impl<W: Window> DcPse<W> {
                 let mut cbuf = vec![0.0; m_max];
                 let mut work = vec![0.0; m_max];
                 let mut y: Vec<Real> = Vec::new();
-                for p in range.clone() {
+                let mut failed: Vec<usize> = Vec::new();
+                'particles: for p in range.clone() {
                     // A particle before this one failed: nothing here can be the first error.
                     if p > first_fail.load(Ordering::Relaxed) {
                         break;
@@ -326,6 +354,12 @@ impl<W: Window> DcPse<W> {
                     for (basis, members, compiled) in &groups {
                         let m = basis.len();
                         if nq < m {
+                            if collect_failures {
+                                failed.push(p);
+                                out.support[p - range.start] = nq as u32;
+                                out.condition[p - range.start] = Real::INFINITY;
+                                continue 'particles;
+                            }
                             return fail(p, Error::TooFewNeighbors { particle: p, found: nq, needed: m });
                         }
                         bmat.resize(nq * m, 0.0);
@@ -338,6 +372,12 @@ impl<W: Window> DcPse<W> {
                         qr::factorize(&mut bmat, nq, m, &mut tau, &mut rdiag);
                         let cond = qr::condition(&bmat, nq, m, &rdiag, &mut work);
                         if cond.is_nan() || cond > self.max_condition {
+                            if collect_failures {
+                                failed.push(p);
+                                out.support[p - range.start] = nq as u32;
+                                out.condition[p - range.start] = Real::INFINITY;
+                                continue 'particles;
+                            }
                             return fail(p, Error::RankDeficient { particle: p, condition: cond, support: nq });
                         }
                         cond_p = cond_p.max(cond);
@@ -362,11 +402,12 @@ impl<W: Window> DcPse<W> {
                     out.support[p - range.start] = nq as u32;
                     out.condition[p - range.start] = cond_p;
                 }
-                Ok(())
+                Ok(failed)
             })
             .collect();
+        let mut failed = Vec::new();
         for r in results {
-            r?;
+            failed.extend(r?);
         }
         let mut diag_iter = diag.into_iter();
         let stencils = ops
@@ -377,6 +418,9 @@ impl<W: Window> DcPse<W> {
                 Stencil::new(op.name().to_string(), Arc::clone(&list), w, d)
             })
             .collect();
-        Ok(StencilSet { stencils, diagnostics: Diagnostics { support, condition, basis_sizes, widened: Vec::new() } })
+        Ok((
+            StencilSet { stencils, diagnostics: Diagnostics { support, condition, basis_sizes, widened: Vec::new() } },
+            failed,
+        ))
     }
 }

@@ -171,3 +171,59 @@ fn failures_exit_with_code_2_and_a_message() {
     assert_eq!(code, 2);
     assert!(err.contains("line 3, column 3") && err.contains("not finite"), "{err}");
 }
+
+#[test]
+fn organize_ridge_with_report_and_errors() {
+    let (o, r) = (tmp("org.csv"), tmp("org.json"));
+    let (code, err) = tool(&[
+        "organize",
+        "--case",
+        "ridge2d",
+        "--monitor",
+        "aniso",
+        "--minimizer",
+        "lbfgs",
+        "--dmax",
+        "0.14",
+        "--out",
+        o.to_str().unwrap(),
+        "--report",
+        r.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let rep = std::fs::read_to_string(&r).unwrap();
+    for key in [
+        "\"n\"",
+        "\"max_error\"",
+        "\"rms_error\"",
+        "\"timings_s\"",
+        "\"minimize\"",
+        "\"iterations\"",
+        "\"termination\"",
+    ] {
+        assert!(rep.contains(key), "report lacks {key}: {rep}");
+    }
+    let t = csv::read(&o).unwrap();
+    assert_eq!(t.header, vec!["x", "y", "u", "d00", "d01", "d10", "d11"]);
+    assert!(t.rows() > 200 && t.rows() < 2000, "{} particles", t.rows());
+    // The interpolated field matches the ridge.
+    for i in 0..t.rows() {
+        let exact = (-50.0 * (t.columns[0][i] - 0.5f64).powi(2)).exp();
+        assert!((t.columns[2][i] - exact).abs() < 0.05, "row {i}");
+    }
+    // The same from a points file, and the errors.
+    let (code, err) =
+        tool(&["organize", "--points", o.to_str().unwrap(), "--field", "u", "--dmax", "0.2", "--monitor", "iso"]);
+    assert_eq!(code, 0, "{err}");
+    for (args, expect) in [
+        (vec!["organize", "--case", "ridge2d", "--dmax", "0.01", "--dmin", "0.1"], "dmax"),
+        (vec!["organize", "--case", "ridge2d", "--dmax", "0.1", "--monitor", "magic"], "unknown monitor"),
+        (vec!["organize", "--case", "ridge2d", "--dmax", "0.1", "--minimizer", "newton"], "unknown minimizer"),
+        (vec!["organize", "--case", "torus", "--dmax", "0.1"], "unknown case"),
+        (vec!["organize", "--case", "ridge2d"], "--dmax"),
+    ] {
+        let (code, err) = tool(&args);
+        assert_eq!(code, 2, "{args:?}: {err}");
+        assert!(err.contains(expect), "{args:?}: `{err}` lacks `{expect}`");
+    }
+}
