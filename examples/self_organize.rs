@@ -62,17 +62,19 @@ fn main() {
             ratios.push(r);
         }
         println!(
-            "{:>6} | {:>7} {:>9.3e} {:>9.3e} {:>7.2} {:>12} | {:>7} {:>9.3e} {:>9.3e} {:>7.2} {:>12} | {:>10.2} {:>10}",
+            "{:>6} | {:>7} {:>9.3e} {:>9.3e} {:>7.2} {:>8.4} {:>12} | {:>7} {:>9.3e} {:>9.3e} {:>7.2} {:>8.4} {:>12} | {:>10.2} {:>10}",
             i.dmax,
             i.n,
             i.max_error,
             i.rms_error,
             i.seconds,
+            i.seconds / i.outer.max(1) as f64,
             format!("{:?}", i.termination),
             a.n,
             a.max_error,
             a.rms_error,
             a.seconds,
+            a.seconds / a.outer.max(1) as f64,
             format!("{:?}", a.termination),
             i.n as f64 / a.n as f64,
             at_err.map_or("-".into(), |r| format!("{r:.2}")),

@@ -242,14 +242,14 @@ where
     Ok((max, rms))
 }
 
-/// One self-organized distribution for the ridge (METHOD §7.3).
+/// One self-organized distribution (METHOD §7.3).
 #[derive(Clone, Debug)]
-pub struct RidgeRun {
+pub struct OrganizedRun<const D: usize> {
     /// `Dmax` of the run.
     pub dmax: Real,
     /// Final particle count.
     pub n: usize,
-    /// Relative max gradient error (against `max |∇u| = 6.07`).
+    /// Relative max gradient error (against `max |∇u|`).
     pub max_error: Real,
     /// Relative RMS gradient error.
     pub rms_error: Real,
@@ -264,53 +264,96 @@ pub struct RidgeRun {
     /// Particles short of their neighbour requirement at the end.
     pub short: usize,
     /// Final positions.
-    pub positions: Vec<[Real; 2]>,
-    /// Final target tensors (`D_p`, row-major 2×2).
-    pub tensors: Vec<[[Real; 2]; 2]>,
+    pub positions: Vec<[Real; D]>,
+    /// Final target tensors `D_p`.
+    pub tensors: Vec<crate::space::Matrix<D>>,
     /// The interpolated field on the final particles.
     pub values: Vec<Real>,
+    /// Per outer iteration: seconds since the start and the energy.
+    pub energy_history: Vec<(Real, Real)>,
 }
 
-/// The paper's start set for the ridge: a 40 × 40 isotropic lattice (spacing 0.025) carrying
-/// `u`.
+/// A ridge run.
+pub type RidgeRun = OrganizedRun<2>;
+
+/// The paper's start set for the 2D ridge: a 40 × 40 isotropic lattice (spacing 0.025)
+/// carrying `u`.
 pub fn ridge_start() -> Result<ParticleSet<2, Iso>> {
-    let n = 40;
-    let h = 1.0 / n as Real;
-    let pts: Vec<[Real; 2]> = (0..n * n).map(|i| [((i % n) as Real + 0.5) * h, ((i / n) as Real + 0.5) * h]).collect();
-    let u = pts.iter().map(|p| ridge(p).0).collect();
+    lattice_start::<2>(40, |x| ridge(x).0)
+}
+
+/// A lattice of `n` points per axis on `[0, 1]^D`, isotropic with the lattice spacing, carrying
+/// the field `u`.
+pub fn lattice_start<const D: usize>(n: usize, u: impl Fn(&[Real; D]) -> Real) -> Result<ParticleSet<D, Iso>>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let (pts, h) = sample::distorted_grid::<D>(n, 0.0, 1.0, 0.0, 0)?;
+    let values = pts.iter().map(&u).collect();
     let mut set = ParticleSet::with_uniform_metric(pts, Iso::new(h)?)?;
-    set.add_field("u", u)?;
+    set.add_field("u", values)?;
     Ok(set)
 }
 
+/// The 3D column of the paper's Fig. 8: `u = exp(−50 ((x − 0.5)² + (y − 0.5)²))` on `[0, 1]³`.
+pub fn column(x: &[Real; 3]) -> (Real, [Real; 3]) {
+    let (a, b) = (x[0] - 0.5, x[1] - 0.5);
+    let u = (-50.0 * (a * a + b * b)).exp();
+    (u, [-100.0 * a * u, -100.0 * b * u, 0.0])
+}
+
 /// Self-organizes the ridge at `dmax` (`Dmin = 0.001`, `r* = 2`, order 2) with the isotropic
-/// monitor, or the gradient-aligned one with anisotropy cap `max_anisotropy`, and measures the
-/// gradient error of the result.
+/// monitor (`max_anisotropy = None`) or the gradient-aligned one with that cap.
 pub fn organize_ridge<Min: crate::optim::Minimizer>(
     dmax: Real,
     max_anisotropy: Option<Real>,
     minimizer: Min,
     seed: u64,
 ) -> Result<RidgeRun> {
+    organize_field(&ridge_start()?, ridge, dmax, max_anisotropy, minimizer, seed)
+}
+
+/// Self-organizes `start` (field `u`, exact values and gradient `exact`) in the unit box at
+/// `dmax` (`Dmin = 0.001`, `r* = 2`, order 2) with the isotropic monitor or the gradient-aligned
+/// one with cap `max_anisotropy`, and measures the DC-PSE gradient error of the result.
+pub fn organize_field<const D: usize, Min: crate::optim::Minimizer>(
+    start: &ParticleSet<D, Iso>,
+    exact: impl Fn(&[Real; D]) -> (Real, [Real; D]) + Copy,
+    dmax: Real,
+    max_anisotropy: Option<Real>,
+    minimizer: Min,
+    seed: u64,
+) -> Result<OrganizedRun<D>>
+where
+    Const<D>: SpaceDim<D>,
+{
     use crate::monitor::{GradientAligned, Isotropic, Resolution};
+    use crate::observe::Event;
     use crate::organize::{OrganizeOptions, SelfOrganizer};
-    let start = ridge_start()?;
-    let domain = crate::neighbors::PeriodicBox::new([0.0; 2], [1.0; 2], [false; 2])?;
+    let domain = crate::neighbors::PeriodicBox::new([0.0; D], [1.0; D], [false; D])?;
     let mut opts = OrganizeOptions::new(domain);
     opts.seed = seed;
     let res = Resolution::new(0.001, dmax, 2.0)?;
-    fn finish<M: LocalMetric<2>>(dmax: Real, r: crate::organize::Organized<2, M>, seconds: Real) -> Result<RidgeRun> {
-        let (max_error, rms_error) = gradient_error(&r.set, ridge, 2, 2.0, None)?;
-        let tensors = r
-            .set
-            .metrics()
-            .iter()
-            .map(|m| {
-                let t = m.smoothing_tensor();
-                [[t[(0, 0)], t[(0, 1)]], [t[(1, 0)], t[(1, 1)]]]
-            })
-            .collect();
-        Ok(RidgeRun {
+    let t0 = Instant::now();
+    let mut energy_history = Vec::new();
+    let mut obs = |e: &Event| {
+        if let Event::Outer(o) = e {
+            energy_history.push((t0.elapsed().as_secs_f64(), o.energy));
+        }
+        std::ops::ControlFlow::Continue(())
+    };
+    fn finish<const D: usize, M: LocalMetric<D>>(
+        dmax: Real,
+        r: crate::organize::Organized<D, M>,
+        seconds: Real,
+        exact: impl Fn(&[Real; D]) -> (Real, [Real; D]),
+        energy_history: Vec<(Real, Real)>,
+    ) -> Result<OrganizedRun<D>>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let (max_error, rms_error) = gradient_error(&r.set, exact, 2, 2.0, None)?;
+        Ok(OrganizedRun {
             dmax,
             n: r.set.len(),
             max_error,
@@ -321,19 +364,21 @@ pub fn organize_ridge<Min: crate::optim::Minimizer>(
             steps: r.descent_steps,
             short: r.short,
             positions: r.set.positions().to_vec(),
-            tensors,
+            tensors: r.set.metrics().iter().map(|m| m.smoothing_tensor()).collect(),
             values: r.set.field("u")?.to_vec(),
+            energy_history,
         })
     }
-    let t0 = Instant::now();
     match max_anisotropy {
         None => {
-            let r = SelfOrganizer::new(Isotropic { resolution: res }, minimizer, opts).run(&start, "u", &mut ())?;
-            finish(dmax, r, t0.elapsed().as_secs_f64())
+            let r = SelfOrganizer::new(Isotropic { resolution: res }, minimizer, opts).run(start, "u", &mut obs)?;
+            let t = t0.elapsed().as_secs_f64();
+            finish(dmax, r, t, exact, energy_history)
         }
         Some(cap) => {
-            let r = SelfOrganizer::new(GradientAligned::new(res, cap)?, minimizer, opts).run(&start, "u", &mut ())?;
-            finish(dmax, r, t0.elapsed().as_secs_f64())
+            let r = SelfOrganizer::new(GradientAligned::new(res, cap)?, minimizer, opts).run(start, "u", &mut obs)?;
+            let t = t0.elapsed().as_secs_f64();
+            finish(dmax, r, t, exact, energy_history)
         }
     }
 }

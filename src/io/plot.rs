@@ -9,6 +9,7 @@ use plotters::prelude::*;
 use plotters::style::{FontStyle, register_font};
 
 use crate::error::{Error, Result};
+use crate::space::Matrix;
 
 static FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
 static REGISTER: Once = Once::new();
@@ -126,7 +127,7 @@ pub fn particles_2d(
     title: &str,
     positions: &[[f64; 2]],
     values: &[f64],
-    tensors: Option<&[[[f64; 2]; 2]]>,
+    tensors: Option<&[Matrix<2>]>,
     scale: f64,
     bounds: ([f64; 2], [f64; 2]),
 ) -> Result<(PathBuf, PathBuf)> {
@@ -168,7 +169,7 @@ fn draw_particles<DB: DrawingBackend>(
     title: &str,
     positions: &[[f64; 2]],
     values: &[f64],
-    tensors: Option<&[[[f64; 2]; 2]]>,
+    tensors: Option<&[Matrix<2>]>,
     scale: f64,
     bounds: ([f64; 2], [f64; 2]),
 ) -> Result<()> {
@@ -191,7 +192,7 @@ fn draw_particles<DB: DrawingBackend>(
                 .map(|k| {
                     let a = k as f64 * std::f64::consts::TAU / 24.0;
                     let (c, s) = (a.cos() * scale, a.sin() * scale);
-                    (p[0] + t[0][0] * c + t[0][1] * s, p[1] + t[1][0] * c + t[1][1] * s)
+                    (p[0] + t[(0, 0)] * c + t[(0, 1)] * s, p[1] + t[(1, 0)] * c + t[(1, 1)] * s)
                 })
                 .collect();
             PathElement::new(pts, RGBColor(120, 120, 120).stroke_width(1))

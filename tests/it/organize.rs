@@ -20,11 +20,7 @@ fn lbfgs() -> Lbfgs<Backtracking> {
 
 /// Neighbour counts, close pairs and interior deficits of a result.
 fn check_properties(r: &RidgeRun, max_interior_short: f64, label: &str) {
-    let metrics: Vec<Tensor<2>> = r
-        .tensors
-        .iter()
-        .map(|t| Tensor::from_matrix(Matrix::<2>::new(t[0][0], t[0][1], t[1][0], t[1][1])).unwrap())
-        .collect();
+    let metrics: Vec<Tensor<2>> = r.tensors.iter().map(|t| Tensor::from_matrix(*t).unwrap()).collect();
     let set = ParticleSet::new(r.positions.clone(), metrics).unwrap();
     let nn = NeighborList::gather(&set, 2.0, None).unwrap();
     let close = NeighborList::gather(&set, 0.5, None).unwrap().symmetrized().unwrap();
