@@ -9,11 +9,11 @@
 
 mod support;
 
-use aniso_particles::experiments::{RidgeRun, count_at_error, organize_ridge};
+use aniso_particles::experiments::{MonitorKind, RidgeRun, count_at_error, organize_ridge};
 use aniso_particles::io::plot::{Series, loglog};
 use aniso_particles::optim::{Backtracking, Lbfgs};
 
-fn run(d: f64, cap: Option<f64>) -> RidgeRun {
+fn run(d: f64, cap: MonitorKind) -> RidgeRun {
     organize_ridge(d, cap, Lbfgs::new(Backtracking::default()), 11).unwrap_or_else(|e| {
         eprintln!("Dmax {d}, cap {cap:?}: {e}");
         std::process::exit(2)
@@ -37,7 +37,7 @@ fn main() {
     let quick = support::flag("quick");
     let dir = support::out_dir("iso_vs_aniso");
     let dmaxes: &[f64] = if quick { &[0.25, 0.14, 0.08] } else { &[0.25, 0.14, 0.08, 0.045, 0.025] };
-    let iso: Vec<RidgeRun> = dmaxes.iter().map(|&d| run(d, None)).collect();
+    let iso: Vec<RidgeRun> = dmaxes.iter().map(|&d| run(d, MonitorKind::Iso)).collect();
     let iso_n: Vec<(f64, usize)> = iso.iter().map(|r| (r.max_error, r.n)).collect();
     let iso_t: Vec<(f64, f64)> = iso.iter().map(|r| (r.max_error, r.seconds)).collect();
     println!(
@@ -55,7 +55,7 @@ fn main() {
     let mut series_n = Vec::new();
     let mut series_t = Vec::new();
     for &cap in &[1.0, 1.15, 2.0, 5.0, 10.0] {
-        let runs: Vec<RidgeRun> = dmaxes.iter().map(|&d| run(d, Some(cap))).collect();
+        let runs: Vec<RidgeRun> = dmaxes.iter().map(|&d| run(d, MonitorKind::Aniso(cap))).collect();
         let mut rn = Vec::new();
         let mut rt = Vec::new();
         for r in &runs {

@@ -13,7 +13,7 @@ mod support;
 use std::ops::ControlFlow;
 use std::time::Instant;
 
-use aniso_particles::experiments::{organize_ridge, ridge, ridge_start};
+use aniso_particles::experiments::{MonitorKind, organize_ridge, ridge, ridge_start};
 use aniso_particles::io::plot::{Series, loglog};
 use aniso_particles::monitor::{FieldSample, GradientAligned, Monitor, Resolution};
 use aniso_particles::observe::Event;
@@ -48,10 +48,10 @@ fn main() {
     let dir = support::out_dir("minimizers");
     // 1. Full self-organization with each minimizer.
     let runs = vec![
-        ("SD", organize_ridge(0.05, Some(5.0), SteepestDescent::new(Backtracking::default()), 7)),
-        ("CG", organize_ridge(0.05, Some(5.0), NonlinearCg::new(StrongWolfe::for_cg()), 7)),
-        ("BFGS", organize_ridge(0.05, Some(5.0), Bfgs::new(StrongWolfe::default()), 7)),
-        ("L-BFGS", organize_ridge(0.05, Some(5.0), Lbfgs::new(Backtracking::default()), 7)),
+        ("SD", organize_ridge(0.05, MonitorKind::Aniso(5.0), SteepestDescent::new(Backtracking::default()), 7)),
+        ("CG", organize_ridge(0.05, MonitorKind::Aniso(5.0), NonlinearCg::new(StrongWolfe::for_cg()), 7)),
+        ("BFGS", organize_ridge(0.05, MonitorKind::Aniso(5.0), Bfgs::new(StrongWolfe::default()), 7)),
+        ("L-BFGS", organize_ridge(0.05, MonitorKind::Aniso(5.0), Lbfgs::new(Backtracking::default()), 7)),
     ];
     println!("\nSelf-organization of the ridge, anisotropic, Dmax = 0.05:");
     println!(

@@ -1,7 +1,8 @@
 //! Self-organized particles for the paper's 2D ridge (§5.3, Figs. 6–7; METHOD §7.3):
 //! `u = exp(−50 (x − 0.5)²)` on `[0, 1]²`, `Dmin = 0.001`, `r* = 2`, order-2 operators, `Dmax`
 //! swept over `[0.014, 0.25]`, isotropic against anisotropic (gradient-aligned monitor, cap 5),
-//! L-BFGS with Armijo backtracking. Prints particle count, max and RMS gradient error and time for
+//! and the Hessian-metric monitor (beyond the paper) on the same cases; L-BFGS with Armijo
+//! backtracking. Prints particle count, max and RMS gradient error and time for
 //! each, and the particle ratio at equal max error; writes a CSV, an error-against-N plot and the
 //! distributions with their ellipses (PNG and SVG).
 //!
@@ -13,11 +14,11 @@
 
 mod support;
 
-use aniso_particles::experiments::{RidgeRun, count_at_error, organize_ridge};
+use aniso_particles::experiments::{MonitorKind, RidgeRun, count_at_error, organize_ridge};
 use aniso_particles::io::plot::{Series, loglog, particles_2d};
 use aniso_particles::optim::{Backtracking, Lbfgs};
 
-fn run(dmax: f64, cap: Option<f64>) -> RidgeRun {
+fn run(dmax: f64, cap: MonitorKind) -> RidgeRun {
     organize_ridge(dmax, cap, Lbfgs::new(Backtracking::default()), 7).unwrap_or_else(|e| {
         eprintln!("Dmax = {dmax}: {e}");
         std::process::exit(2)
@@ -30,9 +31,12 @@ fn main() {
     let dmaxes: &[f64] = if quick { &[0.25, 0.14, 0.08] } else { &[0.25, 0.14, 0.08, 0.045, 0.025, 0.014] };
     let mut iso = Vec::new();
     let mut aniso = Vec::new();
+    let mut hess = Vec::new();
     for &d in dmaxes {
-        let i = run(d, None);
-        let a = run(d, Some(5.0));
+        let i = run(d, MonitorKind::Iso);
+        let a = run(d, MonitorKind::Aniso(5.0));
+        // The Hessian metric with c = Dmax: lengths c/√|λ| meet Dmax where the curvature is 1.
+        hess.push(run(d, MonitorKind::Hessian { c: d, cap: 5.0 }));
         eprintln!("Dmax {d}: iso N {} ({:.1} s), aniso N {} ({:.1} s)", i.n, i.seconds, a.n, a.seconds);
         iso.push(i);
         aniso.push(a);
@@ -85,6 +89,32 @@ fn main() {
                 r.dmax, r.n, r.max_error, r.rms_error, r.seconds, r.outer, r.steps, r.short, r.termination
             );
         }
+    }
+    // The Hessian metric (beyond the paper) against the gradient-aligned monitor, same cases.
+    let aniso_pts: Vec<(f64, usize)> = aniso.iter().map(|r| (r.max_error, r.n)).collect();
+    println!("\nHessian-metric monitor (c = Dmax, cap 5) on the same cases:");
+    println!(
+        "{:>6} | {:>7} {:>9} {:>9} {:>7} {:>12} | {:>16} {:>18}",
+        "Dmax", "N", "max err", "rms err", "time s", "stop", "iso N@err / N", "gradient N@err / N"
+    );
+    for h in &hess {
+        let vs_iso = count_at_error(&iso_pts, h.max_error).map_or("-".into(), |n| format!("{:.2}", n / h.n as f64));
+        let vs_aniso = count_at_error(&aniso_pts, h.max_error).map_or("-".into(), |n| format!("{:.2}", n / h.n as f64));
+        println!(
+            "{:>6} | {:>7} {:>9.3e} {:>9.3e} {:>7.2} {:>12} | {:>16} {:>18}",
+            h.dmax,
+            h.n,
+            h.max_error,
+            h.rms_error,
+            h.seconds,
+            format!("{:?}", h.termination),
+            vs_iso,
+            vs_aniso
+        );
+        csv += &format!(
+            "{},hessian,{},{},{},{},{},{},{},{:?}\n",
+            h.dmax, h.n, h.max_error, h.rms_error, h.seconds, h.outer, h.steps, h.short, h.termination
+        );
     }
     ratios.sort_by(|a, b| a.total_cmp(b));
     if let Some(m) = ratios.get(ratios.len() / 2) {

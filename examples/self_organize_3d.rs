@@ -9,7 +9,7 @@
 
 mod support;
 
-use aniso_particles::experiments::{column, count_at_error, lattice_start, organize_field};
+use aniso_particles::experiments::{MonitorKind, column, count_at_error, lattice_start, organize_field};
 use aniso_particles::io::plot::{Series, loglog};
 use aniso_particles::optim::{Backtracking, Lbfgs};
 
@@ -38,12 +38,13 @@ fn main() {
     let (mut iso_pts, mut s_iso, mut s_aniso) = (Vec::new(), Vec::new(), Vec::new());
     let mut rows = Vec::new();
     for &d in dmaxes {
-        let i = organize_field(&start, column, d, None, Lbfgs::new(Backtracking::default()), 5).unwrap_or_else(|e| {
-            eprintln!("iso Dmax {d}: {e}");
-            std::process::exit(2)
-        });
-        let a =
-            organize_field(&start, column, d, Some(5.0), Lbfgs::new(Backtracking::default()), 5).unwrap_or_else(|e| {
+        let i = organize_field(&start, column, d, MonitorKind::Iso, Lbfgs::new(Backtracking::default()), 5)
+            .unwrap_or_else(|e| {
+                eprintln!("iso Dmax {d}: {e}");
+                std::process::exit(2)
+            });
+        let a = organize_field(&start, column, d, MonitorKind::Aniso(5.0), Lbfgs::new(Backtracking::default()), 5)
+            .unwrap_or_else(|e| {
                 eprintln!("aniso Dmax {d}: {e}");
                 std::process::exit(2)
             });

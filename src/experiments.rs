@@ -302,32 +302,47 @@ pub fn column(x: &[Real; 3]) -> (Real, [Real; 3]) {
     (u, [-100.0 * a * u, -100.0 * b * u, 0.0])
 }
 
-/// Self-organizes the ridge at `dmax` (`Dmin = 0.001`, `r* = 2`, order 2) with the isotropic
-/// monitor (`max_anisotropy = None`) or the gradient-aligned one with that cap.
+/// Which monitor an experiment uses.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum MonitorKind {
+    /// [`Isotropic`](crate::monitor::Isotropic).
+    Iso,
+    /// [`GradientAligned`](crate::monitor::GradientAligned) with this anisotropy cap.
+    Aniso(Real),
+    /// [`HessianMetric`](crate::monitor::HessianMetric) with accuracy constant `c` and cap.
+    Hessian {
+        /// Lengths are `c / √|λ|`.
+        c: Real,
+        /// The anisotropy cap.
+        cap: Real,
+    },
+}
+
+/// Self-organizes the ridge at `dmax` (`Dmin = 0.001`, `r* = 2`, order 2) with the given monitor.
 pub fn organize_ridge<Min: crate::optim::Minimizer>(
     dmax: Real,
-    max_anisotropy: Option<Real>,
+    monitor: MonitorKind,
     minimizer: Min,
     seed: u64,
 ) -> Result<RidgeRun> {
-    organize_field(&ridge_start()?, ridge, dmax, max_anisotropy, minimizer, seed)
+    organize_field(&ridge_start()?, ridge, dmax, monitor, minimizer, seed)
 }
 
 /// Self-organizes `start` (field `u`, exact values and gradient `exact`) in the unit box at
-/// `dmax` (`Dmin = 0.001`, `r* = 2`, order 2) with the isotropic monitor or the gradient-aligned
-/// one with cap `max_anisotropy`, and measures the DC-PSE gradient error of the result.
+/// `dmax` (`Dmin = 0.001`, `r* = 2`, order 2) with the given monitor, and measures the DC-PSE
+/// gradient error of the result.
 pub fn organize_field<const D: usize, Min: crate::optim::Minimizer>(
     start: &ParticleSet<D, Iso>,
     exact: impl Fn(&[Real; D]) -> (Real, [Real; D]) + Copy,
     dmax: Real,
-    max_anisotropy: Option<Real>,
+    monitor: MonitorKind,
     minimizer: Min,
     seed: u64,
 ) -> Result<OrganizedRun<D>>
 where
     Const<D>: SpaceDim<D>,
 {
-    use crate::monitor::{GradientAligned, Isotropic, Resolution};
+    use crate::monitor::{GradientAligned, HessianMetric, Isotropic, Resolution};
     use crate::observe::Event;
     use crate::organize::{OrganizeOptions, SelfOrganizer};
     let domain = crate::neighbors::PeriodicBox::new([0.0; D], [1.0; D], [false; D])?;
@@ -369,14 +384,20 @@ where
             energy_history,
         })
     }
-    match max_anisotropy {
-        None => {
+    match monitor {
+        MonitorKind::Iso => {
             let r = SelfOrganizer::new(Isotropic { resolution: res }, minimizer, opts).run(start, "u", &mut obs)?;
             let t = t0.elapsed().as_secs_f64();
             finish(dmax, r, t, exact, energy_history)
         }
-        Some(cap) => {
+        MonitorKind::Aniso(cap) => {
             let r = SelfOrganizer::new(GradientAligned::new(res, cap)?, minimizer, opts).run(start, "u", &mut obs)?;
+            let t = t0.elapsed().as_secs_f64();
+            finish(dmax, r, t, exact, energy_history)
+        }
+        MonitorKind::Hessian { c, cap } => {
+            let mon = HessianMetric { resolution: res, c, max_anisotropy: cap };
+            let r = SelfOrganizer::new(mon, minimizer, opts).run(start, "u", &mut obs)?;
             let t = t0.elapsed().as_secs_f64();
             finish(dmax, r, t, exact, energy_history)
         }

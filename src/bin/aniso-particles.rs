@@ -41,13 +41,14 @@ const USAGE: &str = "usage:
                            --dmax D [--dmin 0.001] [--monitor iso|aniso|hessian]
                            [--minimizer sd|cg|bfgs|lbfgs] [--max-anisotropy 5] [--c C]
                            [--periodic] [--seed S] [--max-outer K] [--out particles.csv]
-                           [--report R.json] [--progress]
+                           [--vtk particles.vtp] [--report R.json] [--progress]
 
   --case ridge2d  the paper's u = exp(-50 (x - 0.5)^2) on [0,1]^2 from a 40 x 40 lattice
   --points        start particles (x,y[,z] and fields); isotropic, h = local spacing
   --box           the domain (default: the points' bounding box); --periodic on every axis
   --monitor       iso (Eqs. 10-11), aniso (gradient-aligned, Eqs. 20-25), hessian (c / sqrt|lambda|)
   --out           CSV: x,y[,z], every field, the target tensor D row by row (d00,d01,...)
+  --vtk           VTK PolyData for ParaView: fields, smoothing_tensor (Tensor Glyph), neighbors
   --report        JSON with n, max_error, rms_error (cases with a known gradient, else null),
                   timings_s per phase, iterations, descent_steps, short, termination";
 
@@ -354,6 +355,7 @@ fn organize(args: &[String]) -> Result<(), String> {
             "seed",
             "max-outer",
             "out",
+            "vtk",
             "report",
         ],
         &["periodic", "progress"],
@@ -532,6 +534,10 @@ where
                 }
             }
             csv::write(std::path::Path::new(out), &header, &cols).map_err(s)?;
+        }
+        if let Some(path) = self.o.get("vtk") {
+            let nn = NeighborList::gather(&r.set, 2.0, self.periodic.as_ref()).map_err(s)?;
+            aniso_particles::io::vtk::write_vtp(std::path::Path::new(path), &r.set, Some(&nn)).map_err(s)?;
         }
         if let Some(path) = self.o.get("report") {
             let t = r.timings;

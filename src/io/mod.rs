@@ -4,3 +4,4 @@
 pub mod csv;
 #[cfg(feature = "plots")]
 pub mod plot;
+pub mod vtk;

@@ -174,7 +174,7 @@ fn failures_exit_with_code_2_and_a_message() {
 
 #[test]
 fn organize_ridge_with_report_and_errors() {
-    let (o, r) = (tmp("org.csv"), tmp("org.json"));
+    let (o, r, v) = (tmp("org.csv"), tmp("org.json"), tmp("org.vtp"));
     let (code, err) = tool(&[
         "organize",
         "--case",
@@ -189,8 +189,14 @@ fn organize_ridge_with_report_and_errors() {
         o.to_str().unwrap(),
         "--report",
         r.to_str().unwrap(),
+        "--vtk",
+        v.to_str().unwrap(),
     ]);
     assert_eq!(code, 0, "{err}");
+    // The VTK file reads back with the same crate: one point per particle, the field, the 3×3
+    // smoothing tensor and the neighbour count.
+    let (n, arrays) = aniso_particles::io::vtk::read_vtp_summary(&v).unwrap();
+    assert_eq!(arrays, vec![("u".to_string(), 1), ("smoothing_tensor".to_string(), 9), ("neighbors".to_string(), 1)]);
     let rep = std::fs::read_to_string(&r).unwrap();
     for key in [
         "\"n\"",
@@ -204,6 +210,7 @@ fn organize_ridge_with_report_and_errors() {
         assert!(rep.contains(key), "report lacks {key}: {rep}");
     }
     let t = csv::read(&o).unwrap();
+    assert_eq!(t.rows(), n);
     assert_eq!(t.header, vec!["x", "y", "u", "d00", "d01", "d10", "d11"]);
     assert!(t.rows() > 200 && t.rows() < 2000, "{} particles", t.rows());
     // The interpolated field matches the ridge.

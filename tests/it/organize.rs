@@ -5,7 +5,7 @@
 
 use std::ops::ControlFlow;
 
-use aniso_particles::experiments::{RidgeRun, count_at_error, organize_ridge, ridge, ridge_start};
+use aniso_particles::experiments::{MonitorKind, RidgeRun, count_at_error, organize_ridge, ridge, ridge_start};
 use aniso_particles::monitor::{FieldSample, GradientAligned, HessianMetric, Isotropic, Monitor, Resolution};
 use aniso_particles::neighbors::PeriodicBox;
 use aniso_particles::observe::Event;
@@ -49,9 +49,10 @@ fn check_properties(r: &RidgeRun, max_interior_short: f64, label: &str) {
 
 #[test]
 fn ridge_iso_and_aniso() {
-    let iso: Vec<RidgeRun> = [0.25, 0.14, 0.08].iter().map(|&d| organize_ridge(d, None, lbfgs(), 7).unwrap()).collect();
+    let iso: Vec<RidgeRun> =
+        [0.25, 0.14, 0.08].iter().map(|&d| organize_ridge(d, MonitorKind::Iso, lbfgs(), 7).unwrap()).collect();
     let aniso: Vec<RidgeRun> =
-        [0.25, 0.14].iter().map(|&d| organize_ridge(d, Some(5.0), lbfgs(), 7).unwrap()).collect();
+        [0.25, 0.14].iter().map(|&d| organize_ridge(d, MonitorKind::Aniso(5.0), lbfgs(), 7).unwrap()).collect();
     for r in &iso {
         check_properties(r, 0.0, &format!("iso Dmax {}", r.dmax));
     }
@@ -126,7 +127,7 @@ fn minimizers_lower_the_particle_energy_monotonically() {
 fn same_seed_same_result_on_one_and_two_threads() {
     let run = |threads| {
         rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(|| {
-            let r = organize_ridge(0.14, Some(5.0), lbfgs(), 3).unwrap();
+            let r = organize_ridge(0.14, MonitorKind::Aniso(5.0), lbfgs(), 3).unwrap();
             let bits: Vec<u64> = r.positions.iter().flat_map(|p| p.iter().map(|v| v.to_bits())).collect();
             (r.n, bits, r.max_error.to_bits())
         })
