@@ -12,9 +12,10 @@
 //!    nothing and the energy changed by less than `energy_tolerance`; or when insertions and
 //!    removals cycle (the count stays within 0.2 % over 10 churning iterations); or at
 //!    `max_outer`; the reason is reported; a last removal pass then guarantees that no two
-//!    particles are closer than the removal bound, and the particles still short of their
-//!    neighbour count are reported ([`Organized::short`]; anisotropic runs that end by cycling
-//!    leave about 1 % of the particles a few neighbours short);
+//!    particles are closer than the removal bound, and up to 8 insertion passes (into holes that
+//!    pass the removal test, without moving anything) serve the particles still short of their
+//!    neighbour count; what remains is reported ([`Organized::short`]; measured on the ridge: none
+//!    for Dmax ≥ 0.025, 6 of 20 081 interior anisotropic particles at Dmax = 0.014);
 //! 5. interpolate every field from the old set to the new by DC-PSE interpolation of order `r`
 //!    (METHOD §4.4), widening thin ellipses until they hold `3m` old particles.
 //!
@@ -406,7 +407,7 @@ where
         // particles of the result are closer than the removal bound and as few as possible are
         // short (a churning run ends with a minimization that may have just changed both).
         let t = Instant::now();
-        for round in 0..4u64 {
+        for round in 0..8u64 {
             let work = ParticleSet::new(pos.clone(), met.clone())?;
             let nn = NeighborList::gather(&work, o.r_star, periodic)?;
             let close = NeighborList::gather(&work, 0.5, periodic)?.symmetrized()?;

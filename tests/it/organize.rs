@@ -57,8 +57,7 @@ fn ridge_iso_and_aniso() {
         check_properties(r, 0.0, &format!("iso Dmax {}", r.dmax));
     }
     for r in &aniso {
-        // Anisotropic runs end by cycling with about 1 % of the particles a few neighbours short.
-        check_properties(r, 0.03, &format!("aniso Dmax {}", r.dmax));
+        check_properties(r, 0.0, &format!("aniso Dmax {}", r.dmax));
     }
     // Refinement: max error against h = N^{-1/2}, order-2 operators.
     let (a, b) = (&iso[0], &iso[2]);
