@@ -278,17 +278,9 @@ where
         let mut pos: Vec<[Real; D]> = old_pos.to_vec();
         let mut met: Vec<Mon::Metric> = d_old.clone();
         for round in 0..20u64 {
-            let work = ParticleSet::new(pos.clone(), met.clone())?;
-            let nn = NeighborList::gather(&work, o.r_star, periodic)?;
-            let close = NeighborList::gather(&work, 0.9, periodic)?.symmetrized()?;
-            if close.nnz() == 0 {
+            if remove_close(&mut pos, &mut met, o.r_star, 0.9, periodic, o.seed, u64::MAX - round)? == 0 {
                 break;
             }
-            let keep = removal_mask(&pos, &met, &nn, &close, periodic, o.seed, u64::MAX - round);
-            let (p2, m2): (Vec<_>, Vec<_>) =
-                pos.iter().zip(&met).zip(&keep).filter(|(_, k)| **k).map(|((p, m), _)| (*p, *m)).unzip();
-            pos = p2;
-            met = m2;
         }
         timings.adapt += t.elapsed().as_secs_f64();
         let morse = Morse::new(o.r_star)?;
@@ -302,22 +294,7 @@ where
         for it in 1..=o.max_outer {
             // Removal.
             let t = Instant::now();
-            let work = ParticleSet::new(pos.clone(), met.clone())?;
-            let nn = NeighborList::gather(&work, o.r_star, periodic)?;
-            let close = NeighborList::gather(&work, 0.5, periodic)?.symmetrized()?;
-            timings.lists += t.elapsed().as_secs_f64();
-            let t = Instant::now();
-            let keep = removal_mask(&pos, &met, &nn, &close, periodic, o.seed, it as u64);
-            let removed = keep.iter().filter(|k| !**k).count();
-            let (mut p2, mut m2) = (Vec::with_capacity(pos.len()), Vec::with_capacity(pos.len()));
-            for i in 0..pos.len() {
-                if keep[i] {
-                    p2.push(pos[i]);
-                    m2.push(met[i]);
-                }
-            }
-            pos = p2;
-            met = m2;
+            let removed = remove_close(&mut pos, &mut met, o.r_star, 0.5, periodic, o.seed, it as u64)?;
             timings.adapt += t.elapsed().as_secs_f64();
             // Insertion around particles short of neighbours.
             let t = Instant::now();
@@ -408,16 +385,7 @@ where
         // short (a churning run ends with a minimization that may have just changed both).
         let t = Instant::now();
         for round in 0..8u64 {
-            let work = ParticleSet::new(pos.clone(), met.clone())?;
-            let nn = NeighborList::gather(&work, o.r_star, periodic)?;
-            let close = NeighborList::gather(&work, 0.5, periodic)?.symmetrized()?;
-            if close.nnz() > 0 {
-                let keep = removal_mask(&pos, &met, &nn, &close, periodic, o.seed, round);
-                let (p2, m2): (Vec<_>, Vec<_>) =
-                    pos.iter().zip(&met).zip(&keep).filter(|(_, k)| **k).map(|((p, m), _)| (*p, *m)).unzip();
-                pos = p2;
-                met = m2;
-            }
+            remove_close(&mut pos, &mut met, o.r_star, 0.5, periodic, o.seed, round)?;
             if termination == OrganizeTermination::Converged || termination == OrganizeTermination::Stopped {
                 break;
             }
@@ -456,6 +424,35 @@ where
         let _ = short_now;
         Ok(Organized { set, history, termination, descent_steps: steps, short, timings })
     }
+}
+
+/// One removal pass: drops one particle of every pair closer than `threshold` target spacings
+/// (METHOD Eq. 26 at `threshold = 1/2`). Returns how many were removed.
+fn remove_close<const D: usize, M: LocalMetric<D>>(
+    pos: &mut Vec<[Real; D]>,
+    met: &mut Vec<M>,
+    r_star: Real,
+    threshold: Real,
+    periodic: Option<&PeriodicBox<D>>,
+    seed: u64,
+    tag: u64,
+) -> Result<usize>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let work = ParticleSet::new(std::mem::take(pos), std::mem::take(met))?;
+    let close = NeighborList::gather(&work, threshold, periodic)?.symmetrized()?;
+    let (p0, m0) = (work.positions().to_vec(), work.metrics().to_vec());
+    if close.nnz() == 0 {
+        *pos = p0;
+        *met = m0;
+        return Ok(0);
+    }
+    let nn = NeighborList::gather(&work, r_star, periodic)?;
+    let keep = removal_mask(&p0, &m0, &nn, &close, periodic, seed, tag);
+    let before = p0.len();
+    (*pos, *met) = p0.into_iter().zip(m0).zip(&keep).filter(|(_, k)| **k).map(|(pm, _)| pm).unzip();
+    Ok(before - pos.len())
 }
 
 /// The target metric at `targets` (current estimates `current`) as the Gaussian-weighted mean of
