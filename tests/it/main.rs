@@ -8,6 +8,7 @@ mod convergence;
 mod determinism;
 mod energy;
 mod exactness;
+mod hard_cases;
 mod neighbors;
 mod optim;
 mod organize;
