@@ -105,6 +105,20 @@ impl Error {
     pub(crate) fn metric(particle: Option<usize>, reason: impl Into<String>) -> Self {
         Error::InvalidMetric { particle, reason: reason.into() }
     }
+    /// The same error with a local particle index `i` replaced by `map[i]` (for errors raised on
+    /// a subset of a set's particles).
+    pub(crate) fn renumber(self, map: &[usize]) -> Self {
+        let at = |i: usize| map.get(i).copied().unwrap_or(i);
+        match self {
+            Error::TooFewNeighbors { particle, found, needed } => {
+                Error::TooFewNeighbors { particle: at(particle), found, needed }
+            }
+            Error::RankDeficient { particle, condition, support } => {
+                Error::RankDeficient { particle: at(particle), condition, support }
+            }
+            other => other,
+        }
+    }
     /// The same error with a particle index attached (used when a metric is validated inside a set).
     pub fn at_particle(self, p: usize) -> Self {
         match self {

@@ -2,7 +2,8 @@
 //!
 //! ```text
 //! aniso-particles derive --points P.csv --field u --op dx --order 2 --out O.csv
-//!                        [--tensors T.csv] [--spacing H] [--support N] [--widen] [--report R.json]
+//!                        [--tensors T.csv] [--spacing H] [--support N] [--widen] [--min-order K]
+//!                        [--report R.json]
 //! ```
 //! Every failure prints a message and exits with code 2.
 
@@ -21,7 +22,8 @@ use nalgebra::Const;
 
 const USAGE: &str = "usage:
   aniso-particles derive --points P.csv --field u --op OP --out O.csv [--order R]
-                         [--tensors T.csv] [--spacing H] [--support N] [--widen] [--report R.json]
+                         [--tensors T.csv] [--spacing H] [--support N] [--widen] [--min-order K]
+                         [--report R.json]
 
   --points   CSV with a header: columns x,y (2D) or x,y,z (3D) and named fields
   --field    the field to differentiate
@@ -33,6 +35,8 @@ const USAGE: &str = "usage:
   --spacing  isotropic kernel width (default: each particle's local spacing)
   --support  target neighbour count that sets the cut-off (default: max(2.5 m, 12|24), m = basis size)
   --widen    widen the support of particles with too few neighbours instead of failing
+  --min-order  with --widen: particles still short after widening get the stencil of a lower
+             order, down to K (reported as `lowered`), before the tool fails
   --report   JSON with n, dim, op, order, timings_s, support, cond_max
 
   The output CSV has one column per operator, named as given (d[2,1] becomes d_2_1).
@@ -126,7 +130,7 @@ fn run(args: &[String]) -> Result<(), String> {
 fn derive(args: &[String]) -> Result<(), String> {
     let o = Options::parse(
         args,
-        &["points", "field", "op", "order", "out", "tensors", "spacing", "support", "report"],
+        &["points", "field", "op", "order", "out", "tensors", "spacing", "support", "report", "min-order"],
         &["widen"],
     )?;
     let points = PathBuf::from(o.need("points")?);
@@ -230,8 +234,17 @@ where
     };
     let mut dcpse = DcPse::with_kernel(order, Kernel::with_expected_support(D, support).map_err(|e| e.to_string())?)
         .map_err(|e| e.to_string())?;
-    if o.switches.iter().any(|s| s == "widen") {
-        dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 30 };
+    let min_order = match o.get("min-order") {
+        None => None,
+        Some(v) => Some(v.parse::<usize>().map_err(|_| format!("--min-order: expected a whole number, got `{v}`"))?),
+    };
+    match (o.switches.iter().any(|s| s == "widen"), min_order) {
+        (false, Some(_)) => return Err("`--min-order` needs `--widen`".into()),
+        (true, None) => dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 30 },
+        (true, Some(min_order)) => {
+            dcpse.fallback = SupportFallback::WidenThenLower { factor: 1.25, max_rounds: 30, min_order }
+        }
+        (false, None) => {}
     }
     let result = match o.get("tensors") {
         Some(path) => {
@@ -279,7 +292,7 @@ where
     if let Some(r) = o.get("report") {
         let s = result.summary;
         let json = format!(
-            "{{\n  \"n\": {n},\n  \"dim\": {D},\n  \"op\": \"{}\",\n  \"order\": {order},\n  \"timings_s\": {{\"neighbors\": {:.6}, \"stencil\": {:.6}, \"apply\": {:.6}, \"total\": {total:.6}}},\n  \"support\": {{\"min\": {}, \"mean\": {:.3}, \"max\": {}}},\n  \"cond_max\": {:.6e},\n  \"widened\": {}\n}}\n",
+            "{{\n  \"n\": {n},\n  \"dim\": {D},\n  \"op\": \"{}\",\n  \"order\": {order},\n  \"timings_s\": {{\"neighbors\": {:.6}, \"stencil\": {:.6}, \"apply\": {:.6}, \"total\": {total:.6}}},\n  \"support\": {{\"min\": {}, \"mean\": {:.3}, \"max\": {}}},\n  \"cond_max\": {:.6e},\n  \"widened\": {},\n  \"lowered\": {}\n}}\n",
             o.need("op")?.replace('\\', "\\\\").replace('"', "\\\""),
             result.t_neighbors,
             result.t_stencil,
@@ -288,7 +301,8 @@ where
             s.support.mean,
             s.support.max,
             s.cond_max,
-            result.widened
+            result.widened,
+            result.lowered
         );
         std::fs::write(r, json).map_err(|e| format!("cannot write {r}: {e}"))?;
     }
@@ -299,6 +313,7 @@ struct Computed {
     columns: Vec<Vec<f64>>,
     summary: aniso_particles::dcpse::DiagnosticsSummary,
     widened: usize,
+    lowered: usize,
     t_neighbors: f64,
     t_stencil: f64,
     t_apply: f64,
@@ -332,6 +347,7 @@ where
         columns,
         summary: st.diagnostics.summary(0),
         widened: st.diagnostics.widened.len(),
+        lowered: st.diagnostics.lowered.len(),
         t_neighbors,
         t_stencil,
         t_apply,

@@ -60,6 +60,19 @@ pub enum SupportFallback {
         /// Most rounds.
         max_rounds: usize,
     },
+    /// Opt-in: widen as [`SupportFallback::Widen`]; a particle whose system is still short or
+    /// rank deficient after `max_rounds` gets the stencil of the next lower order on its widened
+    /// neighbourhood, down to `min_order`; then the call fails with the error of the lowest
+    /// particle left. The particles and the order each got are reported in
+    /// [`Diagnostics::lowered`]: their weights are accurate to `O(h^order)` only.
+    WidenThenLower {
+        /// Growth factor per round (> 1).
+        factor: Real,
+        /// Most widening rounds.
+        max_rounds: usize,
+        /// The lowest order accepted (`1 ≤ min_order ≤ order`).
+        min_order: usize,
+    },
 }
 
 impl DcPse<Gaussian> {
@@ -89,9 +102,21 @@ impl<W: Window> DcPse<W> {
         Const<D>: SpaceDim<D>,
     {
         let rc = self.kernel.cutoff();
-        let SupportFallback::Widen { factor, max_rounds } = self.fallback else {
-            let list = Arc::new(NeighborList::gather(set, rc, periodic)?);
-            return self.stencils_on(set, list, ops, periodic);
+        let (factor, max_rounds, min_order) = match self.fallback {
+            SupportFallback::Fail => {
+                let list = Arc::new(NeighborList::gather(set, rc, periodic)?);
+                return self.stencils_on(set, list, ops, periodic);
+            }
+            SupportFallback::Widen { factor, max_rounds } => (factor, max_rounds, self.order),
+            SupportFallback::WidenThenLower { factor, max_rounds, min_order } => {
+                if min_order == 0 || min_order > self.order {
+                    return Err(Error::param(
+                        "fallback min_order",
+                        format!("must be between 1 and the order {}, got {min_order}", self.order),
+                    ));
+                }
+                (factor, max_rounds, min_order)
+            }
         };
         if !(factor > 1.0 && factor.is_finite()) {
             return Err(Error::param("fallback factor", format!("must exceed 1, got {factor}")));
@@ -127,7 +152,8 @@ impl<W: Window> DcPse<W> {
         // Particles whose moment system is still rank deficient (collinear or coplanar
         // neighbours) are widened too, round by round; what remains fails with its error.
         let mut rounds = 0;
-        let mut out = loop {
+        let lowering = min_order < self.order;
+        let (mut out, mut left) = loop {
             let last = rounds >= max_rounds;
             let (st, failed) = self.assemble(
                 set.positions(),
@@ -137,10 +163,10 @@ impl<W: Window> DcPse<W> {
                 ops,
                 true,
                 periodic,
-                !last,
+                !last || lowering,
             )?;
-            if failed.is_empty() {
-                break st;
+            if failed.is_empty() || last {
+                break (st, failed);
             }
             let grown: Vec<M> = failed.iter().map(|&p| metrics[p].scaled(factor)).collect();
             let rows = NeighborList::gather_subset(&tree, set, &failed, &grown, rc, periodic)?;
@@ -151,6 +177,26 @@ impl<W: Window> DcPse<W> {
             }
             rounds += 1;
         };
+        // Lower the order of what is left, one order at a time, on the widened neighbourhoods.
+        let mut order = self.order;
+        while !left.is_empty() {
+            order -= 1;
+            let last = order == min_order;
+            let lower = DcPse { order, ..*self };
+            let rows: Vec<Vec<u32>> = left.iter().map(|&p| list.row(p).to_vec()).collect();
+            let sub_list = Arc::new(NeighborList::from_rows(&rows, set.len())?);
+            let targets: Vec<[Real; D]> = left.iter().map(|&p| set.positions()[p]).collect();
+            let sub_metrics: Vec<M> = left.iter().map(|&p| metrics[p]).collect();
+            let (st, failed) = lower
+                .assemble(&targets, &sub_metrics, set.positions(), sub_list, ops, true, periodic, !last)
+                .map_err(|e| e.renumber(&left))?;
+            out.splice_rows(&left, &st, &failed);
+            out.diagnostics.lowered.extend(
+                left.iter().enumerate().filter(|(i, _)| failed.binary_search(i).is_err()).map(|(_, &p)| (p, order)),
+            );
+            left = failed.iter().map(|&i| left[i]).collect();
+        }
+        out.diagnostics.lowered.sort_unstable();
         out.diagnostics.widened = scale.iter().enumerate().filter(|(_, s)| **s > 1.0).map(|(p, s)| (p, *s)).collect();
         Ok(out)
     }
@@ -419,7 +465,10 @@ impl<W: Window> DcPse<W> {
             })
             .collect();
         Ok((
-            StencilSet { stencils, diagnostics: Diagnostics { support, condition, basis_sizes, widened: Vec::new() } },
+            StencilSet {
+                stencils,
+                diagnostics: Diagnostics { support, condition, basis_sizes, widened: Vec::new(), lowered: Vec::new() },
+            },
             failed,
         ))
     }

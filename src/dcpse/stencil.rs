@@ -190,6 +190,9 @@ pub struct Diagnostics {
     /// Particles whose support was widened by the opt-in fallback, with the factor applied to
     /// their metric.
     pub widened: Vec<(usize, Real)>,
+    /// Particles whose stencil was built at a lower order by
+    /// [`SupportFallback::WidenThenLower`](super::SupportFallback::WidenThenLower), with that order.
+    pub lowered: Vec<(usize, usize)>,
 }
 
 /// A summary of [`Diagnostics`].
@@ -241,6 +244,29 @@ pub struct StencilSet {
 }
 
 impl StencilSet {
+    /// Overwrites the rows `rows[i]` (for every `i` not in the sorted `skip`) with row `i` of
+    /// `sub`, a stencil set of the same operators built on those rows of the same list.
+    pub(crate) fn splice_rows(&mut self, rows: &[usize], sub: &StencilSet, skip: &[usize]) {
+        for (s, t) in self.stencils.iter_mut().zip(&sub.stencils) {
+            let (off, sub_off) = (s.list.offsets().to_vec(), t.list.offsets());
+            for (i, &p) in rows.iter().enumerate() {
+                if skip.binary_search(&i).is_ok() {
+                    continue;
+                }
+                s.weights[off[p]..off[p + 1]].copy_from_slice(&t.weights[sub_off[i]..sub_off[i + 1]]);
+                if let (Some(d), Some(e)) = (s.diag.as_mut(), t.diag.as_ref()) {
+                    d[p] = e[i];
+                }
+            }
+        }
+        for (i, &p) in rows.iter().enumerate() {
+            if skip.binary_search(&i).is_err() {
+                self.diagnostics.support[p] = sub.diagnostics.support[i];
+                self.diagnostics.condition[p] = sub.diagnostics.condition[i];
+            }
+        }
+    }
+
     /// Applies every stencil to `u`, one output vector per operator.
     pub fn apply_all(&self, u: &[Real]) -> Result<Vec<Vec<Real>>> {
         self.stencils.iter().map(|s| s.apply_vec(u)).collect()

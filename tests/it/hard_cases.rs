@@ -3,9 +3,12 @@
 //! expects: an accurate result (a bound) or a typed error naming the particle.
 
 use aniso_particles::dcpse::SupportFallback;
+use aniso_particles::monitor::{FieldSample, GradientAligned, Monitor, Resolution};
+use aniso_particles::neighbors::local_spacing;
 use aniso_particles::optim::{Backtracking, LineSearch, Objective};
 use aniso_particles::organize::{Morse, PairEnergy};
 use aniso_particles::prelude::*;
+use rand::Rng;
 
 /// Max relative error of the order-2 gradient of a random quadratic on `set`.
 fn gradient_exactness<M: LocalMetric<2>>(set: &ParticleSet<2, M>, support: f64, widen: bool) -> Result<f64> {
@@ -169,4 +172,141 @@ fn energy_is_deterministic_across_thread_counts() {
         })
     };
     assert!(run(1) == run(2), "energy differs between 1 and 2 threads");
+}
+
+/// The fallback chain widen → lower the order → fail, on a lattice whose cut-off reaches only the
+/// four axis neighbours (too few for the 5 monomials of an order-2 gradient, enough for the 2 of
+/// order 1).
+#[test]
+fn widen_then_lower_the_order_then_fail() {
+    let n = 12;
+    let pts: Vec<[f64; 2]> = (0..n * n).map(|i| [(i % n) as f64, (i / n) as f64]).collect();
+    let set = ParticleSet::with_uniform_metric(pts, Iso::new(1.0).unwrap()).unwrap();
+    let mut d = DcPse::new(2, 1.2).unwrap();
+    let linear: Vec<f64> = set.positions().iter().map(|p| 2.0 * p[0] - 3.0 * p[1] + 1.0).collect();
+    let quad: Vec<f64> = set.positions().iter().map(|p| p[0] * p[0] + p[0] * p[1]).collect();
+
+    // No widening allowed and no lowering: the typed error of the first particle.
+    d.fallback = SupportFallback::Widen { factor: 1.5, max_rounds: 0 };
+    let e = d.stencils(&set, &Operator::gradient(), None).unwrap_err();
+    assert!(matches!(e, Error::TooFewNeighbors { particle: 0, found: 2, needed: 5 }), "{e}");
+
+    // No widening, lowering to order 1: every particle lowered, exact on linear fields.
+    d.fallback = SupportFallback::WidenThenLower { factor: 1.5, max_rounds: 0, min_order: 1 };
+    let st = d.stencils(&set, &Operator::gradient(), None).unwrap();
+    assert_eq!(st.diagnostics.lowered.len(), set.len());
+    assert!(st.diagnostics.lowered.iter().all(|&(_, o)| o == 1));
+    let g = st.apply_all(&linear).unwrap();
+    assert!(g[0].iter().all(|v| (v - 2.0).abs() < 1e-12) && g[1].iter().all(|v| (v + 3.0).abs() < 1e-12));
+
+    // Widening first: nothing needs lowering, and the stencils are order 2 (exact on quadratics).
+    d.fallback = SupportFallback::WidenThenLower { factor: 1.5, max_rounds: 4, min_order: 1 };
+    let st = d.stencils(&set, &Operator::gradient(), None).unwrap();
+    assert!(st.diagnostics.lowered.is_empty() && !st.diagnostics.widened.is_empty());
+    let gx = st.stencils[0].apply_vec(&quad).unwrap();
+    for (p, v) in set.positions().iter().zip(&gx) {
+        assert!((v - (2.0 * p[0] + p[1])).abs() < 1e-8, "{p:?}: {v}");
+    }
+
+    // A Laplacian (degree 2) cannot be lowered below what 4 neighbours support at order 1 (the 5
+    // monomials of degrees 1–2): the error names the lowest particle after lowering fails.
+    d.fallback = SupportFallback::WidenThenLower { factor: 1.5, max_rounds: 0, min_order: 1 };
+    let e = d.stencils(&set, &[Operator::laplacian()], None).unwrap_err();
+    assert!(matches!(e, Error::TooFewNeighbors { particle: 0, .. }), "{e}");
+    // A bad min_order is a parameter error.
+    d.fallback = SupportFallback::WidenThenLower { factor: 1.5, max_rounds: 0, min_order: 3 };
+    assert!(matches!(d.stencils(&set, &Operator::gradient(), None), Err(Error::InvalidParameter { .. })));
+}
+
+/// Nearly collinear neighbourhoods (a line with random transverse jitter ε times the spacing):
+/// accurate while the condition estimate stays below the bound, a typed `RankDeficient` naming the
+/// particle past it; never a silent loss of accuracy.
+#[test]
+fn nearly_collinear_neighbourhoods() {
+    let mut r = sample::rng(4);
+    let jitter: Vec<f64> = (0..60).map(|_| r.random::<f64>() - 0.5).collect();
+    let mut outcomes = Vec::new();
+    for eps in [1.0, 1e-2, 1e-4, 1e-7, 0.0] {
+        let pts: Vec<[f64; 2]> = (0..60).map(|i| [i as f64 * 0.01, 0.5 + 0.01 * eps * jitter[i]]).collect();
+        let set = ParticleSet::with_uniform_metric(pts, Iso::new(0.04).unwrap()).unwrap();
+        let d = DcPse::new(2, 2.5).unwrap();
+        match d.stencils(&set, &Operator::gradient(), None) {
+            Ok(st) => {
+                let u: Vec<f64> = set.positions().iter().map(|p| p[0] * p[0] + 3.0 * p[1]).collect();
+                let g = st.apply_all(&u).unwrap();
+                let cond = st.diagnostics.summary(1).cond_max;
+                assert!(cond <= d.max_condition);
+                // Rounding in the solve grows with the condition number.
+                let tol = (1e-15 * cond).max(1e-10);
+                let worst = set
+                    .positions()
+                    .iter()
+                    .zip(g[0].iter().zip(&g[1]))
+                    .fold(0.0f64, |a, (p, (gx, gy))| a.max((gx - 2.0 * p[0]).abs()).max((gy - 3.0).abs()));
+                println!("ε {eps:e}: accurate, worst error {worst:.1e}, cond {cond:.2e}");
+                assert!(worst < tol, "ε {eps}: {worst:e} > {tol:e}");
+                outcomes.push(true);
+            }
+            Err(Error::RankDeficient { particle, condition, .. }) => {
+                println!("ε {eps:e}: RankDeficient at particle {particle}, cond {condition:.2e}");
+                assert!(condition.is_nan() || condition > d.max_condition, "ε {eps}");
+                outcomes.push(false);
+            }
+            Err(e) => panic!("ε {eps}: unexpected {e}"),
+        }
+    }
+    // Jitter of the spacing's size is benign; exactly collinear is always the typed error.
+    assert!(outcomes[0] && !outcomes[4], "{outcomes:?}");
+}
+
+/// Clustered particles: a lattice of spacing 0.05 where ten nodes are replaced by tight clusters of
+/// 8 particles (spread 10⁻⁶), each particle with its smoothing length from its local spacing and the
+/// opt-in widening. Cluster members see their mates, lattice particles see clusters as near
+/// duplicates; the order-2 gradient stays exact on quadratics to the rounding the 10⁻⁶-wide
+/// moment systems allow (differences of coordinates near 1 lose 6 digits).
+#[test]
+fn clustered_particles() {
+    let mut r = sample::rng(9);
+    let mut pts = Vec::new();
+    for i in 0..400 {
+        let c = [0.05 * (i % 20) as f64, 0.05 * (i / 20) as f64];
+        if i % 41 == 7 {
+            for _ in 0..8 {
+                pts.push([c[0] + 1e-6 * r.random::<f64>(), c[1] + 1e-6 * r.random::<f64>()]);
+            }
+        } else {
+            pts.push(c);
+        }
+    }
+    let h = local_spacing(&pts).unwrap();
+    let set = ParticleSet::new(pts, h.iter().map(|&h| Iso::new(h).unwrap()).collect()).unwrap();
+    let mut d = DcPse::with_kernel(2, Kernel::with_expected_support(2, 20.0).unwrap()).unwrap();
+    d.fallback = SupportFallback::Widen { factor: 1.5, max_rounds: 20 };
+    let st = d.stencils(&set, &Operator::gradient(), None).unwrap();
+    let cond = st.diagnostics.summary(1).cond_max;
+    let u: Vec<f64> = set.positions().iter().map(|p| p[0] * p[0] - p[0] * p[1]).collect();
+    let g = st.stencils[0].apply_vec(&u).unwrap();
+    let worst = set.positions().iter().zip(&g).fold(0.0f64, |a, (p, v)| a.max((v - (2.0 * p[0] - p[1])).abs()));
+    println!("clusters: worst error {worst:.2e}, cond {cond:.2e}, {} widened", st.diagnostics.widened.len());
+    assert!(worst < 1e-7, "worst {worst:e}, cond {cond:e}");
+}
+
+/// A gradient that flips sign across a ridge gives the same tensor on both sides: the monitor
+/// depends on the direction of ∇u only up to sign (Eqs. 20–25), so a ridge has no seam.
+#[test]
+fn gradient_sign_flip_gives_the_same_tensor() {
+    let res = Resolution::new(0.001, 0.2, 2.0).unwrap();
+    let pts: Vec<[f64; 2]> = (0..50).map(|i| [0.02 * i as f64, 0.3]).collect();
+    let grad: Vec<[f64; 2]> = (0..50).map(|i| [3.0 + 0.1 * i as f64, -1.0 - 0.05 * i as f64]).collect();
+    let flipped: Vec<[f64; 2]> = grad.iter().map(|g| [-g[0], -g[1]]).collect();
+    let vals = vec![1.0; pts.len()];
+    let s = FieldSample { positions: &pts, values: &vals, gradient: &grad, hessian: None, domain: None };
+    let m = GradientAligned::new(res, 10.0).unwrap();
+    let a = m.resolution(&s).unwrap();
+    let b = m.resolution(&FieldSample { gradient: &flipped, ..s }).unwrap();
+    for (x, y) in a.iter().zip(&b) {
+        let (tx, ty) = (x.smoothing_tensor(), y.smoothing_tensor());
+        // Axes may flip sign; the metric T Tᵀ may not.
+        assert!((tx * tx.transpose() - ty * ty.transpose()).norm() <= 1e-14 * (tx * tx.transpose()).norm());
+    }
 }

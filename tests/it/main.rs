@@ -12,3 +12,4 @@ mod hard_cases;
 mod neighbors;
 mod optim;
 mod organize;
+mod properties;
