@@ -63,6 +63,22 @@ pub enum Error {
         /// The number of neighbours used.
         support: usize,
     },
+    /// A time step fell below the configured bound (the run stops instead of crawling).
+    #[error(
+        "step {step} at t = {t:e}: the time step {dt:e} fell below the bound {min_dt:e} (set by particle {particle}); the resolution or the velocity has collapsed"
+    )]
+    StepCollapsed {
+        /// The step that would have been taken.
+        step: usize,
+        /// The time reached.
+        t: f64,
+        /// The step size the limits allowed.
+        dt: f64,
+        /// The bound.
+        min_dt: f64,
+        /// The particle whose limit set the step.
+        particle: usize,
+    },
     /// Two particles share a position.
     #[error("particles {first} and {second} have the same position")]
     DuplicateParticles {

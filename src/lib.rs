@@ -35,6 +35,7 @@
 
 pub mod dcpse;
 pub mod error;
+pub mod evolve;
 pub mod experiments;
 pub mod io;
 pub mod kernel;

@@ -48,6 +48,36 @@ pub enum Event {
     Iteration(IterationInfo),
     /// An outer iteration of self-organization.
     Outer(OuterInfo),
+    /// A time step of a Lagrangian simulation.
+    Step(StepInfo),
+}
+
+/// One time step of a Lagrangian simulation ([`crate::evolve`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StepInfo {
+    /// Steps taken so far (this one included).
+    pub step: usize,
+    /// Time after the step.
+    pub t: Real,
+    /// The step size.
+    pub dt: Real,
+    /// Which limit set the step: the diffusion limit, the advection limit, or the end time.
+    pub limit: StepLimit,
+    /// Particles after the step (and after any self-organization it triggered).
+    pub n: usize,
+    /// Whether the particles were self-organized after this step.
+    pub reorganized: bool,
+}
+
+/// The limit that set a time step.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StepLimit {
+    /// `c_d β / ρ`, `ρ` the bound of the diffusion operator's spectral radius.
+    Diffusion,
+    /// `c_a min_p h_p / |v_p|`.
+    Advection,
+    /// The step was shortened to land on the end time.
+    EndTime,
 }
 
 /// Receives events; returning `ControlFlow::Break(())` asks the run to stop early.
@@ -89,6 +119,15 @@ impl Observer for Progress {
                 )
             }
             Event::Iteration(_) => {}
+            Event::Step(s) => eprintln!(
+                "  step {:>5}: t = {:.6e}, dt = {:.3e} ({:?}), N = {}{}",
+                s.step,
+                s.t,
+                s.dt,
+                s.limit,
+                s.n,
+                if s.reorganized { ", self-organized" } else { "" }
+            ),
         }
         ControlFlow::Continue(())
     }

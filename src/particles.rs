@@ -61,6 +61,29 @@ where
         Ok(())
     }
 
+    /// Replaces the positions (one per particle); fails on a length mismatch or a non-finite
+    /// coordinate, leaving the set unchanged.
+    pub fn set_positions(&mut self, positions: Vec<[Real; D]>) -> Result<()> {
+        check_len("positions (one per particle)", self.len(), positions.len())?;
+        for (i, p) in positions.iter().enumerate() {
+            if let Some(v) = p.iter().find(|v| !v.is_finite()) {
+                return Err(Error::NonFinite { what: "position".into(), index: i, value: *v });
+            }
+        }
+        self.positions = positions;
+        Ok(())
+    }
+
+    /// Replaces the values of an existing field; fails on an unknown name, a length mismatch or a
+    /// non-finite value (naming the particle), leaving the set unchanged.
+    pub fn set_field(&mut self, name: &str, values: Vec<Real>) -> Result<()> {
+        let i = self.fields.iter().position(|(n, _)| n == name).ok_or_else(|| Error::UnknownField(name.to_string()))?;
+        check_len(&format!("field `{name}`"), self.len(), values.len())?;
+        check_finite(&format!("field `{name}`"), &values)?;
+        self.fields[i].1 = values;
+        Ok(())
+    }
+
     /// Adds a named field; fails on a duplicate name, a length mismatch or a non-finite value.
     pub fn add_field(&mut self, name: &str, values: Vec<Real>) -> Result<()> {
         if self.fields.iter().any(|(n, _)| n == name) {

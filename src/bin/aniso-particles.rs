@@ -54,7 +54,20 @@ const USAGE: &str = "usage:
   --out           CSV: x,y[,z], every field, the target tensor D row by row (d00,d01,...)
   --vtk           VTK PolyData for ParaView: fields, smoothing_tensor (Tensor Glyph), neighbors
   --report        JSON with n, max_error, rms_error (cases with a known gradient, else null),
-                  timings_s per phase, iterations, descent_steps, short, termination";
+                  timings_s per phase, iterations, descent_steps, short, termination
+
+  aniso-particles burgers [--re 100] [--monitor iso|aniso|hessian] [--t-end T] [--dmax 0.15]
+                          [--dmin 0.01] [--max-anisotropy 5] [--c C] [--scheme rk2|rk4|euler]
+                          [--reorganize-every 5] [--reference-n 256] [--seed S]
+                          [--vtk-dir DIR] [--vtk-every K] [--png DIR] [--report R.json] [--progress]
+
+  The paper's 2D Burgers case (du/dt + Re v.grad u = lap u, v = (u, u), u0 = cos 2pi x cos 2pi y,
+  doubly periodic [0,1]^2) to --t-end (default 0.126/Re), scored against a pseudo-spectral
+  reference on --reference-n^2 points.
+  --vtk-dir  VTK PolyData every --vtk-every steps (default 10) and at the end, with a .pvd series
+  --png      Fig. 9 pictures (PNG and SVG) of the initial and final particles
+  --report   JSON with n, n_history, max_error, rms_error (relative to max |u_ref|), steps,
+             reorganizations, timings_s per phase";
 
 fn main() -> ExitCode {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -118,6 +131,7 @@ fn run(args: &[String]) -> Result<(), String> {
     match args.first().map(|s| s.as_str()) {
         Some("derive") => derive(&args[1..]),
         Some("organize") => organize(&args[1..]),
+        Some("burgers") => burgers(&args[1..]),
         Some("-h") | Some("--help") | Some("help") => {
             println!("{USAGE}");
             Ok(())
@@ -589,4 +603,111 @@ where
         }
         Ok(())
     }
+}
+
+fn burgers(args: &[String]) -> Result<(), String> {
+    use aniso_particles::evolve::Scheme;
+    use aniso_particles::evolve::burgers::{self, BurgersCase, BurgersOutput};
+    use aniso_particles::experiments::MonitorKind;
+    use aniso_particles::observe::Progress;
+    let o = Options::parse(
+        args,
+        &[
+            "re",
+            "monitor",
+            "t-end",
+            "dmax",
+            "dmin",
+            "max-anisotropy",
+            "c",
+            "scheme",
+            "reorganize-every",
+            "reference-n",
+            "seed",
+            "vtk-dir",
+            "vtk-every",
+            "png",
+            "report",
+        ],
+        &["progress"],
+    )?;
+    let count = |k: &str, default: usize| -> Result<usize, String> {
+        match o.get(k) {
+            None => Ok(default),
+            Some(v) => v.parse::<usize>().map_err(|_| format!("`--{k}` must be a whole number, got `{v}`")),
+        }
+    };
+    let re = match o.get("re") {
+        None => 100.0,
+        Some(v) => match v.parse::<f64>() {
+            Ok(x) if x.is_finite() && x >= 0.0 => x,
+            _ => return Err(format!("`--re` must be a non-negative number, got `{v}`")),
+        },
+    };
+    let cap = o.number("max-anisotropy")?.unwrap_or(5.0);
+    let dmax = o.number("dmax")?.unwrap_or(0.15);
+    let monitor = match o.get("monitor").unwrap_or("aniso") {
+        "iso" => MonitorKind::Iso,
+        "aniso" => MonitorKind::Aniso(cap),
+        "hessian" => MonitorKind::Hessian { c: o.number("c")?.unwrap_or(dmax), cap },
+        m => return Err(format!("`--monitor` must be iso, aniso or hessian, got `{m}`")),
+    };
+    let mut case = BurgersCase::paper(monitor);
+    case.re = re;
+    case.t_end = o.number("t-end")?.unwrap_or(0.126 / re.max(f64::MIN_POSITIVE));
+    case.dmax = dmax;
+    case.dmin = o.number("dmin")?.unwrap_or(0.01);
+    case.scheme = Scheme::parse(o.get("scheme").unwrap_or("rk4")).map_err(|e| e.to_string())?;
+    case.reorganize_every = count("reorganize-every", 5)?;
+    case.reference_n = count("reference-n", 256)?;
+    case.seed = count("seed", 1)? as u64;
+    let output = BurgersOutput {
+        vtk_dir: o.get("vtk-dir").map(PathBuf::from),
+        vtk_every: count("vtk-every", 10)?,
+        png_dir: o.get("png").map(PathBuf::from),
+    };
+    let t = std::time::Instant::now();
+    let reference = case.reference().map_err(|e| e.to_string())?;
+    let t_reference = t.elapsed().as_secs_f64();
+    let r = if o.switches.iter().any(|s| s == "progress") {
+        burgers::run(&case, &reference, &output, &mut Progress::default())
+    } else {
+        burgers::run(&case, &reference, &output, &mut ())
+    }
+    .map_err(|e| e.to_string())?;
+    println!(
+        "burgers ({}): N = {}, {} steps, {} self-organizations, max error {:.3e}, RMS error {:.3e} (relative to max |u_ref| = {:.4}), {:.2} s",
+        r.label,
+        r.n,
+        r.steps,
+        r.reorganizations,
+        r.max_error,
+        r.rms_error,
+        reference.max_abs(),
+        r.timings.total + t_reference
+    );
+    if let Some(path) = o.get("report") {
+        let hist: Vec<String> = r.n_history.iter().map(|(t, n)| format!("[{t:.9e}, {n}]")).collect();
+        let tm = r.timings;
+        let json = format!(
+            "{{\n  \"n\": {},\n  \"n_history\": [{}],\n  \"max_error\": {:.6e},\n  \"rms_error\": {:.6e},\n  \"monitor\": \"{}\",\n  \"re\": {re},\n  \"t_end\": {:.9e},\n  \"steps\": {},\n  \"reorganizations\": {},\n  \"reference_n\": {},\n  \"timings_s\": {{\"reference\": {t_reference:.6}, \"initial_organize\": {:.6}, \"rates\": {:.6}, \"reorganize\": {:.6}, \"scoring\": {:.6}, \"output\": {:.6}, \"total\": {:.6}}}\n}}\n",
+            r.n,
+            hist.join(", "),
+            r.max_error,
+            r.rms_error,
+            r.label,
+            case.t_end,
+            r.steps,
+            r.reorganizations,
+            case.reference_n,
+            tm.initial_organize,
+            tm.rates,
+            tm.reorganize,
+            tm.scoring,
+            tm.output,
+            tm.total + t_reference
+        );
+        std::fs::write(path, json).map_err(|e| format!("cannot write {path}: {e}"))?;
+    }
+    Ok(())
 }

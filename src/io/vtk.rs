@@ -95,3 +95,48 @@ pub fn read_vtp_summary(path: &Path) -> Result<(usize, Vec<(String, usize)>)> {
         .collect();
     Ok((n, arrays))
 }
+
+/// Writes a ParaView collection (`.pvd`) of a time series: one `DataSet` entry per `(t, file)`,
+/// with the file named relative to the collection's folder when it lies inside it. (A `.pvd` is a
+/// five-element XML index that vtkio does not model; it is written directly.)
+pub fn write_pvd(path: &Path, series: &[(f64, std::path::PathBuf)]) -> Result<()> {
+    let base = path.parent().unwrap_or(Path::new(""));
+    let mut s = String::from(
+        "<?xml version=\"1.0\"?>\n<VTKFile type=\"Collection\" version=\"0.1\" byte_order=\"LittleEndian\">\n  <Collection>\n",
+    );
+    for (t, f) in series {
+        if !t.is_finite() {
+            return Err(Error::NonFinite { what: "time of a .pvd entry".into(), index: 0, value: *t });
+        }
+        let rel = f.strip_prefix(base).unwrap_or(f);
+        let name = rel.display().to_string().replace('&', "&amp;").replace('"', "&quot;").replace('<', "&lt;");
+        s += &format!("    <DataSet timestep=\"{t:.9e}\" group=\"\" part=\"0\" file=\"{name}\"/>\n");
+    }
+    s += "  </Collection>\n</VTKFile>\n";
+    std::fs::write(path, s).map_err(|e| Error::Io(format!("cannot write {}: {e}", path.display())))
+}
+
+/// Reads a `.pvd` collection written by [`write_pvd`]: `(timestep, file)` per entry, files
+/// resolved against the collection's folder.
+pub fn read_pvd(path: &Path) -> Result<Vec<(f64, std::path::PathBuf)>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::Io(format!("cannot read {}: {e}", path.display())))?;
+    let base = path.parent().unwrap_or(Path::new(""));
+    let attr = |line: &str, key: &str| -> Option<String> {
+        let start = line.find(&format!("{key}=\""))? + key.len() + 2;
+        let end = start + line[start..].find('"')?;
+        Some(line[start..end].to_string())
+    };
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate().filter(|(_, l)| l.contains("<DataSet")) {
+        let bad = || Error::Parse {
+            file: path.display().to_string(),
+            line: i + 1,
+            column: 1,
+            reason: "bad DataSet entry".into(),
+        };
+        let t: f64 = attr(line, "timestep").and_then(|v| v.parse().ok()).ok_or_else(bad)?;
+        let f = attr(line, "file").ok_or_else(bad)?.replace("&lt;", "<").replace("&quot;", "\"").replace("&amp;", "&");
+        out.push((t, base.join(f)));
+    }
+    Ok(out)
+}

@@ -7,6 +7,7 @@ mod common;
 mod convergence;
 mod determinism;
 mod energy;
+mod evolve;
 mod exactness;
 mod hard_cases;
 mod neighbors;

@@ -1,0 +1,333 @@
+//! The paper's 2D Burgers experiment (METHOD §7.4, paper §5.4, Fig. 9), end to end.
+//!
+//! `∂u/∂t + Re v·∇u = Δu`, `v = (u, u)`, `u₀ = cos(2πx) cos(2πy)`, doubly periodic on `[0, 1]²`.
+//! The particles start on a lattice, self-organize to `u₀` (the field is then sampled exactly on
+//! the organized particles), and are moved by the Lagrangian model [`Burgers`] with an explicit
+//! Runge–Kutta scheme, self-organizing every `k` steps. At the end the particle values are scored
+//! against the pseudo-spectral reference ([`SpectralBurgers`]) evaluated exactly at the particle
+//! positions: max and RMS error relative to the largest reference value.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use nalgebra::Const;
+
+use super::lagrangian::{EvolveOptions, Lagrangian};
+use super::models::Burgers;
+use super::rk::Scheme;
+use super::spectral::{SpectralBurgers, SpectralSolution};
+use crate::error::{Error, Result};
+use crate::experiments::{MonitorKind, lattice_start};
+use crate::metric::LocalMetric;
+use crate::monitor::{GradientAligned, HessianMetric, Isotropic, Monitor, Resolution};
+use crate::neighbors::{NeighborList, PeriodicBox};
+use crate::observe::Observer;
+use crate::optim::{Backtracking, Lbfgs};
+use crate::organize::{OrganizeOptions, SelfOrganizer};
+use crate::particles::ParticleSet;
+use crate::space::{Matrix, Real, SpaceDim};
+
+/// The initial condition `cos(2πx) cos(2πy)`.
+pub fn u0(x: Real, y: Real) -> Real {
+    (std::f64::consts::TAU * x).cos() * (std::f64::consts::TAU * y).cos()
+}
+
+/// The parameters of the case (defaults: the paper's).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BurgersCase {
+    /// Reynolds number (100).
+    pub re: Real,
+    /// Largest spacing (0.15).
+    pub dmax: Real,
+    /// Smallest spacing (0.01).
+    pub dmin: Real,
+    /// End time (`0.126 / Re`).
+    pub t_end: Real,
+    /// The monitor.
+    pub monitor: MonitorKind,
+    /// The time integrator (RK4).
+    pub scheme: Scheme,
+    /// Self-organize every this many steps (5).
+    pub reorganize_every: usize,
+    /// Outer iterations of each self-organization after the first (40).
+    pub reorganize_outer: usize,
+    /// Lattice points per axis of the start set (40).
+    pub start_n: usize,
+    /// Reference grid points per axis (256).
+    pub reference_n: usize,
+    /// Order of the DC-PSE interpolation of each self-organization (4).
+    pub interpolation_order: usize,
+    /// Seed of every random choice (1).
+    pub seed: u64,
+}
+
+impl BurgersCase {
+    /// The paper's case with `monitor`.
+    pub fn paper(monitor: MonitorKind) -> Self {
+        BurgersCase {
+            re: 100.0,
+            dmax: 0.15,
+            dmin: 0.01,
+            t_end: 0.126 / 100.0,
+            monitor,
+            scheme: Scheme::Rk4,
+            reorganize_every: 5,
+            reorganize_outer: 40,
+            start_n: 40,
+            reference_n: 256,
+            interpolation_order: 4,
+            seed: 1,
+        }
+    }
+
+    /// The reference solution at `t_end` on `reference_n²` points.
+    pub fn reference(&self) -> Result<SpectralSolution> {
+        SpectralBurgers::new(self.reference_n, self.re)?.solve(u0, self.t_end)
+    }
+
+    /// A short label (`iso`, `aniso`, `hessian`).
+    pub fn label(&self) -> &'static str {
+        match self.monitor {
+            MonitorKind::Iso => "iso",
+            MonitorKind::Aniso(_) => "aniso",
+            MonitorKind::Hessian { .. } => "hessian",
+        }
+    }
+}
+
+/// Where a run writes what users look at.
+#[derive(Clone, Debug, Default)]
+pub struct BurgersOutput {
+    /// VTK PolyData of every `vtk_every`-th step and the last, with a `.pvd` collection.
+    pub vtk_dir: Option<PathBuf>,
+    /// Steps between VTK files (0: first and last only).
+    pub vtk_every: usize,
+    /// PNG and SVG pictures of the initial and final particles (the paper's Fig. 9).
+    pub png_dir: Option<PathBuf>,
+}
+
+/// Seconds per phase.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct BurgersTimings {
+    /// Self-organization to the initial condition.
+    pub initial_organize: Real,
+    /// Model rates over all stages (lists, stencils, application).
+    pub rates: Real,
+    /// Self-organization during the run.
+    pub reorganize: Real,
+    /// Scoring against the reference (its evaluation at the particles).
+    pub scoring: Real,
+    /// Files.
+    pub output: Real,
+    /// Everything (the reference solve excluded).
+    pub total: Real,
+}
+
+/// The result of a run.
+#[derive(Clone, Debug)]
+pub struct BurgersRun {
+    /// `iso`, `aniso` or `hessian`.
+    pub label: &'static str,
+    /// Final particle count.
+    pub n: usize,
+    /// `(t, N)` at the start and after every step.
+    pub n_history: Vec<(Real, usize)>,
+    /// Time steps.
+    pub steps: usize,
+    /// Self-organizations during the run.
+    pub reorganizations: usize,
+    /// Max error against the reference at `t_end`, relative to the largest reference value.
+    pub max_error: Real,
+    /// RMS error, same scale.
+    pub rms_error: Real,
+    /// Time per phase.
+    pub timings: BurgersTimings,
+    /// Final positions.
+    pub positions: Vec<[Real; 2]>,
+    /// Final smoothing tensors.
+    pub tensors: Vec<Matrix<2>>,
+    /// Final values.
+    pub values: Vec<Real>,
+    /// The reference at the final positions.
+    pub reference: Vec<Real>,
+    /// Files written.
+    pub files: Vec<PathBuf>,
+}
+
+/// Runs `case` and scores it against `reference` (solved for the same `re` and `t_end`).
+pub fn run<Obs: Observer>(
+    case: &BurgersCase,
+    reference: &SpectralSolution,
+    output: &BurgersOutput,
+    observer: &mut Obs,
+) -> Result<BurgersRun> {
+    if (reference.t - case.t_end).abs() > 1e-12 * case.t_end.abs().max(1.0) {
+        return Err(Error::param(
+            "reference",
+            format!("solved to t = {}, the case ends at {}", reference.t, case.t_end),
+        ));
+    }
+    if !(case.t_end > 0.0) || case.reorganize_every == 0 {
+        return Err(Error::param("case", "need t_end > 0 and reorganize_every ≥ 1"));
+    }
+    let res = Resolution::new(case.dmin, case.dmax, 2.0)?;
+    match case.monitor {
+        MonitorKind::Iso => run_with(case, Isotropic { resolution: res }, reference, output, observer),
+        MonitorKind::Aniso(cap) => run_with(case, GradientAligned::new(res, cap)?, reference, output, observer),
+        MonitorKind::Hessian { c, cap } => {
+            run_with(case, HessianMetric { resolution: res, c, max_anisotropy: cap }, reference, output, observer)
+        }
+    }
+}
+
+fn run_with<Mon: Monitor<2> + Clone, Obs: Observer>(
+    case: &BurgersCase,
+    monitor: Mon,
+    reference: &SpectralSolution,
+    output: &BurgersOutput,
+    observer: &mut Obs,
+) -> Result<BurgersRun>
+where
+    Const<2>: SpaceDim<2>,
+{
+    let t_total = Instant::now();
+    let mut timings = BurgersTimings::default();
+    let domain = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2])?;
+    let label = case.label();
+    let mut files = Vec::new();
+    for d in [&output.vtk_dir, &output.png_dir].into_iter().flatten() {
+        std::fs::create_dir_all(d).map_err(|e| Error::Io(format!("cannot create {}: {e}", d.display())))?;
+    }
+
+    // Self-organize to u₀, then sample u₀ exactly on the new particles.
+    let t = Instant::now();
+    let start = lattice_start::<2>(case.start_n, |x| u0(x[0], x[1]))?;
+    let mut opts = OrganizeOptions::new(domain);
+    opts.seed = case.seed;
+    opts.interpolation_order = case.interpolation_order;
+    let mut organizer = SelfOrganizer::new(monitor.clone(), Lbfgs::new(Backtracking::default()), opts);
+    let mut set = organizer.run(&start, "u", &mut ())?.set;
+    let exact: Vec<Real> = set.positions().iter().map(|p| u0(p[0], p[1])).collect();
+    set.set_field("u", exact)?;
+    timings.initial_organize = t.elapsed().as_secs_f64();
+
+    // Later self-organizations start from an organized set: fewer outer iterations.
+    let mut later = opts;
+    later.max_outer = case.reorganize_outer;
+    later.min_steps = later.min_steps.min(case.reorganize_outer * later.steps_per_outer / 2);
+    let reorganizer = SelfOrganizer::new(monitor, Lbfgs::new(Backtracking::default()), later);
+    let mut evolve = EvolveOptions::new(domain);
+    evolve.scheme = case.scheme;
+    evolve.reorganize_every = Some(case.reorganize_every);
+    let mut sim = Lagrangian::new(set, Burgers::new::<2>(case.re)?, reorganizer, evolve)?;
+
+    let t = Instant::now();
+    let mut series: Vec<(Real, PathBuf)> = Vec::new();
+    if let Some(dir) = &output.vtk_dir {
+        let f = dir.join(format!("burgers_{label}_00000.vtp"));
+        write_snapshot(&f, sim.set(), None)?;
+        series.push((0.0, f));
+    }
+    if let Some(dir) = &output.png_dir {
+        files.extend(picture(dir, &format!("burgers_{label}_t0"), sim.set(), "t = 0")?);
+    }
+    timings.output += t.elapsed().as_secs_f64();
+
+    let vtk_every = output.vtk_every;
+    let vtk_dir = output.vtk_dir.clone();
+    let mut out_seconds = 0.0;
+    sim.run(case.t_end, observer, |s, info| {
+        if let Some(dir) = &vtk_dir
+            && vtk_every > 0
+            && info.step % vtk_every == 0
+            && s.t() < case.t_end
+        {
+            let c = Instant::now();
+            let f = dir.join(format!("burgers_{label}_{:05}.vtp", info.step));
+            write_snapshot(&f, s.set(), None)?;
+            series.push((s.t(), f));
+            out_seconds += c.elapsed().as_secs_f64();
+        }
+        Ok(())
+    })?;
+    timings.output += out_seconds;
+    let et = sim.timings();
+    timings.rates = et.rates;
+    timings.reorganize = et.reorganize;
+    let (steps, reorganizations, n_history) = (sim.steps(), sim.reorganizations(), sim.n_history().to_vec());
+
+    // Score.
+    let t = Instant::now();
+    let mut set = sim.into_set();
+    let positions = set.positions().to_vec();
+    let values = set.field("u")?.to_vec();
+    let refv = reference.eval_many(&positions);
+    let scale = reference.max_abs();
+    let (mut max_e, mut sum2): (Real, Real) = (0.0, 0.0);
+    for (v, r) in values.iter().zip(&refv) {
+        max_e = max_e.max((v - r).abs());
+        sum2 += (v - r).powi(2);
+    }
+    let n = positions.len();
+    let (max_error, rms_error) = (max_e / scale, (sum2 / n as Real).sqrt() / scale);
+    timings.scoring = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    if let Some(dir) = &output.vtk_dir {
+        set.add_field("u_reference", refv.clone())?;
+        set.add_field("error", values.iter().zip(&refv).map(|(v, r)| v - r).collect())?;
+        let f = dir.join(format!("burgers_{label}_final.vtp"));
+        let list = NeighborList::gather(&set, 2.0, Some(&domain))?;
+        write_snapshot(&f, &set, Some(&list))?;
+        series.push((case.t_end, f));
+        let pvd = dir.join(format!("burgers_{label}.pvd"));
+        crate::io::vtk::write_pvd(&pvd, &series)?;
+        files.extend(series.into_iter().map(|(_, f)| f));
+        files.push(pvd);
+    }
+    if let Some(dir) = &output.png_dir {
+        let title = format!("t = 0.126/Re, {label}, N = {n}, max error {max_error:.2e}");
+        files.extend(picture(dir, &format!("burgers_{label}_final"), &set, &title)?);
+    }
+    timings.output += t.elapsed().as_secs_f64();
+    timings.total = t_total.elapsed().as_secs_f64();
+    Ok(BurgersRun {
+        label,
+        n,
+        n_history,
+        steps,
+        reorganizations,
+        max_error,
+        rms_error,
+        timings,
+        tensors: set.metrics().iter().map(|m| m.smoothing_tensor()).collect(),
+        positions,
+        values,
+        reference: refv,
+        files,
+    })
+}
+
+fn write_snapshot<M: LocalMetric<2>>(path: &Path, set: &ParticleSet<2, M>, list: Option<&NeighborList>) -> Result<()> {
+    crate::io::vtk::write_vtp(path, set, list)
+}
+
+#[cfg(feature = "plots")]
+fn picture<M: LocalMetric<2>>(dir: &Path, stem: &str, set: &ParticleSet<2, M>, title: &str) -> Result<Vec<PathBuf>> {
+    let tensors: Vec<Matrix<2>> = set.metrics().iter().map(|m| m.smoothing_tensor()).collect();
+    let (png, svg) = crate::io::plot::particles_2d(
+        &dir.join(stem),
+        title,
+        set.positions(),
+        set.field("u")?,
+        Some(&tensors),
+        0.5,
+        ([0.0; 2], [1.0; 2]),
+    )?;
+    Ok(vec![png, svg])
+}
+
+#[cfg(not(feature = "plots"))]
+fn picture<M: LocalMetric<2>>(_: &Path, _: &str, _: &ParticleSet<2, M>, _: &str) -> Result<Vec<PathBuf>> {
+    Err(Error::param("png", "pictures need the `plots` feature"))
+}
