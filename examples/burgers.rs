@@ -1,7 +1,8 @@
 //! The paper's 2D Burgers case (§5.4, Fig. 9; METHOD §7.4): `∂u/∂t + Re v·∇u = Δu`, `v = (u, u)`,
 //! `u₀ = cos(2πx) cos(2πy)`, doubly periodic on `[0, 1]²`, `Re = 100`, `Dmax = 0.15`,
 //! `Dmin = 0.01`, to `t = 0.126/Re`, with isotropic and anisotropic (gradient-aligned, cap 5)
-//! self-organizing particles, RK4, self-organization every 5 steps.
+//! self-organizing particles, RK4, self-organization every 5 steps; each with the monitors'
+//! corrected vicinity (the library's default for this case) and with the paper's provisional one.
 //!
 //! First the pseudo-spectral reference is checked by its own refinement study (n, 2n, 4n);
 //! then each particle run prints N, its error against the reference, and its time per phase.
@@ -20,6 +21,7 @@ use std::time::Instant;
 use aniso_particles::evolve::burgers::{self, BurgersCase, BurgersOutput, u0};
 use aniso_particles::evolve::spectral::SpectralBurgers;
 use aniso_particles::experiments::MonitorKind;
+use aniso_particles::monitor::Vicinity;
 use aniso_particles::observe::{Event, Observer};
 
 fn fail(e: impl std::fmt::Display) -> ! {
@@ -57,7 +59,12 @@ fn main() {
         .and_then(|i| args.get(i + 1))
         .and_then(|v| v.parse().ok())
         .unwrap_or(10);
-    let mut cases = [BurgersCase::paper(MonitorKind::Iso), BurgersCase::paper(MonitorKind::Aniso(5.0))];
+    let mut cases = [
+        BurgersCase::paper(MonitorKind::Iso),
+        BurgersCase::paper(MonitorKind::Aniso(5.0)),
+        BurgersCase { vicinity: Vicinity::Provisional, ..BurgersCase::paper(MonitorKind::Iso) },
+        BurgersCase { vicinity: Vicinity::Provisional, ..BurgersCase::paper(MonitorKind::Aniso(5.0)) },
+    ];
     if quick {
         for c in &mut cases {
             c.reference_n = 128;
@@ -85,20 +92,22 @@ fn main() {
 
     let mut rows = Vec::new();
     for case in &cases {
-        eprintln!("{} particles:", case.label());
-        let out = BurgersOutput { vtk_dir: Some(dir.join("vtk")), vtk_every, png_dir: Some(dir.clone()) };
+        let vicinity = if case.vicinity == Vicinity::Corrected { "corrected" } else { "paper" };
+        eprintln!("{} particles, {vicinity} vicinity:", case.label());
+        let sub = dir.join(vicinity);
+        let out = BurgersOutput { vtk_dir: Some(sub.join("vtk")), vtk_every, png_dir: Some(sub) };
         let r = burgers::run(case, &reference, &out, &mut Every10).unwrap_or_else(|e| fail(e));
-        rows.push(r);
+        rows.push((vicinity, r));
     }
     println!();
     println!(
-        "| monitor | N final | N min–max | steps | self-org. | max error | RMS error | initial org. (s) | rates (s) | re-org. (s) | total (s) |"
+        "| monitor | vicinity | N final | N min–max | steps | self-org. | max error | RMS error | initial org. (s) | rates (s) | re-org. (s) | total (s) |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
-    for r in &rows {
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for (vicinity, r) in &rows {
         let (lo, hi) = r.n_history.iter().fold((usize::MAX, 0), |(a, b), &(_, n)| (a.min(n), b.max(n)));
         println!(
-            "| {} | {} | {lo}–{hi} | {} | {} | {:.2e} | {:.2e} | {:.2} | {:.2} | {:.2} | {:.2} |",
+            "| {} | {vicinity} | {} | {lo}–{hi} | {} | {} | {:.2e} | {:.2e} | {:.2} | {:.2} | {:.2} | {:.2} |",
             r.label,
             r.n,
             r.steps,
@@ -111,17 +120,23 @@ fn main() {
             r.timings.total
         );
     }
-    let (iso, aniso) = (&rows[0], &rows[1]);
-    println!(
-        "\naniso / iso: {:.2}× the particles, {:.2}× the max error, {:.2}× the time",
-        aniso.n as f64 / iso.n as f64,
-        aniso.max_error / iso.max_error,
-        aniso.timings.total / iso.timings.total
-    );
+    println!();
+    for pair in rows.chunks(2) {
+        let ((v, iso), (_, aniso)) = (&pair[0], &pair[1]);
+        println!(
+            "{v} vicinity, aniso / iso: {:.2}× the particles, {:.2}× the max error, {:.2}× the time",
+            aniso.n as f64 / iso.n as f64,
+            aniso.max_error / iso.max_error,
+            aniso.timings.total / iso.timings.total
+        );
+    }
+    // Reorder the pairs above as (corrected iso, corrected aniso), (paper iso, paper aniso).
+    let rows: Vec<_> = rows.into_iter().map(|(_, r)| r).collect();
     let csv = dir.join("burgers.csv");
     let header: Vec<String> =
         ["aniso", "n", "steps", "max_error", "rms_error", "seconds"].iter().map(|s| s.to_string()).collect();
     let cols: Vec<Vec<f64>> = vec![
+        (0..rows.len()).map(|i| (i < 2) as u8 as f64).collect(),
         rows.iter().map(|r| (r.label == "aniso") as u8 as f64).collect(),
         rows.iter().map(|r| r.n as f64).collect(),
         rows.iter().map(|r| r.steps as f64).collect(),
@@ -130,5 +145,8 @@ fn main() {
         rows.iter().map(|r| r.timings.total).collect(),
     ];
     aniso_particles::io::csv::write(&csv, &header, &cols).unwrap_or_else(|e| fail(e));
-    println!("wrote {} and, per run, Fig. 9 pictures (PNG, SVG) and vtk/*.vtp with a .pvd collection", csv.display());
+    println!(
+        "wrote {} and, per run under corrected/ and paper/, Fig. 9 pictures (PNG, SVG) and vtk/*.vtp with a .pvd collection",
+        csv.display()
+    );
 }

@@ -58,12 +58,14 @@ const USAGE: &str = "usage:
 
   aniso-particles burgers [--re 100] [--monitor iso|aniso|hessian] [--t-end T] [--dmax 0.15]
                           [--dmin 0.01] [--max-anisotropy 5] [--c C] [--scheme rk2|rk4|euler]
-                          [--reorganize-every 5] [--reference-n 256] [--seed S]
+                          [--reorganize-every 5] [--reference-n 256] [--seed S] [--vicinity corrected|paper]
                           [--vtk-dir DIR] [--vtk-every K] [--png DIR] [--report R.json] [--progress]
 
   The paper's 2D Burgers case (du/dt + Re v.grad u = lap u, v = (u, u), u0 = cos 2pi x cos 2pi y,
   doubly periodic [0,1]^2) to --t-end (default 0.126/Re), scored against a pseudo-spectral
   reference on --reference-n^2 points.
+  --vicinity the monitors' neighbourhood rule: corrected (default; r* times the corrected
+             spacing) or paper (r* times the provisional spacing, Eq. 11)
   --vtk-dir  VTK PolyData every --vtk-every steps (default 10) and at the end, with a .pvd series
   --png      Fig. 9 pictures (PNG and SVG) of the initial and final particles
   --report   JSON with n, n_history, max_error, rms_error (relative to max |u_ref|), steps,
@@ -624,6 +626,7 @@ fn burgers(args: &[String]) -> Result<(), String> {
             "reorganize-every",
             "reference-n",
             "seed",
+            "vicinity",
             "vtk-dir",
             "vtk-every",
             "png",
@@ -661,6 +664,11 @@ fn burgers(args: &[String]) -> Result<(), String> {
     case.reorganize_every = count("reorganize-every", 5)?;
     case.reference_n = count("reference-n", 256)?;
     case.seed = count("seed", 1)? as u64;
+    case.vicinity = match o.get("vicinity").unwrap_or("corrected") {
+        "corrected" => aniso_particles::monitor::Vicinity::Corrected,
+        "paper" => aniso_particles::monitor::Vicinity::Provisional,
+        v => return Err(format!("`--vicinity` must be corrected or paper, got `{v}`")),
+    };
     let output = BurgersOutput {
         vtk_dir: o.get("vtk-dir").map(PathBuf::from),
         vtk_every: count("vtk-every", 10)?,

@@ -19,7 +19,7 @@ use super::spectral::{SpectralBurgers, SpectralSolution};
 use crate::error::{Error, Result};
 use crate::experiments::{MonitorKind, lattice_start};
 use crate::metric::LocalMetric;
-use crate::monitor::{GradientAligned, HessianMetric, Isotropic, Monitor, Resolution};
+use crate::monitor::{GradientAligned, HessianMetric, Isotropic, Monitor, Resolution, Vicinity};
 use crate::neighbors::{NeighborList, PeriodicBox};
 use crate::observe::Observer;
 use crate::optim::{Backtracking, Lbfgs};
@@ -55,6 +55,9 @@ pub struct BurgersCase {
     pub start_n: usize,
     /// Reference grid points per axis (256).
     pub reference_n: usize,
+    /// The monitors' vicinity rule ([`Vicinity::Corrected`]; the paper's is
+    /// [`Vicinity::Provisional`]).
+    pub vicinity: Vicinity,
     /// Order of the DC-PSE interpolation of each self-organization (4).
     pub interpolation_order: usize,
     /// Seed of every random choice (1).
@@ -75,6 +78,7 @@ impl BurgersCase {
             reorganize_outer: 40,
             start_n: 40,
             reference_n: 256,
+            vicinity: Vicinity::Corrected,
             interpolation_order: 4,
             seed: 1,
         }
@@ -170,7 +174,8 @@ pub fn run<Obs: Observer>(
     if !(case.t_end > 0.0) || case.reorganize_every == 0 {
         return Err(Error::param("case", "need t_end > 0 and reorganize_every ≥ 1"));
     }
-    let res = Resolution::new(case.dmin, case.dmax, 2.0)?;
+    let mut res = Resolution::new(case.dmin, case.dmax, 2.0)?;
+    res.vicinity = case.vicinity;
     match case.monitor {
         MonitorKind::Iso => run_with(case, Isotropic { resolution: res }, reference, output, observer),
         MonitorKind::Aniso(cap) => run_with(case, GradientAligned::new(res, cap)?, reference, output, observer),

@@ -67,6 +67,24 @@ pub struct Resolution {
     pub dmax: Real,
     /// Neighbourhood radius in units of spacing, `r*`.
     pub r_star: Real,
+    /// Which vicinity the neighbourhood rules (Eq. 11 and §4.1.3) take their minimum over.
+    pub vicinity: Vicinity,
+}
+
+/// The vicinity of a particle in the neighbourhood rules of the monitors (Eq. 11, §4.1.3).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Vicinity {
+    /// The paper's: `r*` times the *provisional* (pointwise) resolution `D̃_p`. Where `D̃_p` is
+    /// coarse the vicinity is wide (`2 Dmax`), so the finest resolution anywhere within `2 Dmax`
+    /// spreads over it: on the Burgers case at `t = 0.126/Re` it triples the particle demand
+    /// `∫ 1/det D` (3 003 against 968 pointwise, the paper's reported ~1 000).
+    #[default]
+    Provisional,
+    /// Self-consistent: after the paper's pass, the minimum is taken again over `r*` times the
+    /// *corrected* resolution, the reach the particle's kernel will actually have. Every particle
+    /// still has no coarser resolution than the provisional one of any particle within its
+    /// first-pass vicinity's reach of its corrected kernel.
+    Corrected,
 }
 
 impl Resolution {
@@ -81,7 +99,7 @@ impl Resolution {
         if !(r_star > 0.0 && r_star.is_finite()) {
             return Err(Error::param("r_star", format!("must be positive and finite, got {r_star}")));
         }
-        Ok(Resolution { dmin, dmax, r_star })
+        Ok(Resolution { dmin, dmax, r_star, vicinity: Vicinity::Provisional })
     }
     fn clamp(&self, h: Real) -> Real {
         h.clamp(self.dmin, self.dmax)
@@ -139,16 +157,28 @@ where
         let r = &self.resolution;
         let tilde: Vec<Iso> =
             s.gradient.iter().map(|g| Iso::new(r.spacing(Vector::<D>::from(*g).norm()))).collect::<Result<_>>()?;
-        let list = neighbourhoods(s.positions, &tilde, r.r_star, s.domain)?;
-        (0..tilde.len())
-            .map(|p| {
-                let h = list.row(p).iter().map(|&q| tilde[q as usize].h()).fold(tilde[p].h(), Real::min);
-                Iso::new(h)
-            })
-            .collect()
+        iso_neighbourhood_min(s, &tilde, r)
     }
     fn bounds(&self) -> (Real, Real) {
         (self.resolution.dmin, self.resolution.dmax)
+    }
+}
+
+/// Eq. 11 over the vicinity `r`'s rule asks for.
+fn iso_neighbourhood_min<const D: usize>(s: &FieldSample<'_, D>, tilde: &[Iso], r: &Resolution) -> Result<Vec<Iso>>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let pass = |radius: &[Iso]| -> Result<Vec<Iso>> {
+        let list = neighbourhoods(s.positions, radius, r.r_star, s.domain)?;
+        (0..tilde.len())
+            .map(|p| Iso::new(list.row(p).iter().map(|&q| tilde[q as usize].h()).fold(tilde[p].h(), Real::min)))
+            .collect()
+    };
+    let first = pass(tilde)?;
+    match r.vicinity {
+        Vicinity::Provisional => Ok(first),
+        Vicinity::Corrected => pass(&first),
     }
 }
 
@@ -247,7 +277,12 @@ where
         let grads: Vec<Vector<D>> = s.gradient.iter().map(|g| Vector::<D>::from(*g)).collect();
         // Provisional isotropic neighbourhoods for the ν_j maxima (METHOD Eq. 23).
         let iso: Vec<Iso> = grads.iter().map(|g| Iso::new(r.spacing(g.norm()))).collect::<Result<_>>()?;
-        let iso_list = neighbourhoods(s.positions, &iso, r.r_star, s.domain)?;
+        let iso_list = match r.vicinity {
+            Vicinity::Provisional => neighbourhoods(s.positions, &iso, r.r_star, s.domain)?,
+            Vicinity::Corrected => {
+                neighbourhoods(s.positions, &iso_neighbourhood_min(s, &iso, r)?, r.r_star, s.domain)?
+            }
+        };
         let tilde: Vec<Tensor<D>> = (0..grads.len())
             .map(|p| {
                 let g = grads[p];
@@ -290,11 +325,31 @@ where
                 Tensor::from_axes(dirs, lengths).map_err(|e| e.at_particle(p))
             })
             .collect::<Result<_>>()?;
-        let list = neighbourhoods(s.positions, &tilde, r.r_star, s.domain)?;
-        neighbourhood_correction(&tilde, &list, self.max_anisotropy, r)
+        corrected(s, &tilde, self.max_anisotropy, r)
     }
     fn bounds(&self) -> (Real, Real) {
         (self.resolution.dmin, self.resolution.dmax)
+    }
+}
+
+/// The neighbourhood correction over the vicinity `r`'s rule asks for.
+fn corrected<const D: usize>(
+    s: &FieldSample<'_, D>,
+    tilde: &[Tensor<D>],
+    cap: Real,
+    r: &Resolution,
+) -> Result<Vec<Tensor<D>>>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let list = neighbourhoods(s.positions, tilde, r.r_star, s.domain)?;
+    let first = neighbourhood_correction(tilde, &list, cap, r)?;
+    match r.vicinity {
+        Vicinity::Provisional => Ok(first),
+        Vicinity::Corrected => {
+            let list = neighbourhoods(s.positions, &first, r.r_star, s.domain)?;
+            neighbourhood_correction(tilde, &list, cap, r)
+        }
     }
 }
 
@@ -341,8 +396,7 @@ where
                 Tensor::from_axes(dirs, lengths).map_err(|e| e.at_particle(p))
             })
             .collect::<Result<_>>()?;
-        let list = neighbourhoods(s.positions, &tilde, r.r_star, s.domain)?;
-        neighbourhood_correction(&tilde, &list, self.max_anisotropy, r)
+        corrected(s, &tilde, self.max_anisotropy, r)
     }
     fn bounds(&self) -> (Real, Real) {
         (self.resolution.dmin, self.resolution.dmax)

@@ -57,7 +57,8 @@ pub struct OrganizeOptions<const D: usize> {
     /// Order of the DC-PSE interpolation that carries the fields from the old particles to the
     /// new (exact for polynomials of degree `interpolation_order − 1`). Order 2 suffices for
     /// smooth fields; a field with fronts a few spacings wide needs 3 or 4 (measured on the Burgers
-    /// case: the max error after six transfers fell from 14 % at order 2 to … at order 4).
+    /// case at Dmin = 0.02: the max error after six transfers fell from 16 % at order 2 to 0.40 % at
+    /// order 3 and 0.33 % at order 4).
     pub interpolation_order: usize,
     /// Most outer iterations.
     pub max_outer: usize,

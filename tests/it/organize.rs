@@ -222,3 +222,30 @@ fn bad_parameters_and_unreachable_targets() {
     assert_eq!(r.history.len(), 2);
     assert!(r.short > 0);
 }
+
+/// The corrected vicinity (a second pass of Eq. 11 over `r*` times the corrected spacing) lies
+/// between the paper's rule and the pointwise resolution: `D_paper ≤ D_corrected ≤ D̃`, and it is
+/// strictly coarser somewhere on a field with a sharp feature.
+#[test]
+fn corrected_vicinity_lies_between_the_paper_rule_and_pointwise() {
+    use aniso_particles::monitor::Vicinity;
+    let (pts, _) = sample::distorted_grid::<2>(30, 0.0, 1.0, 0.2, 3).unwrap();
+    let grad: Vec<[f64; 2]> =
+        pts.iter().map(|p| [200.0 * (p[0] - 0.5) * (-50.0 * (p[0] - 0.5).powi(2)).exp(), 0.0]).collect();
+    let vals = vec![0.0; pts.len()];
+    let s = FieldSample { positions: &pts, values: &vals, gradient: &grad, hessian: None, domain: None };
+    let mut res = Resolution::new(0.005, 0.2, 2.0).unwrap();
+    let paper = Isotropic { resolution: res }.resolution(&s).unwrap();
+    res.vicinity = Vicinity::Corrected;
+    let corr = Isotropic { resolution: res }.resolution(&s).unwrap();
+    let mut coarser = 0;
+    for ((a, b), g) in paper.iter().zip(&corr).zip(&grad) {
+        let pointwise = res.spacing(g[0].hypot(g[1]));
+        assert!(a.h() <= b.h() + 1e-15 && b.h() <= pointwise + 1e-15, "{} {} {}", a.h(), b.h(), pointwise);
+        coarser += (b.h() > a.h() * 1.01) as usize;
+    }
+    assert!(coarser > pts.len() / 10, "only {coarser} particles coarser");
+    // The anisotropic monitor accepts the rule too.
+    let t = GradientAligned::new(res, 5.0).unwrap().resolution(&s).unwrap();
+    assert_eq!(t.len(), pts.len());
+}
