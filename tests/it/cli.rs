@@ -234,3 +234,37 @@ fn organize_ridge_with_report_and_errors() {
         assert!(err.contains(expect), "{args:?}: `{err}` lacks `{expect}`");
     }
 }
+
+#[test]
+fn burgers_with_report_and_errors() {
+    let r = tmp("burgers.json");
+    let args = ["burgers", "--monitor", "iso", "--dmin", "0.04", "--reference-n", "32", "--t-end", "0.0002"];
+    let mut with_report: Vec<&str> = args.to_vec();
+    let rs = r.display().to_string();
+    with_report.extend(["--report", rs.as_str()]);
+    let (code, err) = tool(&with_report);
+    assert_eq!(code, 0, "{err}");
+    let json = std::fs::read_to_string(&r).unwrap();
+    for key in ["\"n\"", "\"n_history\"", "\"max_error\"", "\"rms_error\"", "\"timings_s\"", "\"reference\"", "\"total\""] {
+        assert!(json.contains(key), "{key} missing from {json}");
+    }
+    let max_error: f64 = json
+        .split("\"max_error\": ")
+        .nth(1)
+        .and_then(|s| s.split(',').next())
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap();
+    assert!(max_error.is_finite() && max_error < 0.05, "max error {max_error}");
+    for (bad, needle) in [
+        (vec!["burgers", "--monitor", "tensor"], "--monitor"),
+        (vec!["burgers", "--re", "-1"], "--re"),
+        (vec!["burgers", "--scheme", "rk3"], "scheme"),
+        (vec!["burgers", "--reference-n", "7"], "grid size"),
+        (vec!["burgers", "--vicinity", "far"], "--vicinity"),
+        (vec!["burgers", "--t-end", "nan"], "--t-end"),
+    ] {
+        let (code, err) = tool(&bad);
+        assert_eq!(code, 2, "{bad:?}: {err}");
+        assert!(err.contains(needle) && !err.contains("panicked"), "{bad:?}: {err}");
+    }
+}
