@@ -1,8 +1,10 @@
-//! Criterion benchmarks of the foundation: neighbour lists, stencil construction (order-2
-//! gradient) and stencil application, over D ∈ {2, 3}, N from 10⁴ to 10⁶ (3D to 3·10⁵),
-//! isotropic and anisotropic, reported as particles per second.
+//! Criterion benchmarks of the foundation: neighbour lists, stencil construction (gradient,
+//! Laplacian and Hessian at orders 1–3; the list search included, as a user pays it) and stencil
+//! application, over D ∈ {2, 3}, N from 10⁴ to 10⁶ (3D to 3·10⁵), isotropic and anisotropic,
+//! reported as particles per second.
 //!
-//! `cargo bench --bench stencils` (all), or e.g. `cargo bench --bench stencils -- "2D/iso"`.
+//! `cargo bench --bench stencils` (all), or e.g. `cargo bench --bench stencils -- "2D/iso"`,
+//! `cargo bench --bench stencils -- "laplacian/r3"`.
 
 use std::hint::black_box;
 
@@ -16,9 +18,16 @@ fn dcpse<const D: usize>() -> DcPse
 where
     Const<D>: SpaceDim<D>,
 {
-    let m = Operator::<D>::dx().basis(2, true).expect("basis").len();
-    let mut d =
-        DcPse::with_kernel(2, Kernel::with_expected_support(D, default_support(D, m)).expect("kernel")).expect("dcpse");
+    dcpse_for::<D>(2, &Operator::<D>::gradient())
+}
+
+fn dcpse_for<const D: usize>(order: usize, ops: &[Operator<D>]) -> DcPse
+where
+    Const<D>: SpaceDim<D>,
+{
+    let m = ops.iter().map(|o| o.basis(order, true).expect("basis").len()).max().unwrap_or(1);
+    let mut d = DcPse::with_kernel(order, Kernel::with_expected_support(D, default_support(D, m)).expect("kernel"))
+        .expect("dcpse");
     d.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
     d
 }
@@ -39,6 +48,18 @@ where
     g.bench_with_input(BenchmarkId::new("neighbors+stencil", n), set, |b, s| {
         b.iter(|| black_box(d.stencils(s, &ops, None).expect("stencils")))
     });
+    for order in 1..=3 {
+        for (name, family) in [
+            ("gradient", Operator::<D>::gradient()),
+            ("laplacian", vec![Operator::laplacian()]),
+            ("hessian", Operator::hessian()),
+        ] {
+            let dd = dcpse_for::<D>(order, &family);
+            g.bench_with_input(BenchmarkId::new(format!("build/{name}/r{order}"), n), set, |b, s| {
+                b.iter(|| black_box(dd.stencils(s, &family, None).expect("stencils")))
+            });
+        }
+    }
     let st = d.stencils(set, &ops, None).expect("stencils");
     let u: Vec<f64> = set.positions().iter().map(|p| p[0].sin() + p[1]).collect();
     let mut out = vec![0.0; n];

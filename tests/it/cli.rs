@@ -245,7 +245,9 @@ fn burgers_with_report_and_errors() {
     let (code, err) = tool(&with_report);
     assert_eq!(code, 0, "{err}");
     let json = std::fs::read_to_string(&r).unwrap();
-    for key in ["\"n\"", "\"n_history\"", "\"max_error\"", "\"rms_error\"", "\"timings_s\"", "\"reference\"", "\"total\""] {
+    for key in
+        ["\"n\"", "\"n_history\"", "\"max_error\"", "\"rms_error\"", "\"timings_s\"", "\"reference\"", "\"total\""]
+    {
         assert!(json.contains(key), "{key} missing from {json}");
     }
     let max_error: f64 = json
