@@ -22,11 +22,10 @@ mod support;
 
 use std::fmt::Write as _;
 use std::path::Path;
-use std::time::Instant;
 
 use aniso_particles::dcpse::SupportFallback;
 use aniso_particles::experiments::{
-    MonitorKind, TestFunction, apply_bytes, convergence_row, median, organize_ridge, triad_bandwidth,
+    MonitorKind, TestFunction, apply_bytes, convergence_row, organize_ridge, triad_bandwidth,
 };
 use aniso_particles::io::csv;
 use aniso_particles::io::plot::{Series, loglog};
@@ -48,17 +47,6 @@ impl Out {
         println!("{}", s.as_ref());
         let _ = writeln!(self.md, "{}", s.as_ref());
     }
-}
-
-fn time<T>(reps: usize, mut f: impl FnMut() -> T) -> (f64, T) {
-    let mut ts = Vec::new();
-    let mut last = None;
-    for _ in 0..reps.max(1) {
-        let t0 = Instant::now();
-        last = Some(f());
-        ts.push(t0.elapsed().as_secs_f64());
-    }
-    (median(&mut ts).unwrap_or(0.0), last.expect("reps ≥ 1"))
 }
 
 fn pool(threads: usize) -> rayon::ThreadPool {
@@ -116,16 +104,16 @@ where
 {
     let ops = Operator::<D>::gradient();
     let d = dcpse::<D>(2, &ops);
-    let (list, _) = time(reps, || NeighborList::gather(set, d.kernel.cutoff(), None).expect("list"));
-    let (all, st) = time(reps, || d.stencils(set, &ops, None).expect("stencils"));
+    let (list, _) = support::time(reps, || NeighborList::gather(set, d.kernel.cutoff(), None).expect("list"));
+    let (all, st) = support::time(reps, || d.stencils(set, &ops, None).expect("stencils"));
     let u: Vec<f64> = set.positions().iter().map(|p| p[0].sin() + p[1]).collect();
     let mut out = vec![0.0; set.len()];
-    let (apply, _) = time(reps * 5, || st.stencils[0].apply(&u, &mut out).expect("apply"));
+    let (apply, _) = support::time(reps * 5, || st.stencils[0].apply(&u, &mut out).expect("apply"));
     let pairs = NeighborList::gather(set, 2.6, None).expect("pairs").symmetrized().expect("symmetric");
     let mut e = PairEnergy::new(set.metrics(), &pairs, None, Morse::new(2.0).expect("morse"), 0.3).expect("energy");
     let x: Vec<f64> = set.positions().iter().flat_map(|p| p.iter().copied()).collect();
     let mut g = vec![0.0; x.len()];
-    let (energy, _) = time(reps, || e.value_and_gradient(&x, &mut g));
+    let (energy, _) = support::time(reps, || e.value_and_gradient(&x, &mut g));
     Phases { list, build: (all - list).max(0.0), apply, energy, apply_bytes: apply_bytes(&st.stencils[0]) }
 }
 

@@ -9,10 +9,8 @@
 
 mod support;
 
-use std::time::Instant;
-
 use aniso_particles::dcpse::SupportFallback;
-use aniso_particles::experiments::{apply_bytes, median, triad_bandwidth};
+use aniso_particles::experiments::{apply_bytes, triad_bandwidth};
 use aniso_particles::kernel::default_support;
 use aniso_particles::prelude::*;
 use nalgebra::Const;
@@ -29,17 +27,6 @@ struct Row {
     bw: f64,
 }
 
-fn time<T>(reps: usize, mut f: impl FnMut() -> T) -> (f64, T) {
-    let mut ts = Vec::new();
-    let mut last = None;
-    for _ in 0..reps {
-        let t0 = Instant::now();
-        last = Some(f());
-        ts.push(t0.elapsed().as_secs_f64());
-    }
-    (median(&mut ts).unwrap_or(0.0), last.expect("reps ≥ 1"))
-}
-
 fn case<const D: usize, M: LocalMetric<D>>(set: &ParticleSet<D, M>, metric: &'static str) -> Row
 where
     Const<D>: SpaceDim<D>,
@@ -52,13 +39,13 @@ where
     let rc = dcpse.kernel.cutoff();
     // Search alone, then search + build (with the support fallback for wall particles);
     // the build time is the difference.
-    let (t_nb, list) = time(3, || NeighborList::gather(set, rc, None).expect("list"));
-    let (t_all, st) = time(3, || dcpse.stencils(set, &ops, None).expect("stencils"));
+    let (t_nb, list) = support::time(3, || NeighborList::gather(set, rc, None).expect("list"));
+    let (t_all, st) = support::time(3, || dcpse.stencils(set, &ops, None).expect("stencils"));
     let t_st = (t_all - t_nb).max(0.0);
     let tau = std::f64::consts::TAU;
     let u: Vec<f64> = set.positions().iter().map(|p| (tau * p[0]).sin() * (tau * p[1]).cos()).collect();
     let mut out = vec![0.0; set.len()];
-    let (t_ap, _) = time(10, || st.stencils[0].apply(&u, &mut out).expect("apply"));
+    let (t_ap, _) = support::time(10, || st.stencils[0].apply(&u, &mut out).expect("apply"));
     let err = set
         .positions()
         .iter()

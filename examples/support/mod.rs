@@ -24,3 +24,15 @@ pub fn out_dir(name: &str) -> PathBuf {
 pub fn flag(name: &str) -> bool {
     std::env::args().any(|a| a == format!("--{name}"))
 }
+
+/// Runs `f` `reps` times (at least once); returns the median seconds and the last result.
+pub fn time<T>(reps: usize, mut f: impl FnMut() -> T) -> (f64, T) {
+    let mut ts = Vec::new();
+    let mut last = None;
+    for _ in 0..reps.max(1) {
+        let t0 = std::time::Instant::now();
+        last = Some(f());
+        ts.push(t0.elapsed().as_secs_f64());
+    }
+    (aniso_particles::experiments::median(&mut ts).unwrap_or(0.0), last.expect("at least one run"))
+}

@@ -18,6 +18,7 @@ use super::rk::Scheme;
 use super::spectral::{SpectralBurgers, SpectralSolution};
 use crate::error::{Error, Result};
 use crate::experiments::{MonitorKind, lattice_start};
+use crate::io::vtk::write_vtp;
 use crate::metric::LocalMetric;
 use crate::monitor::{GradientAligned, HessianMetric, Isotropic, Monitor, Resolution, Vicinity};
 use crate::neighbors::{NeighborList, PeriodicBox};
@@ -230,7 +231,7 @@ where
     let mut series: Vec<(Real, PathBuf)> = Vec::new();
     if let Some(dir) = &output.vtk_dir {
         let f = dir.join(format!("burgers_{label}_00000.vtp"));
-        write_snapshot(&f, sim.set(), None)?;
+        write_vtp(&f, sim.set(), None)?;
         series.push((0.0, f));
     }
     if let Some(dir) = &output.png_dir {
@@ -249,7 +250,7 @@ where
         {
             let c = Instant::now();
             let f = dir.join(format!("burgers_{label}_{:05}.vtp", info.step));
-            write_snapshot(&f, s.set(), None)?;
+            write_vtp(&f, s.set(), None)?;
             series.push((s.t(), f));
             out_seconds += c.elapsed().as_secs_f64();
         }
@@ -283,7 +284,7 @@ where
         set.add_field("error", values.iter().zip(&refv).map(|(v, r)| v - r).collect())?;
         let f = dir.join(format!("burgers_{label}_final.vtp"));
         let list = NeighborList::gather(&set, 2.0, Some(&domain))?;
-        write_snapshot(&f, &set, Some(&list))?;
+        write_vtp(&f, &set, Some(&list))?;
         series.push((case.t_end, f));
         let pvd = dir.join(format!("burgers_{label}.pvd"));
         crate::io::vtk::write_pvd(&pvd, &series)?;
@@ -311,10 +312,6 @@ where
         reference: refv,
         files,
     })
-}
-
-fn write_snapshot<M: LocalMetric<2>>(path: &Path, set: &ParticleSet<2, M>, list: Option<&NeighborList>) -> Result<()> {
-    crate::io::vtk::write_vtp(path, set, list)
 }
 
 #[cfg(feature = "plots")]
