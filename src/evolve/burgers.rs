@@ -28,6 +28,9 @@ use crate::organize::{OrganizeOptions, SelfOrganizer};
 use crate::particles::ParticleSet;
 use crate::space::{Matrix, Real, SpaceDim};
 
+/// The neighbourhood size `r*` of the case (METHOD §6.5); the VTK files count neighbours within it.
+const R_STAR: Real = 2.0;
+
 /// The initial condition `cos(2πx) cos(2πy)`.
 pub fn u0(x: Real, y: Real) -> Real {
     (std::f64::consts::TAU * x).cos() * (std::f64::consts::TAU * y).cos()
@@ -175,7 +178,7 @@ pub fn run<Obs: Observer>(
     if !(case.t_end > 0.0) || case.reorganize_every == 0 {
         return Err(Error::param("case", "need t_end > 0 and reorganize_every ≥ 1"));
     }
-    let mut res = Resolution::new(case.dmin, case.dmax, 2.0)?;
+    let mut res = Resolution::new(case.dmin, case.dmax, R_STAR)?;
     res.vicinity = case.vicinity;
     match case.monitor {
         MonitorKind::Iso => run_with(case, Isotropic { resolution: res }, reference, output, observer),
@@ -231,7 +234,7 @@ where
     let mut series: Vec<(Real, PathBuf)> = Vec::new();
     if let Some(dir) = &output.vtk_dir {
         let f = dir.join(format!("burgers_{label}_00000.vtp"));
-        write_vtp(&f, sim.set(), None)?;
+        write_vtp(&f, sim.set(), Some(&NeighborList::gather(sim.set(), R_STAR, Some(&domain))?))?;
         series.push((0.0, f));
     }
     if let Some(dir) = &output.png_dir {
@@ -250,7 +253,7 @@ where
         {
             let c = Instant::now();
             let f = dir.join(format!("burgers_{label}_{:05}.vtp", info.step));
-            write_vtp(&f, s.set(), None)?;
+            write_vtp(&f, s.set(), Some(&NeighborList::gather(s.set(), R_STAR, Some(&domain))?))?;
             series.push((s.t(), f));
             out_seconds += c.elapsed().as_secs_f64();
         }
@@ -283,7 +286,7 @@ where
         set.add_field("u_reference", refv.clone())?;
         set.add_field("error", values.iter().zip(&refv).map(|(v, r)| v - r).collect())?;
         let f = dir.join(format!("burgers_{label}_final.vtp"));
-        let list = NeighborList::gather(&set, 2.0, Some(&domain))?;
+        let list = NeighborList::gather(&set, R_STAR, Some(&domain))?;
         write_vtp(&f, &set, Some(&list))?;
         series.push((case.t_end, f));
         let pvd = dir.join(format!("burgers_{label}.pvd"));

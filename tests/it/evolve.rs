@@ -186,8 +186,9 @@ fn burgers_files_and_accuracy() {
     for (name, comps) in [("u", 1), ("u_reference", 1), ("error", 1), ("smoothing_tensor", 9), ("neighbors", 1)] {
         assert!(arrays.contains(&(name.to_string(), comps)), "{name} missing from {arrays:?}");
     }
-    let (n_first, _) = read_vtp_summary(&series[0].1).unwrap();
+    let (n_first, first_arrays) = read_vtp_summary(&series[0].1).unwrap();
     assert_eq!(n_first, r.n_history[0].1);
+    assert!(first_arrays.contains(&("neighbors".to_string(), 1)), "{first_arrays:?}");
     let svg = std::fs::read_to_string(dir.join("burgers_aniso_final.svg")).unwrap();
     assert_eq!(svg.matches("<circle").count(), r.n, "one mark per particle");
     let _ = std::fs::remove_dir_all(&dir);
