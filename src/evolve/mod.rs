@@ -3,6 +3,30 @@
 //! ([`lagrangian`]), built-in models ([`models`]: advection–diffusion, Burgers), an independent
 //! pseudo-spectral reference solver for the Burgers case ([`spectral`]), and the paper's Burgers
 //! experiment end to end ([`burgers`]).
+//!
+//! ```no_run
+//! use aniso_particles::evolve::{AdvectionDiffusion, EvolveOptions, Lagrangian, Scheme};
+//! use aniso_particles::monitor::{Isotropic, Resolution};
+//! use aniso_particles::optim::{Backtracking, Lbfgs};
+//! use aniso_particles::organize::{OrganizeOptions, SelfOrganizer};
+//! use aniso_particles::prelude::*;
+//!
+//! # fn main() -> aniso_particles::Result<()> {
+//! let domain = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2])?;
+//! let start = aniso_particles::experiments::lattice_start::<2>(40, |x| (6.28 * x[0]).sin())?; // field `u`
+//! let organizer = SelfOrganizer::new(
+//!     Isotropic { resolution: Resolution::new(0.02, 0.05, 2.0)? },
+//!     Lbfgs::new(Backtracking::default()),
+//!     OrganizeOptions::new(domain),
+//! );
+//! let mut options = EvolveOptions::new(domain); // RK4, stable step, self-organize every 5 steps
+//! options.scheme = Scheme::Rk4;
+//! let mut sim = Lagrangian::new(start, AdvectionDiffusion::new([1.0, 0.5], 0.01)?, organizer, options)?;
+//! sim.run(0.1, &mut aniso_particles::observe::Progress::default(), |_, _| Ok(()))?;
+//! println!("N = {} after {} steps", sim.set().len(), sim.steps());
+//! # Ok(())
+//! # }
+//! ```
 
 pub mod burgers;
 pub mod lagrangian;
