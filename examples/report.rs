@@ -341,12 +341,37 @@ fn main() {
             short_threads.push(format!("{name} ({s:.2}×)"));
         }
     }
+    // The machine's own ceiling in the same run: a compute-bound loop with no memory traffic.
+    let spin = || {
+        use rayon::prelude::*;
+        let t0 = std::time::Instant::now();
+        let v: f64 = (0..64u64)
+            .into_par_iter()
+            .map(|k| {
+                let mut x = k as f64 * 1e-3;
+                for _ in 0..400_000 {
+                    x = x.mul_add(0.999_999, 1e-7).sin();
+                }
+                x
+            })
+            .sum();
+        std::hint::black_box(v);
+        t0.elapsed().as_secs_f64()
+    };
+    let (mut c1, mut c2) = (f64::INFINITY, f64::INFINITY);
+    for _ in 0..5 {
+        c1 = c1.min(p1.install(spin));
+        c2 = c2.min(p2.install(spin));
+    }
+    o.line(format!("| compute-bound reference loop (no memory traffic) | {c1:.4} | {c2:.4} | {:.2}× |", c1 / c2));
     if short_threads.is_empty() {
         o.line("\nEvery compute phase reaches 1.7× on two threads.");
     } else {
         o.line(format!(
-            "\n**Below 1.7× on two threads:** {}. (Apply is bandwidth bound: its ceiling is the triad's own speed-up, not 2×.)",
-            short_threads.join(", ")
+            "\n**Below 1.7× on two threads:** {}. (Apply is bandwidth bound: its ceiling is the triad's own speed-up, not 2×. \
+             The reference loop's {:.2}× is what this machine gives any compute-bound code in this run.)",
+            short_threads.join(", "),
+            c1 / c2
         ));
     }
     let triad1 = pool(1).install(|| triad_bandwidth(1 << 24, 10));
@@ -401,16 +426,16 @@ fn main() {
     // 7. Self-organization, iso against aniso.
     o.line("\n## Self-organization: iso against aniso (ridge, paper Figs. 5–6)\n");
     let dmaxes: &[f64] = if quick { &[0.25, 0.14, 0.08] } else { &[0.25, 0.14, 0.08, 0.045, 0.025] };
-    o.line("| Dmax | iso N | iso error | iso s | aniso N | aniso error | aniso s |");
-    o.line("|---|---|---|---|---|---|---|");
+    o.line("| Dmax | iso N | iso error | iso s | iso outer iterations (stop) | aniso N | aniso error | aniso s | aniso outer iterations (stop) |");
+    o.line("|---|---|---|---|---|---|---|---|---|");
     let (mut iso_n, mut iso_t, mut an_n, mut an_t, mut n_dmax_iso, mut n_dmax_an) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for &dm in dmaxes {
         let i = organize_ridge(dm, MonitorKind::Iso, Lbfgs::new(Backtracking::default()), 7).expect("iso");
         let a = organize_ridge(dm, MonitorKind::Aniso(5.0), Lbfgs::new(Backtracking::default()), 7).expect("aniso");
         o.line(format!(
-            "| {dm} | {} | {:.2e} | {:.2} | {} | {:.2e} | {:.2} |",
-            i.n, i.max_error, i.seconds, a.n, a.max_error, a.seconds
+            "| {dm} | {} | {:.2e} | {:.2} | {} ({:?}) | {} | {:.2e} | {:.2} | {} ({:?}) |",
+            i.n, i.max_error, i.seconds, i.outer, i.termination, a.n, a.max_error, a.seconds, a.outer, a.termination
         ));
         iso_n.push((i.n as f64, i.max_error));
         iso_t.push((i.seconds, i.max_error));
@@ -449,6 +474,43 @@ fn main() {
             series("aniso (cap 5)", n_dmax_an),
             Series { label: "paper iso (Dmax 0.25, 0.014)".into(), points: paper_iso, reference: true },
             Series { label: "paper aniso (Dmax 0.25, 0.014)".into(), points: paper_an, reference: true },
+        ],
+    );
+
+    // Fig. 5: the cost of anisotropy against the cap, at one Dmax.
+    let dm = if quick { 0.14 } else { 0.045 };
+    o.line(format!("\n### The cost of anisotropy against its cap (Fig. 5), Dmax = {dm}\n"));
+    let iso = organize_ridge(dm, MonitorKind::Iso, Lbfgs::new(Backtracking::default()), 11).expect("iso");
+    o.line(format!(
+        "isotropic: N = {}, max error {:.2e}, {:.2} s, {} outer iterations ({:?})\n",
+        iso.n, iso.max_error, iso.seconds, iso.outer, iso.termination
+    ));
+    o.line("| cap | N aniso / iso | time aniso / iso | error aniso / iso |");
+    o.line("|---|---|---|---|");
+    let (mut rn, mut rt) = (Vec::new(), Vec::new());
+    for cap in [1.0, 1.15, 2.0, 5.0, 10.0] {
+        let a = organize_ridge(dm, MonitorKind::Aniso(cap), Lbfgs::new(Backtracking::default()), 11).expect("aniso");
+        let (n_r, t_r, e_r) = (a.n as f64 / iso.n as f64, a.seconds / iso.seconds, a.max_error / iso.max_error);
+        o.line(format!("| {cap} | {n_r:.2} | {t_r:.2} | {e_r:.2} |"));
+        rn.push((cap, n_r));
+        rt.push((cap, t_r));
+    }
+    o.line("\nThe paper (Fig. 5): time ratio 1.05 at cap 1, 1 at 1.15; at cap 5 about 0.2 of the particles and 0.33 of the time.");
+    plot(
+        &dir,
+        "anisotropy_cost",
+        "aniso / iso against the anisotropy cap (paper's points marked)",
+        "cap",
+        "ratio",
+        &[
+            series("particles", rn),
+            series("time", rt),
+            Series { label: "paper: particles".into(), points: vec![(5.0, 0.2)], reference: true },
+            Series {
+                label: "paper: time".into(),
+                points: vec![(1.0, 1.05), (1.15, 1.0), (5.0, 0.33)],
+                reference: true,
+            },
         ],
     );
 
