@@ -657,7 +657,11 @@ fn burgers(args: &[String]) -> Result<(), String> {
     };
     let mut case = BurgersCase::paper(monitor);
     case.re = re;
-    case.t_end = o.number("t-end")?.unwrap_or(0.126 / re.max(f64::MIN_POSITIVE));
+    case.t_end = match o.number("t-end")? {
+        Some(t) => t,
+        None if re > 0.0 => 0.126 / re,
+        None => return Err("`--re 0` needs `--t-end` (the default end time 0.126/Re is undefined)".into()),
+    };
     case.dmax = dmax;
     case.dmin = o.number("dmin")?.unwrap_or(0.01);
     case.scheme = Scheme::parse(o.get("scheme").unwrap_or("rk4")).map_err(|e| e.to_string())?;

@@ -264,6 +264,7 @@ fn burgers_with_report_and_errors() {
         (vec!["burgers", "--reference-n", "7"], "grid size"),
         (vec!["burgers", "--vicinity", "far"], "--vicinity"),
         (vec!["burgers", "--t-end", "nan"], "--t-end"),
+        (vec!["burgers", "--re", "0"], "--t-end"),
     ] {
         let (code, err) = tool(&bad);
         assert_eq!(code, 2, "{bad:?}: {err}");
