@@ -53,7 +53,8 @@ pub struct BurgersCase {
     pub scheme: Scheme,
     /// Self-organize every this many steps (5).
     pub reorganize_every: usize,
-    /// Outer iterations of each self-organization after the first (40).
+    /// Outer iterations of each self-organization after the first (10: measured on the paper's
+    /// case, 40 took 1.5–3× longer for the same or larger errors).
     pub reorganize_outer: usize,
     /// Lattice points per axis of the start set (40).
     pub start_n: usize,
@@ -79,7 +80,7 @@ impl BurgersCase {
             monitor,
             scheme: Scheme::Rk4,
             reorganize_every: 5,
-            reorganize_outer: 40,
+            reorganize_outer: 10,
             start_n: 40,
             reference_n: 256,
             vicinity: Vicinity::Corrected,
