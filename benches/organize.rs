@@ -18,16 +18,6 @@ use aniso_particles::prelude::*;
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use nalgebra::Const;
 
-fn sets<const D: usize>(n_axis: usize) -> (ParticleSet<D, Iso>, ParticleSet<D, Tensor<D>>)
-where
-    Const<D>: SpaceDim<D>,
-{
-    let (pts, h) = sample::distorted_grid::<D>(n_axis, 0.0, 1.0, 0.25, 1).expect("grid");
-    let iso = ParticleSet::with_uniform_metric(pts.clone(), Iso::new(h).expect("h")).expect("set");
-    let t = sample::random_tensors::<D>(pts.len(), h, 4.0, 2).expect("tensors");
-    (iso, ParticleSet::new(pts, t).expect("set"))
-}
-
 fn energy_and_minimizers<const D: usize, M: LocalMetric<D>>(c: &mut Criterion, label: &str, set: &ParticleSet<D, M>)
 where
     Const<D>: SpaceDim<D>,
@@ -99,12 +89,12 @@ fn outer_iteration(c: &mut Criterion) {
 fn benches(c: &mut Criterion) {
     // 2 500 particles: the size at which dense BFGS is also measured.
     for n_axis in [50, 100, 316, 1000] {
-        let (i, a) = sets::<2>(n_axis);
+        let (i, a) = sample::benchmark_sets::<2>(n_axis).expect("sets");
         energy_and_minimizers(c, "iso", &i);
         energy_and_minimizers(c, "aniso", &a);
     }
     for n_axis in [22, 46, 67] {
-        let (i, a) = sets::<3>(n_axis);
+        let (i, a) = sample::benchmark_sets::<3>(n_axis).expect("sets");
         energy_and_minimizers(c, "iso", &i);
         energy_and_minimizers(c, "aniso", &a);
     }

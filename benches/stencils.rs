@@ -9,7 +9,6 @@
 use std::hint::black_box;
 
 use aniso_particles::dcpse::SupportFallback;
-use aniso_particles::kernel::default_support;
 use aniso_particles::prelude::*;
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use nalgebra::Const;
@@ -25,9 +24,7 @@ fn dcpse_for<const D: usize>(order: usize, ops: &[Operator<D>]) -> DcPse
 where
     Const<D>: SpaceDim<D>,
 {
-    let m = ops.iter().map(|o| o.basis(order, true).expect("basis").len()).max().unwrap_or(1);
-    let mut d = DcPse::with_kernel(order, Kernel::with_expected_support(D, default_support(D, m)).expect("kernel"))
-        .expect("dcpse");
+    let mut d = DcPse::for_operators(order, ops).expect("dcpse");
     d.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
     d
 }
@@ -74,11 +71,9 @@ where
     Const<D>: SpaceDim<D>,
 {
     for &n_axis in sizes {
-        let (pts, h) = sample::distorted_grid::<D>(n_axis, 0.0, 1.0, 0.25, 1).expect("grid");
-        let iso = ParticleSet::with_uniform_metric(pts.clone(), Iso::new(h).expect("h")).expect("set");
+        let (iso, aniso) = sample::benchmark_sets::<D>(n_axis).expect("sets");
         bench_set(c, "iso", &iso);
-        let t = sample::random_tensors::<D>(pts.len(), h, 4.0, 2).expect("tensors");
-        bench_set(c, "aniso", &ParticleSet::new(pts, t).expect("set"));
+        bench_set(c, "aniso", &aniso);
     }
 }
 

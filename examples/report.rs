@@ -29,7 +29,6 @@ use aniso_particles::experiments::{
 };
 use aniso_particles::io::csv;
 use aniso_particles::io::plot::{Series, loglog};
-use aniso_particles::kernel::default_support;
 use aniso_particles::optim::{
     Backtracking, Bfgs, Lbfgs, Minimizer, NonlinearCg, Objective, SteepestDescent, StrongWolfe,
 };
@@ -81,9 +80,7 @@ fn dcpse<const D: usize>(order: usize, ops: &[Operator<D>]) -> DcPse
 where
     Const<D>: SpaceDim<D>,
 {
-    let m = ops.iter().map(|o| o.basis(order, true).expect("basis").len()).max().unwrap_or(1);
-    let mut d = DcPse::with_kernel(order, Kernel::with_expected_support(D, default_support(D, m)).expect("kernel"))
-        .expect("dcpse");
+    let mut d = DcPse::for_operators(order, ops).expect("dcpse");
     d.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
     d
 }
@@ -115,16 +112,6 @@ where
     let mut g = vec![0.0; x.len()];
     let (energy, _) = support::time(reps, || e.value_and_gradient(&x, &mut g));
     Phases { list, build: (all - list).max(0.0), apply, energy, apply_bytes: apply_bytes(&st.stencils[0]) }
-}
-
-fn grid_sets<const D: usize>(n_axis: usize) -> (ParticleSet<D, Iso>, ParticleSet<D, Tensor<D>>)
-where
-    Const<D>: SpaceDim<D>,
-{
-    let (pts, h) = sample::distorted_grid::<D>(n_axis, 0.0, 1.0, 0.25, 1).expect("grid");
-    let iso = ParticleSet::with_uniform_metric(pts.clone(), Iso::new(h).expect("h")).expect("set");
-    let t = sample::random_tensors::<D>(pts.len(), h, 4.0, 2).expect("tensors");
-    (iso, ParticleSet::new(pts, t).expect("set"))
 }
 
 fn plot(dir: &Path, stem: &str, title: &str, x: &str, y: &str, series: &[Series]) {
@@ -219,11 +206,11 @@ fn main() {
         let mut pts: [Vec<(f64, f64)>; 4] = Default::default();
         for &na in sizes {
             let (n, p) = if dim == 2 {
-                let (i, a) = grid_sets::<2>(na);
+                let (i, a) = sample::benchmark_sets::<2>(na).expect("sets");
                 let reps = if i.len() > 300_000 { 1 } else { 3 };
                 (i.len(), if aniso { phases(&a, reps) } else { phases(&i, reps) })
             } else {
-                let (i, a) = grid_sets::<3>(na);
+                let (i, a) = sample::benchmark_sets::<3>(na).expect("sets");
                 let reps = if i.len() > 100_000 { 1 } else { 3 };
                 (i.len(), if aniso { phases(&a, reps) } else { phases(&i, reps) })
             };
@@ -302,7 +289,7 @@ fn main() {
     // 4. Threads.
     o.line("\n## 1 against 2 threads\n");
     let na = if quick { 178 } else { 316 };
-    let (_, a2) = grid_sets::<2>(na);
+    let (_, a2) = sample::benchmark_sets::<2>(na).expect("sets");
     // Alternate 1 and 2 threads over 5 rounds and keep each phase's best time: the machine is
     // shared and noisy, and the best of several runs is the least disturbed one.
     let (p1, p2) = (pool(1), pool(2));

@@ -11,7 +11,6 @@ mod support;
 
 use aniso_particles::dcpse::SupportFallback;
 use aniso_particles::experiments::{apply_bytes, triad_bandwidth};
-use aniso_particles::kernel::default_support;
 use aniso_particles::prelude::*;
 use nalgebra::Const;
 
@@ -32,9 +31,7 @@ where
     Const<D>: SpaceDim<D>,
 {
     let ops = Operator::<D>::gradient();
-    let m = ops[0].basis(2, true).expect("basis").len();
-    let mut dcpse =
-        DcPse::with_kernel(2, Kernel::with_expected_support(D, default_support(D, m)).expect("kernel")).expect("dcpse");
+    let mut dcpse = DcPse::for_operators(2, &ops).expect("dcpse");
     dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
     let rc = dcpse.kernel.cutoff();
     // Search alone, then search + build (with the support fallback for wall particles);

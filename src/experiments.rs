@@ -15,7 +15,7 @@ use nalgebra::Const;
 
 use crate::dcpse::{DcPse, Operator, SupportFallback};
 use crate::error::Result;
-use crate::kernel::{Kernel, default_support};
+use crate::kernel::Kernel;
 use crate::metric::{Iso, LocalMetric};
 use crate::particles::ParticleSet;
 use crate::sample;
@@ -117,8 +117,7 @@ where
     Const<D>: SpaceDim<D>,
 {
     let ops = [Operator::dx(), Operator::dxx()];
-    let m = ops[1].basis(order, true)?.len();
-    let mut dcpse = DcPse::with_kernel(order, Kernel::with_expected_support(D, default_support(D, m))?)?;
+    let mut dcpse = DcPse::for_operators(order, &ops)?;
     dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 20 };
     let vals: Vec<(Real, Real, Real)> = set.positions().iter().map(|x| function.eval(x)).collect();
     let u: Vec<Real> = vals.iter().map(|v| v.0).collect();

@@ -132,3 +132,20 @@ where
         })
         .collect()
 }
+
+/// The benchmark pair used by the report and the criterion benches: a distorted grid of `n_axis`
+/// points per axis on `[0, 1]^D` (distortion 0.25 of the spacing `h`, seed 1), once with the
+/// isotropic metric `h` and once with random tensors of anisotropy up to 4 (seed 2).
+pub fn benchmark_sets<const D: usize>(
+    n_axis: usize,
+) -> Result<(crate::particles::ParticleSet<D, crate::metric::Iso>, crate::particles::ParticleSet<D, Tensor<D>>)>
+where
+    Const<D>: SpaceDim<D>,
+{
+    use crate::metric::Iso;
+    use crate::particles::ParticleSet;
+    let (pts, h) = distorted_grid::<D>(n_axis, 0.0, 1.0, 0.25, 1)?;
+    let iso = ParticleSet::with_uniform_metric(pts.clone(), Iso::new(h)?)?;
+    let t = random_tensors::<D>(pts.len(), h, 4.0, 2)?;
+    Ok((iso, ParticleSet::new(pts, t)?))
+}

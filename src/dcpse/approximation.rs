@@ -24,7 +24,7 @@ use super::operator::{CompiledOperator, Operator};
 use super::qr;
 use super::stencil::{Diagnostics, Stencil, StencilSet};
 use crate::error::{Error, Result, check_len};
-use crate::kernel::{Gaussian, Kernel, Window};
+use crate::kernel::{Gaussian, Kernel, Window, default_support};
 use crate::metric::LocalMetric;
 use crate::neighbors::{AutoSearch, NeighborList, PeriodicBox, Rule};
 use crate::particles::ParticleSet;
@@ -79,6 +79,18 @@ impl DcPse<Gaussian> {
     /// Order `r` with a Gaussian kernel of cut-off `r_c`.
     pub fn new(order: usize, cutoff: Real) -> Result<Self> {
         DcPse::with_kernel(order, Kernel::gaussian(cutoff)?)
+    }
+
+    /// Order `r` for the operators `ops`: a Gaussian kernel whose cut-off encloses about
+    /// [`default_support`]`(D, m)` particles, `m` the largest basis of `ops` at this order
+    /// (METHOD §6.5). The fallback is [`SupportFallback::Fail`]; set it as needed.
+    pub fn for_operators<const D: usize>(order: usize, ops: &[Operator<D>]) -> Result<Self>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let m = ops.iter().map(|o| o.basis(order, true).map(|b| b.len())).collect::<Result<Vec<_>>>()?;
+        let m = m.into_iter().max().ok_or_else(|| Error::param("operators", "no operator requested"))?;
+        DcPse::with_kernel(order, Kernel::with_expected_support(D, default_support(D, m))?)
     }
 }
 

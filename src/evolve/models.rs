@@ -16,7 +16,6 @@ use nalgebra::Const;
 use super::lagrangian::{LagrangianModel, RateInfo, check_rate_lengths};
 use crate::dcpse::{DcPse, Operator, Stencil, SupportFallback};
 use crate::error::{Error, Result};
-use crate::kernel::{Kernel, default_support};
 use crate::metric::LocalMetric;
 use crate::neighbors::PeriodicBox;
 use crate::particles::ParticleSet;
@@ -28,8 +27,7 @@ pub fn laplacian_method<const D: usize>(order: usize) -> Result<DcPse>
 where
     Const<D>: SpaceDim<D>,
 {
-    let m = Operator::<D>::laplacian().basis(order, true)?.len();
-    let mut d = DcPse::with_kernel(order, Kernel::with_expected_support(D, default_support(D, m))?)?;
+    let mut d = DcPse::for_operators(order, &[Operator::<D>::laplacian()])?;
     d.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 20 };
     Ok(d)
 }

@@ -32,7 +32,7 @@ use super::adapt::{insertion_candidates, needed_neighbors, removal_mask};
 use super::potential::{Morse, PairEnergy};
 use crate::dcpse::{DcPse, Operator, SupportFallback};
 use crate::error::{Error, Result, check_len};
-use crate::kernel::{Kernel, default_support};
+use crate::kernel::Kernel;
 use crate::metric::LocalMetric;
 use crate::monitor::{FieldSample, Monitor};
 use crate::neighbors::{NeighborList, PeriodicBox};
@@ -240,14 +240,7 @@ where
         if needs_h {
             ops.extend(Operator::<D>::hessian());
         }
-        let m_max = ops
-            .iter()
-            .map(|op| op.basis(o.order, true).map(|b| b.len()))
-            .collect::<Result<Vec<_>>>()?
-            .into_iter()
-            .max()
-            .unwrap_or(1);
-        let mut dcpse = DcPse::with_kernel(o.order, Kernel::with_expected_support(D, default_support(D, m_max))?)?;
+        let mut dcpse = DcPse::for_operators(o.order, &ops)?;
         dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 20 };
         let st = dcpse.stencils(start, &ops, periodic)?;
         let d = st.apply_all(u)?;
