@@ -278,7 +278,10 @@ where
         }
         let domain = self.options.domain;
         let periodic = domain.periodic().iter().any(|&p| p).then_some(domain);
-        let metrics = self.set.metrics().to_vec();
+        let metrics = self.set.metrics();
+        // One stage set, built once: the stages only move its particles (the metrics travel with
+        // them and are frozen within the step).
+        let mut stage = ParticleSet::new(self.set.positions().to_vec(), metrics.to_vec())?;
         let model = &mut self.model;
         // Written by the stages, read between them.
         let widened_max = Cell::new(0usize);
@@ -287,7 +290,7 @@ where
         let mut f = |_t: Real, y: &[Real], dy: &mut [Real]| -> Result<()> {
             let clock = Instant::now();
             let pos: Vec<[Real; D]> = (0..n).map(|p| domain.wrap(std::array::from_fn(|k| y[p * D + k]))).collect();
-            let stage = ParticleSet::new(pos, metrics.clone())?;
+            stage.set_positions(pos)?;
             let fields: Vec<&[Real]> = (0..nf).map(|i| &y[n * D + i * n..n * D + (i + 1) * n]).collect();
             let (vel, rates) = dy.split_at_mut(n * D);
             let info = model.rates(&stage, &fields, periodic.as_ref(), vel, rates)?;
