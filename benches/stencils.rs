@@ -1,14 +1,17 @@
-//! Criterion benchmarks of the foundation: neighbour lists, stencil construction (gradient,
-//! Laplacian and Hessian at orders 1–3; the list search included, as a user pays it) and stencil
-//! application, over D ∈ {2, 3}, N from 10⁴ to 10⁶ (3D to 3·10⁵), isotropic and anisotropic,
-//! reported as particles per second.
+//! Criterion benchmarks of the foundation: neighbour lists (supports by count against the radius
+//! search at the same mean support), stencil construction (gradient, Laplacian and Hessian at
+//! orders 1–3; the support search included, as a user pays it) and stencil application, over
+//! D ∈ {2, 3}, N from 10⁴ to 10⁶ (3D to 3·10⁵), isotropic and anisotropic, reported as particles
+//! per second.
 //!
 //! `cargo bench --bench stencils` (all), or e.g. `cargo bench --bench stencils -- "2D/iso"`,
-//! `cargo bench --bench stencils -- "laplacian/r3"`.
+//! `cargo bench --bench stencils -- "laplacian/r3"`, `cargo bench --bench stencils -- supports`.
 
 use std::hint::black_box;
 
-use aniso_particles::dcpse::SupportFallback;
+use aniso_particles::dcpse::{Support, SupportFallback};
+use aniso_particles::kernel::default_count;
+use aniso_particles::neighbors::CountRule;
 use aniso_particles::prelude::*;
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use nalgebra::Const;
@@ -24,7 +27,8 @@ fn dcpse_for<const D: usize>(order: usize, ops: &[Operator<D>]) -> DcPse
 where
     Const<D>: SpaceDim<D>,
 {
-    let mut d = DcPse::for_operators(order, ops).expect("dcpse");
+    let _ = ops;
+    let mut d = DcPse::new(order).expect("dcpse");
     d.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
     d
 }
@@ -39,8 +43,24 @@ where
     let mut g = c.benchmark_group(format!("{D}D/{label}"));
     g.throughput(Throughput::Elements(n as u64));
     g.sample_size(10);
-    g.bench_with_input(BenchmarkId::new("neighbors", n), set, |b, s| {
-        b.iter(|| black_box(NeighborList::gather(s, d.kernel.cutoff(), None).expect("list")))
+    // Supports by count (the default) against the radius search at the same N and the same mean
+    // support: the radius that encloses, on average, as many neighbours as the count rule gives.
+    let m = Operator::<D>::dx().basis(2, true).expect("basis").len();
+    let rule = CountRule { k: default_count(D, m), tie: Support::TIE };
+    let counted = NeighborList::by_count(set, rule, None).expect("count");
+    let mean = counted.list.support_stats().mean;
+    let omega = <Const<D> as SpaceDim<D>>::UNIT_BALL_VOLUME;
+    let cutoff = (mean / omega).powf(1.0 / D as f64);
+    let radius_mean = NeighborList::gather(set, cutoff, None).expect("list").support_stats().mean;
+    eprintln!(
+        "{D}D/{label} N = {n}: count k = {} (mean {mean:.1}), radius {cutoff:.3} (mean {radius_mean:.1})",
+        rule.k
+    );
+    g.bench_with_input(BenchmarkId::new("supports/count", n), set, |b, s| {
+        b.iter(|| black_box(NeighborList::by_count(s, rule, None).expect("count")))
+    });
+    g.bench_with_input(BenchmarkId::new("supports/radius", n), set, |b, s| {
+        b.iter(|| black_box(NeighborList::gather(s, cutoff, None).expect("list")))
     });
     g.bench_with_input(BenchmarkId::new("neighbors+stencil", n), set, |b, s| {
         b.iter(|| black_box(d.stencils(s, &ops, None).expect("stencils")))

@@ -162,7 +162,7 @@ fn main() {
                         let l = NeighborList::symmetric(&set, cutoff, pb).map_err(|e| e.to_string())?;
                         return Ok(l.is_symmetric());
                     }
-                    let mut d = DcPse::new(order, cutoff).map_err(|e| e.to_string())?;
+                    let mut d = DcPse::with_radius(order, cutoff).map_err(|e| e.to_string())?;
                     if widen {
                         d.fallback = if order > 1 && i % 3 == 0 {
                             SupportFallback::WidenThenLower { factor: 1.5, max_rounds: 2, min_order: 1 }

@@ -80,7 +80,8 @@ fn dcpse<const D: usize>(order: usize, ops: &[Operator<D>]) -> DcPse
 where
     Const<D>: SpaceDim<D>,
 {
-    let mut d = DcPse::for_operators(order, ops).expect("dcpse");
+    let _ = ops;
+    let mut d = DcPse::new(order).expect("dcpse");
     d.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
     d
 }
@@ -101,7 +102,8 @@ where
 {
     let ops = Operator::<D>::gradient();
     let d = dcpse::<D>(2, &ops);
-    let (list, _) = support::time(reps, || NeighborList::gather(set, d.kernel.cutoff(), None).expect("list"));
+    let grad = Operator::<D>::gradient();
+    let (list, _) = support::time(reps, || d.supports(set, &grad, None).expect("supports"));
     let (all, st) = support::time(reps, || d.stencils(set, &ops, None).expect("stencils"));
     let u: Vec<f64> = set.positions().iter().map(|p| p[0].sin() + p[1]).collect();
     let mut out = vec![0.0; set.len()];

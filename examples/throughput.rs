@@ -31,12 +31,10 @@ where
     Const<D>: SpaceDim<D>,
 {
     let ops = Operator::<D>::gradient();
-    let mut dcpse = DcPse::for_operators(2, &ops).expect("dcpse");
+    let mut dcpse = DcPse::new(2).expect("dcpse");
     dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
-    let rc = dcpse.kernel.cutoff();
-    // Search alone, then search + build (with the support fallback for wall particles);
-    // the build time is the difference.
-    let (t_nb, list) = support::time(3, || NeighborList::gather(set, rc, None).expect("list"));
+    // Search alone (supports by count), then search + build; the build time is the difference.
+    let (t_nb, list) = support::time(3, || dcpse.supports(set, &ops, None).expect("supports").list);
     let (t_all, st) = support::time(3, || dcpse.stencils(set, &ops, None).expect("stencils"));
     let t_st = (t_all - t_nb).max(0.0);
     let tau = std::f64::consts::TAU;

@@ -117,7 +117,7 @@ where
     Const<D>: SpaceDim<D>,
 {
     let ops = [Operator::dx(), Operator::dxx()];
-    let mut dcpse = DcPse::for_operators(order, &ops)?;
+    let mut dcpse = DcPse::new(order)?;
     dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 20 };
     let vals: Vec<(Real, Real, Real)> = set.positions().iter().map(|x| function.eval(x)).collect();
     let u: Vec<Real> = vals.iter().map(|v| v.0).collect();
@@ -153,6 +153,18 @@ pub fn rel_errors(approx: &[Real], exact: &[Real], rows: &[usize]) -> (Real, Rea
     let erms = (rows.iter().map(|&i| (approx[i] - exact[i]).powi(2)).sum::<Real>() / n).sqrt();
     let xrms = (rows.iter().map(|&i| exact[i].powi(2)).sum::<Real>() / n).sqrt().max(Real::MIN_POSITIVE);
     (emax / xmax, erms / xrms)
+}
+
+/// The `q`-quantile of `|approx − exact|` over `rows`, relative to `max |exact|` there.
+pub fn rel_quantile(approx: &[Real], exact: &[Real], rows: &[usize], q: Real) -> Real {
+    let mut e: Vec<Real> = rows.iter().map(|&i| (approx[i] - exact[i]).abs()).collect();
+    if e.is_empty() {
+        return 0.0;
+    }
+    let xmax = rows.iter().map(|&i| exact[i].abs()).fold(0.0, Real::max).max(Real::MIN_POSITIVE);
+    let k = ((q * e.len() as Real) as usize).min(e.len() - 1);
+    let (_, v, _) = e.select_nth_unstable_by(k, |a, b| a.total_cmp(b));
+    *v / xmax
 }
 
 /// Observed rate between two rows: `log(e₀/e₁) / log(h₀/h₁)`.
@@ -416,4 +428,182 @@ pub fn count_at_error(runs: &[(Real, usize)], e: Real) -> Option<Real> {
     let (a, b) = (pts[i - 1], pts[i]);
     let t = (le - a.0) / (b.0 - a.0);
     Some((a.1 + t * (b.1 - a.1)).exp())
+}
+
+/// The smooth test field of the cloud studies, `u = sin(3x + 0.3) cos(2y − 0.2) [cos(1.5z + 0.1)]`,
+/// with `[u, ∂x u, ∂xx u, Δu]`.
+pub fn cloud_field<const D: usize>(x: &[Real; D]) -> [Real; 4] {
+    let (a, b) = (3.0 * x[0] + 0.3, 2.0 * x[1] - 0.2);
+    let (c, cz) = if D == 3 { ((1.5 * x[2] + 0.1).cos(), 2.25) } else { (1.0, 0.0) };
+    let u = a.sin() * b.cos() * c;
+    [u, 3.0 * a.cos() * b.cos() * c, -9.0 * u, -(9.0 + 4.0 + cz) * u]
+}
+
+/// One resolution of a cloud study: relative errors of `[∂x, ∂xx, Δ]` (max and RMS, over the
+/// interior and over every particle), the mean spacing, the fill distances and the support sizes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CloudLevel {
+    /// Particles.
+    pub n: usize,
+    /// Mean spacing `(|Ω| / N)^{1/D}`.
+    pub h: Real,
+    /// Fill distance of the interior and of the whole sampled region.
+    pub fill: [Real; 2],
+    /// Relative max errors over the interior.
+    pub max_interior: [Real; 3],
+    /// Relative max errors over every particle.
+    pub max_all: [Real; 3],
+    /// Relative RMS errors over the interior.
+    pub rms_interior: [Real; 3],
+    /// Relative RMS errors over every particle.
+    pub rms_all: [Real; 3],
+    /// The 99th percentile of the relative errors over the interior and over every particle: a
+    /// tail measure whose expectation does not grow with the number of particles sampled (the max
+    /// over N particles does, by extreme-value statistics, wherever the per-particle error
+    /// constants vary at random: random points, random tensors).
+    pub p99: [[Real; 3]; 2],
+    /// Smallest and largest support of the build.
+    pub support: (usize, usize),
+    /// Particles whose support a fallback had to grow.
+    pub widened: usize,
+    /// Seconds of support search, stencil build and application.
+    pub seconds: Real,
+}
+
+/// The observed orders of a cloud study: the least-squares slope of the max error against the
+/// fill distance and of the RMS error against the mean spacing, each over the interior and over
+/// every particle, for `[∂x, ∂xx, Δ]`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CloudSlopes {
+    /// Max error against the interior fill distance.
+    pub max_interior: [Real; 3],
+    /// Max error against the fill distance of the whole region.
+    pub max_all: [Real; 3],
+    /// RMS error against the mean spacing, interior.
+    pub rms_interior: [Real; 3],
+    /// RMS error against the mean spacing, every particle.
+    pub rms_all: [Real; 3],
+    /// The 99th percentile against the mean spacing, interior and every particle.
+    pub p99: [[Real; 3]; 2],
+}
+
+impl CloudSlopes {
+    /// The kinds in the order max interior, max all, RMS interior, RMS all, p99 interior, p99 all.
+    pub fn kinds(&self) -> [[Real; 3]; 6] {
+        [self.max_interior, self.max_all, self.rms_interior, self.rms_all, self.p99[0], self.p99[1]]
+    }
+    /// The smallest slope of all kinds and operators.
+    pub fn worst(&self) -> Real {
+        self.kinds().iter().flatten().cloned().fold(Real::INFINITY, Real::min)
+    }
+}
+
+/// The least-squares slope of `log y` against `log x`.
+pub fn loglog_slope(x: &[Real], y: &[Real]) -> Real {
+    let n = x.len() as Real;
+    let (lx, ly): (Vec<Real>, Vec<Real>) = x.iter().zip(y).map(|(a, b)| (a.ln(), b.max(1e-300).ln())).unzip();
+    let (mx, my) = (lx.iter().sum::<Real>() / n, ly.iter().sum::<Real>() / n);
+    let sxy: Real = lx.iter().zip(&ly).map(|(a, b)| (a - mx) * (b - my)).sum();
+    let sxx: Real = lx.iter().map(|a| (a - mx).powi(2)).sum();
+    sxy / sxx
+}
+
+impl CloudSlopes {
+    /// The slopes over a refinement.
+    pub fn of(levels: &[CloudLevel]) -> Self {
+        let h: Vec<Real> = levels.iter().map(|l| l.h).collect();
+        let fi: Vec<Real> = levels.iter().map(|l| l.fill[0]).collect();
+        let fa: Vec<Real> = levels.iter().map(|l| l.fill[1]).collect();
+        let of = |x: &[Real], f: &dyn Fn(&CloudLevel) -> [Real; 3]| -> [Real; 3] {
+            std::array::from_fn(|j| loglog_slope(x, &levels.iter().map(|l| f(l)[j]).collect::<Vec<_>>()))
+        };
+        CloudSlopes {
+            max_interior: of(&fi, &|l| l.max_interior),
+            max_all: of(&fa, &|l| l.max_all),
+            rms_interior: of(&h, &|l| l.rms_interior),
+            rms_all: of(&h, &|l| l.rms_all),
+            p99: [of(&h, &|l| l.p99[0]), of(&h, &|l| l.p99[1])],
+        }
+    }
+}
+
+/// One resolution of a cloud study: about `n` points of `cloud` (seeded), isotropic or with the
+/// paper's random tensors (lengths in `[h/1.5, 1.5h]`), `∂x` built on its own supports and
+/// `(∂xx, Δ)` on theirs by `method(m)`, a DC-PSE method for a largest basis of `m` monomials.
+pub fn cloud_level<const D: usize>(
+    cloud: sample::Cloud,
+    n: usize,
+    aniso: bool,
+    order: usize,
+    seed: u64,
+    method: &dyn Fn(usize) -> Result<DcPse>,
+) -> Result<CloudLevel>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let (pts, h) = cloud.points::<D>(n, seed)?;
+    if aniso {
+        let t = sample::paper_tensors::<D>(pts.len(), h, seed.wrapping_add(1))?;
+        cloud_level_on(cloud, &ParticleSet::new(pts, t)?, h, order, method)
+    } else {
+        cloud_level_on(cloud, &ParticleSet::with_uniform_metric(pts, Iso::new(h)?)?, h, order, method)
+    }
+}
+
+fn cloud_level_on<const D: usize, M: LocalMetric<D>>(
+    cloud: sample::Cloud,
+    set: &ParticleSet<D, M>,
+    h: Real,
+    order: usize,
+    method: &dyn Fn(usize) -> Result<DcPse>,
+) -> Result<CloudLevel>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let vals: Vec<[Real; 4]> = set.positions().iter().map(cloud_field::<D>).collect();
+    let u: Vec<Real> = vals.iter().map(|v| v[0]).collect();
+    let all: Vec<usize> = (0..set.len()).collect();
+    let interior: Vec<usize> = all.iter().copied().filter(|&i| cloud.interior(&set.positions()[i])).collect();
+    let mut lvl = CloudLevel {
+        n: set.len(),
+        h,
+        fill: [0.0; 2],
+        max_interior: [0.0; 3],
+        max_all: [0.0; 3],
+        rms_interior: [0.0; 3],
+        rms_all: [0.0; 3],
+        p99: [[0.0; 3]; 2],
+        support: (usize::MAX, 0),
+        widened: 0,
+        seconds: 0.0,
+    };
+    let t0 = Instant::now();
+    for (first, ops) in [(0usize, vec![Operator::dx()]), (1, vec![Operator::dxx(), Operator::laplacian()])] {
+        let m = ops.iter().map(|o| o.basis(order, true).map(|b| b.len())).collect::<Result<Vec<_>>>()?;
+        let d = method(m.into_iter().max().unwrap_or(1))?;
+        let st = d.stencils(set, &ops, None)?;
+        let s = st.diagnostics.summary(0).support;
+        lvl.support = (lvl.support.0.min(s.min), lvl.support.1.max(s.max));
+        lvl.widened += st.diagnostics.widened.len();
+        for (j, stencil) in st.stencils.iter().enumerate() {
+            let col = first + j;
+            let exact: Vec<Real> = vals.iter().map(|v| v[1 + col]).collect();
+            let got = stencil.apply_vec(&u)?;
+            (lvl.max_interior[col], lvl.rms_interior[col]) = rel_errors(&got, &exact, &interior);
+            (lvl.max_all[col], lvl.rms_all[col]) = rel_errors(&got, &exact, &all);
+            lvl.p99[0][col] = rel_quantile(&got, &exact, &interior, 0.99);
+            lvl.p99[1][col] = rel_quantile(&got, &exact, &all, 0.99);
+        }
+    }
+    lvl.seconds = t0.elapsed().as_secs_f64();
+    let vol: Real = {
+        let (lo, hi) = cloud.bounds::<D>();
+        (0..D).map(|k| hi[k] - lo[k]).product::<Real>() * if cloud == sample::Cloud::Clusters { 0.8 } else { 1.0 }
+    };
+    let probe = 0.3 * (vol / set.len() as Real).powf(1.0 / D as Real);
+    lvl.fill = [
+        cloud.fill_distance(set.positions(), |x| cloud.interior(x), probe, 3)?,
+        cloud.fill_distance(set.positions(), |_| true, probe, 4)?,
+    ];
+    Ok(lvl)
 }

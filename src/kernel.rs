@@ -75,8 +75,29 @@ impl<W: Window> Kernel<W> {
     }
 }
 
-/// The default target neighbour count used to choose a cut-off for a basis of `m` monomials in
-/// `dim` dimensions: `max(2.5 m, 12)` in 2D, `max(2.5 m, 24)` in 3D.
+/// The cut-off `r_c` of the default kernel, in kernel widths at the support's edge (METHOD §8):
+/// the Gaussian window `exp(−|z|²)` weighs the farthest neighbour of a support by
+/// `exp(−r_c²)`.
+pub const DEFAULT_CUTOFF: Real = 2.0;
+
+/// The safety factor of count-based supports: a basis of `m` monomials gets
+/// `⌈COUNT_FACTOR · m⌉` neighbours (see [`default_count`]).
+pub const COUNT_FACTOR: Real = 2.0;
+
+/// The margin of count-based supports: a basis of `m` monomials gets
+/// `⌈COUNT_FACTOR · m⌉ + COUNT_MARGIN` neighbours (see [`default_count`]).
+pub const COUNT_MARGIN: usize = 0;
+
+/// The default neighbour count of a support by count for a basis of `m` monomials in `dim`
+/// dimensions: `⌈COUNT_FACTOR · m⌉ + COUNT_MARGIN` (METHOD §8).
+pub fn default_count(dim: usize, basis_size: usize) -> usize {
+    let _ = dim;
+    (COUNT_FACTOR * basis_size as Real).ceil() as usize + COUNT_MARGIN
+}
+
+/// The target neighbour count of the radius rule for a basis of `m` monomials in `dim`
+/// dimensions: `max(2.5 m, 12)` in 2D, `max(2.5 m, 24)` in 3D; with
+/// [`Kernel::with_expected_support`] it sets a cut-off for metrics about one spacing long.
 pub fn default_support(dim: usize, basis_size: usize) -> Real {
     let floor = if dim == 2 { 12.0 } else { 24.0 };
     (2.5 * basis_size as Real).max(floor)

@@ -24,36 +24,86 @@ use super::operator::{CompiledOperator, Operator};
 use super::qr;
 use super::stencil::{Diagnostics, Stencil, StencilSet};
 use crate::error::{Error, Result, check_len};
-use crate::kernel::{Gaussian, Kernel, Window, default_support};
+use crate::kernel::{DEFAULT_CUTOFF, Gaussian, Kernel, Window, default_count};
 use crate::metric::LocalMetric;
-use crate::neighbors::{AutoSearch, NeighborList, PeriodicBox, Rule};
+use crate::neighbors::{AutoSearch, CountRule, CountedList, NeighborList, PeriodicBox, Rule};
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim, Vector};
 
 const BUILD_CHUNK: usize = 128;
 
-/// The DC-PSE method of order `r` with a kernel (window and cut-off).
+/// The DC-PSE method of order `r`: a kernel (window and cut-off), a support rule, a condition
+/// bound and a fallback policy.
+///
+/// The default ([`DcPse::new`]) chooses every particle's support by count in its own metric
+/// (METHOD §8, [`Support::Count`]) and scales its kernel so that the window's cut-off sits on the
+/// support's edge: it works on any point cloud (corners, clusters, strips, random points) with
+/// no spacing to supply. [`Support::Radius`] is the fixed-radius rule `|G_p dx| < r_c` with the
+/// particle's metric as the kernel width.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct DcPse<W: Window = Gaussian> {
     /// Order of accuracy `r ≥ 1`.
     pub order: usize,
-    /// Window and cut-off.
+    /// Window and cut-off `r_c`: the window is evaluated at `r_c · |z| / R_p`, `R_p` the support
+    /// radius, so `r_c` is the support's edge in kernel widths.
     pub kernel: Kernel<W>,
+    /// How each particle's support is chosen.
+    pub support: Support,
     /// A particle whose condition estimate exceeds this is reported as rank deficient.
     pub max_condition: Real,
-    /// What [`DcPse::stencils`] does for a particle with too few neighbours.
+    /// What [`DcPse::stencils`] does for a particle whose support cannot determine its stencil.
     pub fallback: SupportFallback,
 }
 
-/// The policy for particles whose neighbourhood is too small for the basis.
+/// How a particle's support (the neighbours its stencil uses) is chosen.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Support {
+    /// By count, in the particle's own metric (METHOD §8): the `neighbors` nearest others
+    /// (measured by `|G_p (x_q − x_p)|`) and every near-tie within a relative `tie`. The metric
+    /// gives the support its shape (axes and their ratios); the count gives its size.
+    /// `neighbors: None` takes [`default_count`] for the largest basis of the operators.
+    Count {
+        /// Neighbours per support (`None`: [`default_count`]).
+        neighbors: Option<usize>,
+        /// Relative tie margin `δ` (the support reaches `(1 + δ) ρ_k`).
+        tie: Real,
+    },
+    /// The radius rule: `q` is a neighbour of `p` iff `|G_p (x_p − x_q)| < r_c`, with `r_c` the
+    /// kernel's cut-off; the metric sets both the support and the kernel width.
+    Radius,
+}
+
+impl Support {
+    /// The default tie margin of count-based supports.
+    pub const TIE: Real = 0.02;
+    /// The default: by count, [`default_count`] neighbours, tie margin [`Support::TIE`].
+    pub const fn count() -> Self {
+        Support::Count { neighbors: None, tie: Self::TIE }
+    }
+    /// By count with `k` neighbours.
+    pub const fn neighbors(k: usize) -> Self {
+        Support::Count { neighbors: Some(k), tie: Self::TIE }
+    }
+}
+
+impl Default for Support {
+    fn default() -> Self {
+        Support::count()
+    }
+}
+
+/// The policy for particles whose support cannot determine their stencil (too few neighbours in
+/// the radius rule; neighbours in a degenerate position in either rule).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum SupportFallback {
-    /// Fail with [`Error::TooFewNeighbors`] naming the particle (the default).
+    /// Fail with the particle's error ([`Error::TooFewNeighbors`], [`Error::RankDeficient`]).
     Fail,
-    /// Opt-in: scale the metric of every particle with fewer than `m + 2` neighbours (`m` the
-    /// largest basis size, METHOD §6.5) by `factor` and search again, up to `max_rounds` times;
-    /// then fail. The widened particles and their factors are reported in
-    /// [`Diagnostics::widened`]; the caller's particle set is not changed.
+    /// Opt-in: grow the support of every failing particle by `factor` (the radius in the radius
+    /// rule; the neighbour count in the count rule) and build again, up to `max_rounds` times;
+    /// then fail. In the radius rule a particle with fewer than `m + 2` neighbours (`m` the largest
+    /// basis size, METHOD §6.5) is widened before its first build. The widened particles and
+    /// their factors are reported in [`Diagnostics::widened`]; the caller's particles are not
+    /// changed.
     Widen {
         /// Growth factor per round (> 1).
         factor: Real,
@@ -62,9 +112,9 @@ pub enum SupportFallback {
     },
     /// Opt-in: widen as [`SupportFallback::Widen`]; a particle whose system is still short or
     /// rank deficient after `max_rounds` gets the stencil of the next lower order on its widened
-    /// neighbourhood, down to `min_order`; then the call fails with the error of the lowest
-    /// particle left. The particles and the order each got are reported in
-    /// [`Diagnostics::lowered`]: their weights are accurate to `O(h^order)` only.
+    /// support, down to `min_order`; then the call fails with the error of the lowest particle
+    /// left. The particles and the order each got are reported in [`Diagnostics::lowered`]: their
+    /// weights are accurate to `O(h^order)` only.
     WidenThenLower {
         /// Growth factor per round (> 1).
         factor: Real,
@@ -75,50 +125,108 @@ pub enum SupportFallback {
     },
 }
 
+/// Whether stencils are built within one set (difference form, with a diagonal) or from a
+/// source set to target points (sum form, rectangular).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Form {
+    WithinSet,
+    Cross,
+}
+
+/// What the assembly does with a particle whose system it cannot solve.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum OnFailure {
+    /// Return the error of the lowest such particle.
+    Stop,
+    /// Leave its row zero and report it.
+    Collect,
+}
+
+/// The targets of an assembly: positions and metrics, and their indices in the set when they are
+/// a subset of it (errors name those).
+struct Targets<'a, const D: usize, M> {
+    positions: &'a [[Real; D]],
+    metrics: &'a [M],
+    ids: Option<&'a [usize]>,
+}
+
+/// Every particle's support: the list and the radius `R_p` (in `p`'s reference units) on which
+/// its kernel's cut-off sits.
+struct Supports {
+    list: Arc<NeighborList>,
+    radius: Vec<Real>,
+}
+
 impl DcPse<Gaussian> {
-    /// Order `r` with a Gaussian kernel of cut-off `r_c`.
-    pub fn new(order: usize, cutoff: Real) -> Result<Self> {
-        DcPse::with_kernel(order, Kernel::gaussian(cutoff)?)
+    /// Order `r` with the defaults: a Gaussian window with cut-off [`DEFAULT_CUTOFF`] kernel
+    /// widths at the support's edge, supports by count ([`Support::count`]), no fallback.
+    pub fn new(order: usize) -> Result<Self> {
+        let mut d = DcPse::with_kernel(order, Kernel::gaussian(DEFAULT_CUTOFF)?)?;
+        d.support = Support::count();
+        Ok(d)
     }
 
-    /// Order `r` for the operators `ops`: a Gaussian kernel whose cut-off encloses about
-    /// [`default_support`]`(D, m)` particles, `m` the largest basis of `ops` at this order
-    /// (METHOD §6.5). The fallback is [`SupportFallback::Fail`]; set it as needed.
-    pub fn for_operators<const D: usize>(order: usize, ops: &[Operator<D>]) -> Result<Self>
-    where
-        Const<D>: SpaceDim<D>,
-    {
-        let m = ops.iter().map(|o| o.basis(order, true).map(|b| b.len())).collect::<Result<Vec<_>>>()?;
-        let m = m.into_iter().max().ok_or_else(|| Error::param("operators", "no operator requested"))?;
-        DcPse::with_kernel(order, Kernel::with_expected_support(D, default_support(D, m))?)
+    /// Order `r` with the radius rule: neighbours within `cutoff` in each particle's metric,
+    /// Gaussian window.
+    pub fn with_radius(order: usize, cutoff: Real) -> Result<Self> {
+        DcPse::with_kernel(order, Kernel::gaussian(cutoff)?)
     }
 }
 
 impl<W: Window> DcPse<W> {
-    /// Order `r` with the given kernel.
+    /// Order `r` with the given kernel and the radius rule ([`Support::Radius`]); set
+    /// [`DcPse::support`] for supports by count.
     pub fn with_kernel(order: usize, kernel: Kernel<W>) -> Result<Self> {
         if order == 0 || order > 8 {
             return Err(Error::param("order", format!("must be between 1 and 8, got {order}")));
         }
-        Ok(DcPse { order, kernel, max_condition: 1e10, fallback: SupportFallback::Fail })
+        Ok(DcPse { order, kernel, support: Support::Radius, max_condition: 1e10, fallback: SupportFallback::Fail })
     }
 
-    /// Builds the gather neighbour list with the kernel's cut-off and the stencils of `ops`.
-    pub fn stencils<const D: usize, M: LocalMetric<D>>(
-        &self,
-        set: &ParticleSet<D, M>,
-        ops: &[Operator<D>],
-        periodic: Option<&PeriodicBox<D>>,
-    ) -> Result<StencilSet>
+    /// The same method with another support rule.
+    pub fn with_support(mut self, support: Support) -> Self {
+        self.support = support;
+        self
+    }
+
+    /// The largest basis size of `ops` at this order (within one set or across two).
+    fn largest_basis<const D: usize>(&self, ops: &[Operator<D>], form: Form) -> Result<usize>
     where
         Const<D>: SpaceDim<D>,
     {
-        let rc = self.kernel.cutoff();
-        let (factor, max_rounds, min_order) = match self.fallback {
-            SupportFallback::Fail => {
-                let list = Arc::new(NeighborList::gather(set, rc, periodic)?);
-                return self.stencils_on(set, list, ops, periodic);
+        if ops.is_empty() {
+            return Err(Error::param("operators", "no operator requested"));
+        }
+        let mut m = 0;
+        for o in ops {
+            m = m.max(o.basis(self.order, form == Form::WithinSet)?.len());
+        }
+        Ok(m)
+    }
+
+    /// The neighbour count of count-based supports for a largest basis of `m` monomials.
+    fn count_rule<const D: usize>(&self, m: usize) -> Result<Option<CountRule>>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        match self.support {
+            Support::Radius => Ok(None),
+            Support::Count { neighbors, tie } => {
+                let k = neighbors.unwrap_or_else(|| default_count(D, m));
+                if k < m {
+                    return Err(Error::param(
+                        "neighbors",
+                        format!("a support of {k} neighbours cannot determine a basis of {m} monomials"),
+                    ));
+                }
+                Ok(Some(CountRule { k, tie }))
             }
+        }
+    }
+
+    fn fallback_params(&self) -> Result<Option<(Real, usize, usize)>> {
+        let (factor, max_rounds, min_order) = match self.fallback {
+            SupportFallback::Fail => return Ok(None),
             SupportFallback::Widen { factor, max_rounds } => (factor, max_rounds, self.order),
             SupportFallback::WidenThenLower { factor, max_rounds, min_order } => {
                 if min_order == 0 || min_order > self.order {
@@ -133,87 +241,201 @@ impl<W: Window> DcPse<W> {
         if !(factor > 1.0 && factor.is_finite()) {
             return Err(Error::param("fallback factor", format!("must exceed 1, got {factor}")));
         }
-        let need = ops
-            .iter()
-            .map(|o| o.basis(self.order, true).map(|b| b.len()))
-            .collect::<Result<Vec<_>>>()?
-            .into_iter()
-            .max()
-            .unwrap_or(0)
-            + 2;
-        // Search once; then re-query only the particles that are short, with a growing metric.
-        let tree = AutoSearch::for_queries(set.positions(), set.metrics(), rc)?;
-        let mut list = NeighborList::within_set(&tree, set, rc, periodic, Rule::Gather)?;
-        let mut metrics = set.metrics().to_vec();
-        let mut scale = vec![1.0; set.len()];
-        let reachable = need.min(set.len().saturating_sub(1));
-        let mut short: Vec<usize> = (0..list.len()).filter(|&p| list.row(p).len() < reachable).collect();
-        for _ in 0..max_rounds {
-            if short.is_empty() {
-                break;
+        Ok(Some((factor, max_rounds, min_order)))
+    }
+
+    /// The supports [`DcPse::stencils`] builds `ops` on (before any fallback grows some): every
+    /// particle's neighbour list and the radius `R_p` (in its reference units) on which its
+    /// kernel's cut-off sits. A stage of its own, for users who need only the neighbourhoods.
+    pub fn supports<const D: usize, M: LocalMetric<D>>(
+        &self,
+        set: &ParticleSet<D, M>,
+        ops: &[Operator<D>],
+        periodic: Option<&PeriodicBox<D>>,
+    ) -> Result<CountedList>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let m = self.largest_basis(ops, Form::WithinSet)?;
+        match self.count_rule::<D>(m)? {
+            None => {
+                let rc = self.kernel.cutoff();
+                let list = NeighborList::gather(set, rc, periodic)?;
+                Ok(CountedList { radius: vec![rc; list.len()], list })
             }
-            let grown: Vec<M> = short.iter().map(|&p| metrics[p].scaled(factor)).collect();
-            let rows = NeighborList::gather_subset(&tree, set, &short, &grown, rc, periodic)?;
-            list = list.with_rows_replaced(&short, &rows)?;
-            for (&p, m) in short.iter().zip(grown) {
-                metrics[p] = m;
-                scale[p] *= factor;
-            }
-            short.retain(|&p| list.row(p).len() < reachable);
+            Some(rule) => NeighborList::by_count(set, rule, periodic),
         }
-        // Particles whose moment system is still rank deficient (collinear or coplanar
-        // neighbours) are widened too, round by round; what remains fails with its error.
-        let mut rounds = 0;
-        let lowering = min_order < self.order;
-        let (mut out, mut left) = loop {
-            let last = rounds >= max_rounds;
-            let (st, failed) = self.assemble(
-                set.positions(),
-                &metrics,
-                set.positions(),
-                Arc::new(list.clone()),
-                ops,
-                true,
-                periodic,
-                !last || lowering,
-            )?;
-            if failed.is_empty() || last {
-                break (st, failed);
+    }
+
+    /// Builds every particle's support by the support rule, and the stencils of `ops`.
+    pub fn stencils<const D: usize, M: LocalMetric<D>>(
+        &self,
+        set: &ParticleSet<D, M>,
+        ops: &[Operator<D>],
+        periodic: Option<&PeriodicBox<D>>,
+    ) -> Result<StencilSet>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let m = self.largest_basis(ops, Form::WithinSet)?;
+        let rule = self.count_rule::<D>(m)?;
+        let fallback = self.fallback_params()?;
+        let rc = self.kernel.cutoff();
+        let n = set.len();
+        // The search structure is built once; widening re-queries only the particles it grows.
+        enum Search<const D: usize> {
+            Radius(AutoSearch<D>),
+            Count(AutoSearch<D>, CountRule),
+        }
+        let search = match rule {
+            None => Search::Radius(AutoSearch::for_queries(set.positions(), set.metrics(), rc)?),
+            Some(mut r) => {
+                // Fewer than k others in the whole set: with a fallback, take them all.
+                if fallback.is_some() && n > m && r.k > n - 1 {
+                    r.k = n - 1;
+                }
+                let s = AutoSearch::for_count(set.positions(), set.metrics(), |i| set.positions()[i], r.k)?;
+                Search::Count(s, r)
             }
-            let grown: Vec<M> = failed.iter().map(|&p| metrics[p].scaled(factor)).collect();
-            let rows = NeighborList::gather_subset(&tree, set, &failed, &grown, rc, periodic)?;
-            list = list.with_rows_replaced(&failed, &rows)?;
-            for (&p, m) in failed.iter().zip(grown) {
-                metrics[p] = m;
+        };
+        let mut sup = match &search {
+            Search::Radius(s) => {
+                let list = NeighborList::within_set(s, set, rc, periodic, Rule::Gather)?;
+                Supports { list: Arc::new(list), radius: vec![rc; n] }
+            }
+            Search::Count(s, r) => {
+                let c = NeighborList::by_count_with(s, set, *r, periodic)?;
+                Supports { list: Arc::new(c.list), radius: c.radius }
+            }
+        };
+        let all = Targets { positions: set.positions(), metrics: set.metrics(), ids: None };
+        let Some((factor, max_rounds, min_order)) = fallback else {
+            return Ok(self.assemble(&all, &sup, set.positions(), ops, Form::WithinSet, periodic, OnFailure::Stop)?.0);
+        };
+        // Grows the supports of `ids` (sorted) by `factor`: the radius, or the neighbour count.
+        let mut scale = vec![1.0; n];
+        let grow = |sup: &mut Supports, ids: &[usize], scale: &mut [Real]| -> Result<()> {
+            let mut rows = vec![Vec::new(); ids.len()];
+            let mut radii = vec![0.0; ids.len()];
+            match &search {
+                Search::Radius(s) => {
+                    let grown: Vec<M> = ids.iter().map(|&p| set.metrics()[p].scaled(scale[p] * factor)).collect();
+                    rows = NeighborList::gather_subset(s, set, ids, &grown, rc, periodic)?;
+                    // A metric scaled by f with cut-off r_c is the metric with radius f r_c.
+                    for (i, &p) in ids.iter().enumerate() {
+                        radii[i] = rc * scale[p] * factor;
+                    }
+                }
+                Search::Count(s, r) => {
+                    // One search per distinct count (ids that entered the fallback in different
+                    // rounds have grown by different factors).
+                    let mut groups: Vec<(usize, Vec<usize>)> = Vec::new();
+                    for (i, &p) in ids.iter().enumerate() {
+                        let k = ((r.k as Real * scale[p] * factor).ceil() as usize).clamp(r.k, n - 1);
+                        match groups.iter_mut().find(|g| g.0 == k) {
+                            Some(g) => g.1.push(i),
+                            None => groups.push((k, vec![i])),
+                        }
+                    }
+                    for (k, members) in groups {
+                        let sub: Vec<usize> = members.iter().map(|&i| ids[i]).collect();
+                        let mets: Vec<M> = sub.iter().map(|&p| set.metrics()[p]).collect();
+                        let c =
+                            NeighborList::by_count_subset(s, set, &sub, &mets, CountRule { k, tie: r.tie }, periodic)?;
+                        for (j, &i) in members.iter().enumerate() {
+                            rows[i] = c.list.row(j).to_vec();
+                            radii[i] = c.radius[j];
+                        }
+                    }
+                }
+            }
+            sup.list = Arc::new(sup.list.with_rows_replaced(ids, &rows)?);
+            for (i, &p) in ids.iter().enumerate() {
+                sup.radius[p] = radii[i];
                 scale[p] *= factor;
             }
-            rounds += 1;
+            Ok(())
         };
-        // Lower the order of what is left, one order at a time, on the widened neighbourhoods.
+        // In the radius rule, particles short of m + 2 neighbours are widened before the build.
+        if matches!(search, Search::Radius(_)) {
+            let reachable = (m + 2).min(n.saturating_sub(1));
+            for _ in 0..max_rounds {
+                let short: Vec<usize> = (0..n).filter(|&p| sup.list.row(p).len() < reachable).collect();
+                if short.is_empty() {
+                    break;
+                }
+                grow(&mut sup, &short, &mut scale)?;
+            }
+        }
+        // Build; grow what failed and build those rows again, round by round; then lower their
+        // order one step at a time on the grown supports.
+        let (mut out, mut left) =
+            self.assemble(&all, &sup, set.positions(), ops, Form::WithinSet, periodic, OnFailure::Collect)?;
         let mut order = self.order;
+        let mut round = 0;
         while !left.is_empty() {
-            order -= 1;
-            let last = order == min_order;
-            let lower = DcPse { order, ..*self };
-            let rows: Vec<Vec<u32>> = left.iter().map(|&p| list.row(p).to_vec()).collect();
-            let sub_list = Arc::new(NeighborList::from_rows(&rows, set.len())?);
-            let targets: Vec<[Real; D]> = left.iter().map(|&p| set.positions()[p]).collect();
-            let sub_metrics: Vec<M> = left.iter().map(|&p| metrics[p]).collect();
-            let (st, failed) = lower
-                .assemble(&targets, &sub_metrics, set.positions(), sub_list, ops, true, periodic, !last)
-                .map_err(|e| e.renumber(&left))?;
-            out.splice_rows(&left, &st, &failed);
-            out.diagnostics.lowered.extend(
-                left.iter().enumerate().filter(|(i, _)| failed.binary_search(i).is_err()).map(|(_, &p)| (p, order)),
-            );
+            if round < max_rounds {
+                round += 1;
+                grow(&mut sup, &left, &mut scale)?;
+            } else if order > min_order {
+                order -= 1;
+            } else {
+                // Nothing left to try: the error of the lowest particle left.
+                let ids = [left[0]];
+                let one = Supports {
+                    list: Arc::new(NeighborList::from_rows(&[sup.list.row(ids[0]).to_vec()], n)?),
+                    radius: vec![sup.radius[ids[0]]],
+                };
+                let t = Targets {
+                    positions: &[set.positions()[ids[0]]],
+                    metrics: &[set.metrics()[ids[0]]],
+                    ids: Some(&ids),
+                };
+                DcPse { order, ..*self }.assemble(
+                    &t,
+                    &one,
+                    set.positions(),
+                    ops,
+                    Form::WithinSet,
+                    periodic,
+                    OnFailure::Stop,
+                )?;
+                return Err(Error::param("fallback", format!("particle {}: no stencil after widening", ids[0])));
+            }
+            let rows: Vec<Vec<u32>> = left.iter().map(|&p| sup.list.row(p).to_vec()).collect();
+            let sub = Supports {
+                list: Arc::new(NeighborList::from_rows(&rows, n)?),
+                radius: left.iter().map(|&p| sup.radius[p]).collect(),
+            };
+            let positions: Vec<[Real; D]> = left.iter().map(|&p| set.positions()[p]).collect();
+            let metrics: Vec<M> = left.iter().map(|&p| set.metrics()[p]).collect();
+            let t = Targets { positions: &positions, metrics: &metrics, ids: Some(&left) };
+            let (st, failed) = DcPse { order, ..*self }.assemble(
+                &t,
+                &sub,
+                set.positions(),
+                ops,
+                Form::WithinSet,
+                periodic,
+                OnFailure::Collect,
+            )?;
+            out = out.merged(Arc::clone(&sup.list), &left, &st, &failed);
+            if order < self.order {
+                out.diagnostics.lowered.extend(
+                    left.iter().enumerate().filter(|(i, _)| failed.binary_search(i).is_err()).map(|(_, &p)| (p, order)),
+                );
+            }
             left = failed.iter().map(|&i| left[i]).collect();
         }
         out.diagnostics.lowered.sort_unstable();
         out.diagnostics.widened = scale.iter().enumerate().filter(|(_, s)| **s > 1.0).map(|(p, s)| (p, *s)).collect();
+        out.diagnostics.radius = sup.radius;
         Ok(out)
     }
 
-    /// Stencils of `ops` within one set on a given neighbour list (one row per particle).
+    /// Stencils of `ops` within one set on a given neighbour list (one row per particle). In the
+    /// radius rule the kernel is the metric's; with supports by count each row's kernel is scaled
+    /// to the row: `R_p = (1 + δ) max_q |G_p (x_p − x_q)|`.
     pub fn stencils_on<const D: usize, M: LocalMetric<D>>(
         &self,
         set: &ParticleSet<D, M>,
@@ -226,12 +448,52 @@ impl<W: Window> DcPse<W> {
     {
         check_len("neighbour list rows", set.len(), list.len())?;
         check_len("neighbour list sources", set.len(), list.n_sources())?;
-        Ok(self.assemble(set.positions(), set.metrics(), set.positions(), list, ops, true, periodic, false)?.0)
+        let radius = self.row_radii(set.positions(), set.metrics(), set.positions(), &list, periodic);
+        let sup = Supports { list, radius };
+        let t = Targets { positions: set.positions(), metrics: set.metrics(), ids: None };
+        let mut st = self.assemble(&t, &sup, set.positions(), ops, Form::WithinSet, periodic, OnFailure::Stop)?.0;
+        st.diagnostics.radius = sup.radius;
+        Ok(st)
+    }
+
+    /// The kernel radius of every row of a given list: `r_c` in the radius rule, the row's
+    /// farthest reference distance (times `1 + δ`) with supports by count.
+    fn row_radii<const D: usize, M: LocalMetric<D>>(
+        &self,
+        targets: &[[Real; D]],
+        metrics: &[M],
+        sources: &[[Real; D]],
+        list: &NeighborList,
+        periodic: Option<&PeriodicBox<D>>,
+    ) -> Vec<Real>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        match self.support {
+            Support::Radius => vec![self.kernel.cutoff(); list.len()],
+            Support::Count { tie, .. } => (0..list.len())
+                .map(|p| {
+                    let far = list
+                        .row(p)
+                        .iter()
+                        .map(|&q| {
+                            let mut dx: [Real; D] = std::array::from_fn(|k| targets[p][k] - sources[q as usize][k]);
+                            if let Some(b) = periodic {
+                                dx = b.min_image(dx);
+                            }
+                            metrics[p].to_reference(&Vector::<D>::from(dx)).norm()
+                        })
+                        .fold(0.0, Real::max);
+                    if far > 0.0 { far * (1.0 + tie) } else { 1.0 }
+                })
+                .collect(),
+        }
     }
 
     /// Rectangular stencils evaluating `ops` at target points (with their own metrics) from the
     /// values on `sources`; with [`Operator::interpolation`] this is DC-PSE interpolation
-    /// (METHOD §4.4). Builds the cross-set list with the kernel's cut-off.
+    /// (METHOD §4.4). The supports follow the support rule (by count: the nearest sources in each
+    /// target's metric).
     pub fn cross_stencils<const D: usize, M: LocalMetric<D>>(
         &self,
         targets: &[[Real; D]],
@@ -243,11 +505,26 @@ impl<W: Window> DcPse<W> {
     where
         Const<D>: SpaceDim<D>,
     {
-        let list = Arc::new(NeighborList::cross(targets, target_metrics, sources, self.kernel.cutoff(), periodic)?);
-        self.cross_stencils_on(targets, target_metrics, sources, list, ops, periodic)
+        check_len("target metrics", targets.len(), target_metrics.len())?;
+        let m = self.largest_basis(ops, Form::Cross)?;
+        let sup = match self.count_rule::<D>(m)? {
+            None => {
+                let rc = self.kernel.cutoff();
+                let list = NeighborList::cross(targets, target_metrics, sources, rc, periodic)?;
+                Supports { radius: vec![rc; list.len()], list: Arc::new(list) }
+            }
+            Some(rule) => {
+                let c = NeighborList::cross_by_count(targets, target_metrics, sources, rule, periodic)?;
+                Supports { list: Arc::new(c.list), radius: c.radius }
+            }
+        };
+        let t = Targets { positions: targets, metrics: target_metrics, ids: None };
+        let mut st = self.assemble(&t, &sup, sources, ops, Form::Cross, periodic, OnFailure::Stop)?.0;
+        st.diagnostics.radius = sup.radius;
+        Ok(st)
     }
 
-    /// Rectangular stencils on a given cross-set list.
+    /// Rectangular stencils on a given cross-set list (kernel radii as in [`DcPse::stencils_on`]).
     pub fn cross_stencils_on<const D: usize, M: LocalMetric<D>>(
         &self,
         targets: &[[Real; D]],
@@ -263,19 +540,27 @@ impl<W: Window> DcPse<W> {
         check_len("target metrics", targets.len(), target_metrics.len())?;
         check_len("neighbour list rows", targets.len(), list.len())?;
         check_len("neighbour list sources", sources.len(), list.n_sources())?;
-        Ok(self.assemble(targets, target_metrics, sources, list, ops, false, periodic, false)?.0)
+        let radius = self.row_radii(targets, target_metrics, sources, &list, periodic);
+        let sup = Supports { list, radius };
+        let t = Targets { positions: targets, metrics: target_metrics, ids: None };
+        let mut st = self.assemble(&t, &sup, sources, ops, Form::Cross, periodic, OnFailure::Stop)?.0;
+        st.diagnostics.radius = sup.radius;
+        Ok(st)
     }
 
+    /// Builds the stencils of `ops` for `targets` on their supports. Returns the stencil set and,
+    /// with [`OnFailure::Collect`], the (local, sorted) indices of the targets whose system could
+    /// not be solved (their rows are zero).
+    #[allow(clippy::too_many_arguments)]
     fn assemble<const D: usize, M: LocalMetric<D>>(
         &self,
-        targets: &[[Real; D]],
-        metrics: &[M],
+        targets: &Targets<'_, D, M>,
+        sup: &Supports,
         sources: &[[Real; D]],
-        list: Arc<NeighborList>,
         ops: &[Operator<D>],
-        within_set: bool,
+        form: Form,
         periodic: Option<&PeriodicBox<D>>,
-        collect_failures: bool,
+        on_failure: OnFailure,
     ) -> Result<(StencilSet, Vec<usize>)>
     where
         Const<D>: SpaceDim<D>,
@@ -286,6 +571,8 @@ impl<W: Window> DcPse<W> {
         if self.max_condition.is_nan() || self.max_condition <= 1.0 {
             return Err(Error::param("max_condition", format!("must exceed 1, got {}", self.max_condition)));
         }
+        let within_set = form == Form::WithinSet;
+        let collect_failures = on_failure == OnFailure::Collect;
         // One basis per distinct degree; the operators of a degree share its factorization.
         let mut degrees: Vec<usize> = ops.iter().map(|o| o.degree()).collect();
         degrees.sort_unstable();
@@ -301,7 +588,12 @@ impl<W: Window> DcPse<W> {
         }
         let basis_sizes: Vec<usize> = groups.iter().map(|g| g.0.len()).collect();
         let m_max = basis_sizes.iter().copied().max().unwrap_or(0);
+        let Targets { positions: targets, metrics, ids } = *targets;
+        let global = |p: usize| ids.map_or(p, |ids| ids[p]);
+        let list = &sup.list;
         let n = targets.len();
+        check_len("supports", n, list.len())?;
+        check_len("support radii", n, sup.radius.len())?;
         let offsets = list.offsets();
         let indices = list.indices();
         let rc = self.kernel.cutoff();
@@ -389,7 +681,10 @@ impl<W: Window> DcPse<W> {
                     let (r0, r1) = (offsets[p], offsets[p + 1]);
                     let row = &indices[r0..r1];
                     let nq = row.len();
-                    let g_hat = metrics[p].frame() / rc;
+                    // Reference coordinates scaled to the support: |ẑ| ≤ 1 on it, and the window
+                    // reaches its cut-off r_c on the support's edge.
+                    let radius = sup.radius[p];
+                    let g_hat = metrics[p].frame() / radius;
                     let xp = targets[p];
                     zs.clear();
                     wq.clear();
@@ -400,7 +695,8 @@ impl<W: Window> DcPse<W> {
                             dx = b.min_image(dx);
                         }
                         if within_set && dx.iter().all(|&v| v == 0.0) {
-                            let (a, b) = (p.min(q as usize), p.max(q as usize));
+                            let gp = global(p);
+                            let (a, b) = (gp.min(q as usize), gp.max(q as usize));
                             return fail(p, Error::DuplicateParticles { first: a, second: b });
                         }
                         let z: Vector<D> = g_hat * Vector::<D>::from(dx);
@@ -418,7 +714,7 @@ impl<W: Window> DcPse<W> {
                                 out.condition[p - range.start] = Real::INFINITY;
                                 continue 'particles;
                             }
-                            return fail(p, Error::TooFewNeighbors { particle: p, found: nq, needed: m });
+                            return fail(p, Error::TooFewNeighbors { particle: global(p), found: nq, needed: m });
                         }
                         bmat.resize(nq * m, 0.0);
                         for (i, z) in zs.iter().enumerate() {
@@ -436,7 +732,7 @@ impl<W: Window> DcPse<W> {
                                 out.condition[p - range.start] = Real::INFINITY;
                                 continue 'particles;
                             }
-                            return fail(p, Error::RankDeficient { particle: p, condition: cond, support: nq });
+                            return fail(p, Error::RankDeficient { particle: global(p), condition: cond, support: nq });
                         }
                         cond_p = cond_p.max(cond);
                         for (&op_i, cop) in members.iter().zip(compiled) {
@@ -473,13 +769,20 @@ impl<W: Window> DcPse<W> {
             .zip(weights)
             .map(|(op, w)| {
                 let d = if within_set { diag_iter.next() } else { None };
-                Stencil::new(op.name().to_string(), Arc::clone(&list), w, d)
+                Stencil::new(op.name().to_string(), Arc::clone(list), w, d)
             })
             .collect();
         Ok((
             StencilSet {
                 stencils,
-                diagnostics: Diagnostics { support, condition, basis_sizes, widened: Vec::new(), lowered: Vec::new() },
+                diagnostics: Diagnostics {
+                    support,
+                    condition,
+                    radius: sup.radius.clone(),
+                    basis_sizes,
+                    widened: Vec::new(),
+                    lowered: Vec::new(),
+                },
             },
             failed,
         ))

@@ -7,7 +7,7 @@ mod operator;
 mod qr;
 mod stencil;
 
-pub use approximation::{DcPse, SupportFallback};
+pub use approximation::{DcPse, Support, SupportFallback};
 pub use multi_index::{Basis, MultiIndex, of_degree};
 pub use operator::Operator;
 pub use stencil::{CsrMatrix, Diagnostics, DiagnosticsSummary, Stencil, StencilSet};

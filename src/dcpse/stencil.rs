@@ -185,6 +185,9 @@ pub struct Diagnostics {
     /// 1-norm condition estimate of every particle's weighted Vandermonde factor (the largest over
     /// the bases built for it).
     pub condition: Vec<Real>,
+    /// The radius of every particle's support in its own reference units (`|G_p dx| ≤ R_p`): the
+    /// kernel's cut-off sits there (METHOD §8). The cut-off `r_c` in the radius rule.
+    pub radius: Vec<Real>,
     /// Basis size of every basis built (distinct operator degrees), largest first.
     pub basis_sizes: Vec<usize>,
     /// Particles whose support was widened by the opt-in fallback, with the factor applied to
@@ -244,27 +247,50 @@ pub struct StencilSet {
 }
 
 impl StencilSet {
-    /// Overwrites the rows `rows[i]` (for every `i` not in the sorted `skip`) with row `i` of
-    /// `sub`, a stencil set of the same operators built on those rows of the same list.
-    pub(crate) fn splice_rows(&mut self, rows: &[usize], sub: &StencilSet, skip: &[usize]) {
-        for (s, t) in self.stencils.iter_mut().zip(&sub.stencils) {
-            let (off, sub_off) = (s.list.offsets().to_vec(), t.list.offsets());
-            for (i, &p) in rows.iter().enumerate() {
-                if skip.binary_search(&i).is_ok() {
-                    continue;
-                }
-                s.weights[off[p]..off[p + 1]].copy_from_slice(&t.weights[sub_off[i]..sub_off[i + 1]]);
-                if let (Some(d), Some(e)) = (s.diag.as_mut(), t.diag.as_ref()) {
-                    d[p] = e[i];
-                }
-            }
-        }
+    /// The same stencils on `list`, a list equal to this set's except in the rows `rows` (sorted):
+    /// row `rows[i]` takes row `i` of `sub` (built on those rows of `list`), or zeros with an
+    /// infinite condition when `i` is in the sorted `failed`.
+    pub(crate) fn merged(&self, list: Arc<NeighborList>, rows: &[usize], sub: &StencilSet, failed: &[usize]) -> Self {
+        let n = list.len();
+        let mut pos: Vec<Option<usize>> = vec![None; n];
         for (i, &p) in rows.iter().enumerate() {
-            if skip.binary_search(&i).is_err() {
-                self.diagnostics.support[p] = sub.diagnostics.support[i];
-                self.diagnostics.condition[p] = sub.diagnostics.condition[i];
-            }
+            pos[p] = Some(i);
         }
+        let stencils = self
+            .stencils
+            .iter()
+            .zip(&sub.stencils)
+            .map(|(s, t)| {
+                let (old, new, sub_off) = (s.list.offsets(), list.offsets(), t.list.offsets());
+                let mut w = vec![0.0; list.nnz()];
+                let mut d = s.diag.clone();
+                for p in 0..n {
+                    let dst = &mut w[new[p]..new[p + 1]];
+                    match pos[p] {
+                        None => dst.copy_from_slice(&s.weights[old[p]..old[p + 1]]),
+                        Some(i) if failed.binary_search(&i).is_err() => {
+                            dst.copy_from_slice(&t.weights[sub_off[i]..sub_off[i + 1]]);
+                            if let (Some(d), Some(e)) = (d.as_mut(), t.diag.as_ref()) {
+                                d[p] = e[i];
+                            }
+                        }
+                        Some(_) => {
+                            if let Some(d) = d.as_mut() {
+                                d[p] = 0.0;
+                            }
+                        }
+                    }
+                }
+                Stencil { name: s.name.clone(), list: Arc::clone(&list), weights: w, diag: d }
+            })
+            .collect();
+        let mut diagnostics = self.diagnostics.clone();
+        for (i, &p) in rows.iter().enumerate() {
+            diagnostics.support[p] = sub.diagnostics.support[i];
+            diagnostics.condition[p] = sub.diagnostics.condition[i];
+            diagnostics.radius[p] = sub.diagnostics.radius[i];
+        }
+        StencilSet { stencils, diagnostics }
     }
 
     /// Applies every stencil to `u`, one output vector per operator.

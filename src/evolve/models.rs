@@ -27,7 +27,7 @@ pub fn laplacian_method<const D: usize>(order: usize) -> Result<DcPse>
 where
     Const<D>: SpaceDim<D>,
 {
-    let mut d = DcPse::for_operators(order, &[Operator::<D>::laplacian()])?;
+    let mut d = DcPse::new(order)?;
     d.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 20 };
     Ok(d)
 }

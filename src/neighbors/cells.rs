@@ -24,6 +24,7 @@ fn bounding_box<const D: usize>(points: &[[Real; D]]) -> ([Real; D], [Real; D]) 
 /// Points binned into cubic cells of one size, stored cell by cell.
 pub struct CellList<const D: usize> {
     lo: [Real; D],
+    hi: [Real; D],
     inv: Real,
     dims: [usize; D],
     start: Vec<u32>,
@@ -73,12 +74,56 @@ impl<const D: usize> CellList<D> {
             idx[slot] = i as u32;
             pts[slot] = points[i];
         }
-        Ok(CellList { lo, inv, dims, start, idx, pts })
+        Ok(CellList { lo, hi, inv, dims, start, idx, pts })
     }
 
     /// The cell edge length in use.
     pub fn cell_size(&self) -> Real {
         1.0 / self.inv
+    }
+
+    /// The number of points in the cells that overlap the box `center ± half` (a density
+    /// estimate: no point is visited), and the volume of those cells inside the points' bounding
+    /// box.
+    pub fn count_in_cells(&self, center: &[Real; D], half: &[Real; D]) -> (usize, Real) {
+        let mut a = [0usize; D];
+        let mut b = [0usize; D];
+        let cell = 1.0 / self.inv;
+        let mut vol = 1.0;
+        for k in 0..D {
+            let lo = ((center[k] - half[k] - self.lo[k]) * self.inv).max(0.0);
+            let hi = ((center[k] + half[k] - self.lo[k]) * self.inv).max(0.0);
+            a[k] = (lo as usize).min(self.dims[k] - 1);
+            b[k] = (hi as usize).min(self.dims[k] - 1);
+            // The cells' extent along k, clipped to the bounding box (the last cell may stick out).
+            let top = (self.lo[k] + (b[k] + 1) as Real * cell).min(self.hi[k]);
+            let bottom = self.lo[k] + a[k] as Real * cell;
+            vol *= (top - bottom).max(cell * 1e-3);
+        }
+        if self.pts.is_empty() {
+            return (0, vol);
+        }
+        let mut cur = a;
+        let mut total = 0usize;
+        loop {
+            let mut c = 0;
+            for k in (1..D).rev() {
+                c = (c + cur[k]) * self.dims[k - 1];
+            }
+            total += (self.start[c + b[0] + 1] - self.start[c + a[0]]) as usize;
+            let mut k = 1;
+            loop {
+                if k >= D {
+                    return (total, vol);
+                }
+                if cur[k] < b[k] {
+                    cur[k] += 1;
+                    break;
+                }
+                cur[k] = a[k];
+                k += 1;
+            }
+        }
     }
 
     #[inline]

@@ -19,10 +19,12 @@
 
 mod brute;
 mod cells;
+mod count;
 mod kdtree;
 
 pub use brute::BruteForce;
 pub use cells::CellList;
+pub use count::{CountRule, CountedList};
 pub use kdtree::KdTree;
 
 use nalgebra::Const;
@@ -79,6 +81,57 @@ impl<const D: usize> AutoSearch<D> {
             let (p10, p50, p90) = (w[w.len() / 10], w[w.len() / 2], w[9 * w.len() / 10]);
             if p90 <= 3.0 * p10 {
                 return Ok(AutoSearch::Cells(CellList::with_cell_size(sources, 0.5 * p50)?));
+            }
+        }
+        Ok(AutoSearch::Tree(KdTree::build(sources)?))
+    }
+
+    /// The search for supports of `k` neighbours by count (METHOD §8) over `sources`, for
+    /// queries with these metrics: the local density of a sample of the metrics' particles
+    /// (from a coarse binning) gives each one's expected support box; a [`CellList`] with cells of
+    /// half the median box half-width when the 10th and 90th percentiles of the densities are
+    /// within a factor of 4 (quasi-uniform sets, corners and gaps included), else a [`KdTree`].
+    /// `at` gives the position of the `i`-th metric's particle.
+    pub fn for_count<M: LocalMetric<D>>(
+        sources: &[[Real; D]],
+        metrics: &[M],
+        at: impl Fn(usize) -> [Real; D],
+        k: usize,
+    ) -> Result<Self>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        if sources.len() < 64 || metrics.is_empty() {
+            return Ok(AutoSearch::Tree(KdTree::build(sources)?));
+        }
+        let coarse = CellList::build(sources)?;
+        let c = coarse.cell_size();
+        let step = metrics.len().div_ceil(2048).max(1);
+        let omega = <Const<D> as SpaceDim<D>>::UNIT_BALL_VOLUME;
+        let mut density = Vec::with_capacity(2048);
+        let mut widths = Vec::with_capacity(2048);
+        for i in (0..metrics.len()).step_by(step) {
+            let (count, vol) = coarse.count_in_cells(&at(i), &[c; D]);
+            let rho = count as Real / vol;
+            let m = &metrics[i];
+            let det = <Const<D> as SpaceDim<D>>::determinant(&m.smoothing_tensor()).abs();
+            let s = (k as Real / (omega * rho * det)).powf(1.0 / D as Real);
+            let w = s * m.half_widths().iter().cloned().fold(0.0, Real::max);
+            if rho > 0.0 && w.is_finite() && w > 0.0 {
+                density.push(rho);
+                widths.push(w);
+            }
+        }
+        if density.len() >= 8 {
+            density.sort_by(|a, b| a.total_cmp(b));
+            widths.sort_by(|a, b| a.total_cmp(b));
+            let (p10, p90) = (density[density.len() / 10], density[9 * density.len() / 10]);
+            if p90 <= 4.0 * p10 {
+                let cell = 0.5 * widths[widths.len() / 2];
+                if (cell / c - 1.0).abs() < 0.2 {
+                    return Ok(AutoSearch::Cells(coarse));
+                }
+                return Ok(AutoSearch::Cells(CellList::with_cell_size(sources, cell)?));
             }
         }
         Ok(AutoSearch::Tree(KdTree::build(sources)?))
@@ -322,6 +375,88 @@ impl NeighborList {
         let targets: Vec<[Real; D]> = ids.iter().map(|&p| set.positions()[p]).collect();
         let l = build(search, &targets, set.positions(), metrics, None, cutoff, periodic, SelfIndex::Ids(ids))?;
         Ok((0..l.len()).map(|i| l.row(i).to_vec()).collect())
+    }
+
+    /// Supports by count within one set (METHOD §8): for every particle the `rule.k` nearest
+    /// others in its own metric, and near-ties within `rule.tie`, with the radius of every
+    /// support ([`AutoSearch::for_count`]).
+    pub fn by_count<const D: usize, M: LocalMetric<D>>(
+        set: &ParticleSet<D, M>,
+        rule: CountRule,
+        periodic: Option<&PeriodicBox<D>>,
+    ) -> Result<CountedList>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let search = AutoSearch::for_count(set.positions(), set.metrics(), |i| set.positions()[i], rule.k)?;
+        Self::by_count_with(&search, set, rule, periodic)
+    }
+
+    /// Supports by count within one set with a given search structure over its positions.
+    pub fn by_count_with<const D: usize, M: LocalMetric<D>, S: NeighborSearch<D>>(
+        search: &S,
+        set: &ParticleSet<D, M>,
+        rule: CountRule,
+        periodic: Option<&PeriodicBox<D>>,
+    ) -> Result<CountedList>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        count::build_counted(
+            search,
+            set.positions(),
+            set.metrics(),
+            set.positions(),
+            rule,
+            periodic,
+            SelfIndex::Identity,
+        )
+    }
+
+    /// Supports by count for the particles `ids` of `set` only, each with the metric given in
+    /// `metrics` (one per id): what a fallback that grows the count of some particles needs.
+    pub fn by_count_subset<const D: usize, M: LocalMetric<D>, S: NeighborSearch<D>>(
+        search: &S,
+        set: &ParticleSet<D, M>,
+        ids: &[usize],
+        metrics: &[M],
+        rule: CountRule,
+        periodic: Option<&PeriodicBox<D>>,
+    ) -> Result<CountedList>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        check_len("subset metrics (one per id)", ids.len(), metrics.len())?;
+        if let Some(&p) = ids.iter().find(|&&p| p >= set.len()) {
+            return Err(Error::param("ids", format!("particle {p} of {}", set.len())));
+        }
+        let targets: Vec<[Real; D]> = ids.iter().map(|&p| set.positions()[p]).collect();
+        count::build_counted(search, &targets, metrics, set.positions(), rule, periodic, SelfIndex::Ids(ids))
+            .map_err(|e| e.renumber(ids))
+    }
+
+    /// Cross-set supports by count: for every target (with its own metric) the `rule.k` nearest
+    /// sources in that metric, and near-ties ([`AutoSearch::for_count`] over the sources).
+    pub fn cross_by_count<const D: usize, M: LocalMetric<D>>(
+        targets: &[[Real; D]],
+        target_metrics: &[M],
+        sources: &[[Real; D]],
+        rule: CountRule,
+        periodic: Option<&PeriodicBox<D>>,
+    ) -> Result<CountedList>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        check_len("target metrics (one per target)", targets.len(), target_metrics.len())?;
+        for (what, pts) in [("target position", targets), ("source position", sources)] {
+            for (i, p) in pts.iter().enumerate() {
+                if let Some(v) = p.iter().find(|v| !v.is_finite()) {
+                    return Err(Error::NonFinite { what: what.into(), index: i, value: *v });
+                }
+            }
+        }
+        let search = AutoSearch::for_count(sources, target_metrics, |i| targets[i], rule.k)?;
+        count::build_counted(&search, targets, target_metrics, sources, rule, periodic, SelfIndex::None)
     }
 
     /// The same list with the rows `ids[i]` replaced by `rows[i]` (each sorted here).

@@ -240,7 +240,7 @@ where
         if needs_h {
             ops.extend(Operator::<D>::hessian());
         }
-        let mut dcpse = DcPse::for_operators(o.order, &ops)?;
+        let mut dcpse = DcPse::new(o.order)?;
         dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 20 };
         let st = dcpse.stencils(start, &ops, periodic)?;
         let d = st.apply_all(u)?;

@@ -123,8 +123,8 @@ fn empty_and_single_particle_sets() {
 
 #[test]
 fn bad_parameters() {
-    assert!(matches!(DcPse::new(0, 1.0), Err(Error::InvalidParameter { .. })));
-    assert!(matches!(DcPse::new(2, -1.0), Err(Error::InvalidParameter { .. })));
+    assert!(matches!(DcPse::with_radius(0, 1.0), Err(Error::InvalidParameter { .. })));
+    assert!(matches!(DcPse::with_radius(2, -1.0), Err(Error::InvalidParameter { .. })));
     assert!(matches!(Kernel::gaussian(f64::NAN), Err(Error::InvalidParameter { .. })));
     assert!(Operator::<2>::partial(2, 1).is_err());
     assert!(Operator::<2>::linear(vec![(f64::INFINITY, MultiIndex([1, 0]))]).is_err());

@@ -65,7 +65,7 @@ fn exactly_the_basis_size_of_neighbours() {
     let set = ParticleSet::with_uniform_metric(pts, Iso::new(0.4).unwrap()).unwrap();
     let list = NeighborList::gather(&set, 1.0, None).unwrap();
     assert_eq!(list.row(0).len(), 5);
-    let d = DcPse::new(2, 1.0).unwrap();
+    let d = DcPse::with_radius(2, 1.0).unwrap();
     // Only particle 0's row is checked: a list with every other row given the far cluster.
     let rows: Vec<Vec<u32>> =
         (0..set.len())
@@ -182,7 +182,7 @@ fn widen_then_lower_the_order_then_fail() {
     let n = 12;
     let pts: Vec<[f64; 2]> = (0..n * n).map(|i| [(i % n) as f64, (i / n) as f64]).collect();
     let set = ParticleSet::with_uniform_metric(pts, Iso::new(1.0).unwrap()).unwrap();
-    let mut d = DcPse::new(2, 1.2).unwrap();
+    let mut d = DcPse::with_radius(2, 1.2).unwrap();
     let linear: Vec<f64> = set.positions().iter().map(|p| 2.0 * p[0] - 3.0 * p[1] + 1.0).collect();
     let quad: Vec<f64> = set.positions().iter().map(|p| p[0] * p[0] + p[0] * p[1]).collect();
 
@@ -229,7 +229,7 @@ fn nearly_collinear_neighbourhoods() {
     for eps in [1.0, 1e-2, 1e-4, 1e-7, 0.0] {
         let pts: Vec<[f64; 2]> = (0..60).map(|i| [i as f64 * 0.01, 0.5 + 0.01 * eps * jitter[i]]).collect();
         let set = ParticleSet::with_uniform_metric(pts, Iso::new(0.04).unwrap()).unwrap();
-        let d = DcPse::new(2, 2.5).unwrap();
+        let d = DcPse::with_radius(2, 2.5).unwrap();
         match d.stencils(&set, &Operator::gradient(), None) {
             Ok(st) => {
                 let u: Vec<f64> = set.positions().iter().map(|p| p[0] * p[0] + 3.0 * p[1]).collect();
