@@ -7,7 +7,6 @@
 
 use std::hint::black_box;
 
-use aniso_particles::experiments::{lattice_start, ridge};
 use aniso_particles::monitor::{GradientAligned, Isotropic, Resolution};
 use aniso_particles::neighbors::PeriodicBox;
 use aniso_particles::optim::{
@@ -17,6 +16,7 @@ use aniso_particles::organize::{Morse, OrganizeOptions, PairEnergy, SelfOrganize
 use aniso_particles::prelude::*;
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use nalgebra::Const;
+use paper::experiments::{lattice_start, ridge};
 
 fn energy_and_minimizers<const D: usize, M: LocalMetric<D>>(c: &mut Criterion, label: &str, set: &ParticleSet<D, M>)
 where
@@ -89,12 +89,12 @@ fn outer_iteration(c: &mut Criterion) {
 fn benches(c: &mut Criterion) {
     // 2 500 particles: the size at which dense BFGS is also measured.
     for n_axis in [50, 100, 316, 1000] {
-        let (i, a) = sample::benchmark_sets::<2>(n_axis).expect("sets");
+        let (i, a) = paper::experiments::benchmark_sets::<2>(n_axis).expect("sets");
         energy_and_minimizers(c, "iso", &i);
         energy_and_minimizers(c, "aniso", &a);
     }
     for n_axis in [22, 46, 67] {
-        let (i, a) = sample::benchmark_sets::<3>(n_axis).expect("sets");
+        let (i, a) = paper::experiments::benchmark_sets::<3>(n_axis).expect("sets");
         energy_and_minimizers(c, "iso", &i);
         energy_and_minimizers(c, "aniso", &a);
     }

@@ -91,7 +91,7 @@ where
     Const<D>: SpaceDim<D>,
 {
     for &n_axis in sizes {
-        let (iso, aniso) = sample::benchmark_sets::<D>(n_axis).expect("sets");
+        let (iso, aniso) = paper::experiments::benchmark_sets::<D>(n_axis).expect("sets");
         bench_set(c, "iso", &iso);
         bench_set(c, "aniso", &aniso);
     }

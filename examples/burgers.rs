@@ -18,11 +18,11 @@ mod support;
 
 use std::time::Instant;
 
-use aniso_particles::evolve::burgers::{self, BurgersCase, BurgersOutput, u0};
-use aniso_particles::evolve::spectral::SpectralBurgers;
-use aniso_particles::experiments::MonitorKind;
 use aniso_particles::monitor::Vicinity;
 use aniso_particles::observe::{Event, Observer};
+use paper::burgers::{self, BurgersCase, BurgersOutput, u0};
+use paper::experiments::MonitorKind;
+use paper::spectral::SpectralBurgers;
 
 fn fail(e: impl std::fmt::Display) -> ! {
     eprintln!("burgers: {e}");

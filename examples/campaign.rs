@@ -14,7 +14,8 @@ use std::process::Command;
 use aniso_particles::dcpse::SupportFallback;
 use aniso_particles::io::csv;
 use aniso_particles::prelude::*;
-use rand::Rng;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng as Rng8;
 
 #[derive(Default)]
 struct Tally {
@@ -45,7 +46,7 @@ fn arg(name: &str, default: u64) -> u64 {
 }
 
 /// A value that is often ordinary and sometimes hostile.
-fn value(r: &mut sample::SeededRng) -> f64 {
+fn value(r: &mut Rng8) -> f64 {
     match r.random_range(0..20) {
         0 => f64::NAN,
         1 => f64::INFINITY,
@@ -60,7 +61,7 @@ fn value(r: &mut sample::SeededRng) -> f64 {
 
 /// A random CSV file: half of them well formed (`x,y,u`, enough rows for a stencil, so that the
 /// tool's success path is exercised too), the rest with hostile headers, cells and row lengths.
-fn random_csv(r: &mut sample::SeededRng) -> String {
+fn random_csv(r: &mut Rng8) -> String {
     if r.random_range(0..2) == 0 {
         let mut s = String::from("x,y,u\n");
         for _ in 0..r.random_range(20..120) {
@@ -106,7 +107,7 @@ fn main() {
     let inputs = arg("inputs", 100_000) as usize;
     let cli = arg("cli", 2000) as usize;
     let seed = arg("seed", 1);
-    let mut r = sample::rng(seed);
+    let mut r = Rng8::seed_from_u64(seed);
     // Panics are counted, not printed.
     std::panic::set_hook(Box::new(|_| {}));
     let mut t = [Tally::default(), Tally::default(), Tally::default(), Tally::default()];

@@ -12,10 +12,10 @@
 
 mod support;
 
-use aniso_particles::experiments::{ConvergenceRow, TestFunction, convergence_row, rate};
 use aniso_particles::io::plot::{Series, loglog};
 use aniso_particles::space::SpaceDim;
 use nalgebra::Const;
+use paper::experiments::{ConvergenceRow, TestFunction, convergence_row, rate};
 
 struct Case {
     dim: usize,

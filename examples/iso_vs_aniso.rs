@@ -9,9 +9,9 @@
 
 mod support;
 
-use aniso_particles::experiments::{MonitorKind, RidgeRun, count_at_error, organize_ridge};
 use aniso_particles::io::plot::{Series, loglog};
 use aniso_particles::optim::{Backtracking, Lbfgs};
+use paper::experiments::{MonitorKind, RidgeRun, count_at_error, organize_ridge};
 
 fn run(d: f64, cap: MonitorKind) -> RidgeRun {
     organize_ridge(d, cap, Lbfgs::new(Backtracking::default()), 11).unwrap_or_else(|e| {

@@ -13,13 +13,13 @@ mod support;
 use std::ops::ControlFlow;
 use std::time::Instant;
 
-use aniso_particles::experiments::{MonitorKind, organize_ridge, ridge, ridge_start};
 use aniso_particles::io::plot::{Series, loglog};
 use aniso_particles::monitor::{FieldSample, GradientAligned, Monitor, Resolution};
 use aniso_particles::observe::Event;
 use aniso_particles::optim::*;
 use aniso_particles::organize::{Morse, PairEnergy};
 use aniso_particles::prelude::*;
+use paper::experiments::{MonitorKind, organize_ridge, ridge, ridge_start};
 
 fn frozen<M: Minimizer>(
     m: &mut M,

@@ -24,9 +24,6 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use aniso_particles::dcpse::SupportFallback;
-use aniso_particles::experiments::{
-    MonitorKind, TestFunction, apply_bytes, convergence_row, organize_ridge, triad_bandwidth,
-};
 use aniso_particles::io::csv;
 use aniso_particles::io::plot::{Series, loglog};
 use aniso_particles::optim::{
@@ -35,6 +32,7 @@ use aniso_particles::optim::{
 use aniso_particles::organize::{Morse, PairEnergy};
 use aniso_particles::prelude::*;
 use nalgebra::Const;
+use paper::experiments::{MonitorKind, TestFunction, apply_bytes, convergence_row, organize_ridge, triad_bandwidth};
 
 /// The Markdown written to `report.md`, mirrored on stdout.
 struct Out {
@@ -208,11 +206,11 @@ fn main() {
         let mut pts: [Vec<(f64, f64)>; 4] = Default::default();
         for &na in sizes {
             let (n, p) = if dim == 2 {
-                let (i, a) = sample::benchmark_sets::<2>(na).expect("sets");
+                let (i, a) = paper::experiments::benchmark_sets::<2>(na).expect("sets");
                 let reps = if i.len() > 300_000 { 1 } else { 3 };
                 (i.len(), if aniso { phases(&a, reps) } else { phases(&i, reps) })
             } else {
-                let (i, a) = sample::benchmark_sets::<3>(na).expect("sets");
+                let (i, a) = paper::experiments::benchmark_sets::<3>(na).expect("sets");
                 let reps = if i.len() > 100_000 { 1 } else { 3 };
                 (i.len(), if aniso { phases(&a, reps) } else { phases(&i, reps) })
             };
@@ -291,7 +289,7 @@ fn main() {
     // 4. Threads.
     o.line("\n## 1 against 2 threads\n");
     let na = if quick { 178 } else { 316 };
-    let (_, a2) = sample::benchmark_sets::<2>(na).expect("sets");
+    let (_, a2) = paper::experiments::benchmark_sets::<2>(na).expect("sets");
     // Alternate 1 and 2 threads over 5 rounds and keep each phase's best time: the machine is
     // shared and noisy, and the best of several runs is the least disturbed one.
     let (p1, p2) = (pool(1), pool(2));

@@ -14,9 +14,9 @@
 
 mod support;
 
-use aniso_particles::experiments::{MonitorKind, RidgeRun, count_at_error, organize_ridge};
 use aniso_particles::io::plot::{Series, loglog, particles_2d};
 use aniso_particles::optim::{Backtracking, Lbfgs};
+use paper::experiments::{MonitorKind, RidgeRun, count_at_error, organize_ridge};
 
 fn run(dmax: f64, cap: MonitorKind) -> RidgeRun {
     organize_ridge(dmax, cap, Lbfgs::new(Backtracking::default()), 7).unwrap_or_else(|e| {

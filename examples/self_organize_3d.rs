@@ -9,9 +9,9 @@
 
 mod support;
 
-use aniso_particles::experiments::{MonitorKind, column, count_at_error, lattice_start, organize_field};
 use aniso_particles::io::plot::{Series, loglog};
 use aniso_particles::optim::{Backtracking, Lbfgs};
+use paper::experiments::{MonitorKind, column, count_at_error, lattice_start, organize_field};
 
 fn main() {
     let quick = support::flag("quick");

@@ -22,11 +22,11 @@ mod support;
 use std::fmt::Write as _;
 
 use aniso_particles::dcpse::Support;
-use aniso_particles::experiments::{CloudLevel, CloudSlopes, cloud_level};
 use aniso_particles::kernel::{COUNT_FACTOR, COUNT_MARGIN, DEFAULT_CUTOFF, Kernel};
 use aniso_particles::prelude::*;
-use aniso_particles::sample::Cloud;
 use nalgebra::Const;
+use paper::clouds::Cloud;
+use paper::experiments::{CloudLevel, CloudSlopes, cloud_level};
 
 struct Row {
     dim: usize,

@@ -10,9 +10,9 @@
 mod support;
 
 use aniso_particles::dcpse::SupportFallback;
-use aniso_particles::experiments::{apply_bytes, triad_bandwidth};
 use aniso_particles::prelude::*;
 use nalgebra::Const;
+use paper::experiments::{apply_bytes, triad_bandwidth};
 
 struct Row {
     dim: usize,

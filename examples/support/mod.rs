@@ -34,5 +34,5 @@ pub fn time<T>(reps: usize, mut f: impl FnMut() -> T) -> (f64, T) {
         last = Some(f());
         ts.push(t0.elapsed().as_secs_f64());
     }
-    (aniso_particles::experiments::median(&mut ts).unwrap_or(0.0), last.expect("at least one run"))
+    (paper::experiments::median(&mut ts).unwrap_or(0.0), last.expect("at least one run"))
 }

@@ -12,21 +12,21 @@ use std::time::Instant;
 
 use nalgebra::Const;
 
-use super::lagrangian::{EvolveOptions, Lagrangian};
-use super::models::Burgers;
-use super::rk::Scheme;
-use super::spectral::{SpectralBurgers, SpectralSolution};
-use crate::error::{Error, Result};
 use crate::experiments::{MonitorKind, lattice_start};
-use crate::io::vtk::write_vtp;
-use crate::metric::LocalMetric;
-use crate::monitor::{GradientAligned, HessianMetric, Isotropic, Monitor, Resolution, Vicinity};
-use crate::neighbors::{NeighborList, PeriodicBox};
-use crate::observe::Observer;
-use crate::optim::{Backtracking, Lbfgs};
-use crate::organize::{OrganizeOptions, SelfOrganizer};
-use crate::particles::ParticleSet;
-use crate::space::{Matrix, Real, SpaceDim};
+use crate::spectral::{SpectralBurgers, SpectralSolution};
+use aniso_particles::error::{Error, Result};
+use aniso_particles::evolve::lagrangian::{EvolveOptions, Lagrangian};
+use aniso_particles::evolve::models::Burgers;
+use aniso_particles::evolve::rk::Scheme;
+use aniso_particles::io::vtk::write_vtp;
+use aniso_particles::metric::LocalMetric;
+use aniso_particles::monitor::{GradientAligned, HessianMetric, Isotropic, Monitor, Resolution, Vicinity};
+use aniso_particles::neighbors::{NeighborList, PeriodicBox};
+use aniso_particles::observe::Observer;
+use aniso_particles::optim::{Backtracking, Lbfgs};
+use aniso_particles::organize::{OrganizeOptions, SelfOrganizer};
+use aniso_particles::particles::ParticleSet;
+use aniso_particles::space::{Matrix, Real, SpaceDim};
 
 /// The neighbourhood size `r*` of the case (METHOD §6.5); the VTK files count neighbours within it.
 const R_STAR: Real = 2.0;
@@ -291,7 +291,7 @@ where
         write_vtp(&f, &set, Some(&list))?;
         series.push((case.t_end, f));
         let pvd = dir.join(format!("burgers_{label}.pvd"));
-        crate::io::vtk::write_pvd(&pvd, &series)?;
+        aniso_particles::io::vtk::write_pvd(&pvd, &series)?;
         files.extend(series.into_iter().map(|(_, f)| f));
         files.push(pvd);
     }
@@ -318,10 +318,9 @@ where
     })
 }
 
-#[cfg(feature = "plots")]
 fn picture<M: LocalMetric<2>>(dir: &Path, stem: &str, set: &ParticleSet<2, M>, title: &str) -> Result<Vec<PathBuf>> {
     let tensors: Vec<Matrix<2>> = set.metrics().iter().map(|m| m.smoothing_tensor()).collect();
-    let (png, svg) = crate::io::plot::particles_2d(
+    let (png, svg) = aniso_particles::io::plot::particles_2d(
         &dir.join(stem),
         title,
         set.positions(),
@@ -331,9 +330,4 @@ fn picture<M: LocalMetric<2>>(dir: &Path, stem: &str, set: &ParticleSet<2, M>, t
         ([0.0; 2], [1.0; 2]),
     )?;
     Ok(vec![png, svg])
-}
-
-#[cfg(not(feature = "plots"))]
-fn picture<M: LocalMetric<2>>(_: &Path, _: &str, _: &ParticleSet<2, M>, _: &str) -> Result<Vec<PathBuf>> {
-    Err(Error::param("png", "pictures need the `plots` feature"))
 }

@@ -37,7 +37,7 @@ where
 }
 
 fn random_points<const D: usize>(n: usize, seed: u64) -> Vec<[f64; D]> {
-    let mut r = sample::rng(seed);
+    let mut r = crate::common::rng(seed);
     (0..n).map(|_| std::array::from_fn(|_| r.random::<f64>())).collect()
 }
 

@@ -36,7 +36,6 @@
 pub mod dcpse;
 pub mod error;
 pub mod evolve;
-pub mod experiments;
 pub mod io;
 pub mod kernel;
 pub mod metric;

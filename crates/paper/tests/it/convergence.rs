@@ -8,9 +8,9 @@
 //! biases a two-point slope by up to about 0.5 at these sizes; the `convergence` example prints
 //! both norms over longer refinement sequences.
 
-use aniso_particles::experiments::{TestFunction, convergence_row, rate};
 use aniso_particles::space::SpaceDim;
 use nalgebra::Const;
+use paper::experiments::{TestFunction, convergence_row, rate};
 
 fn study<const D: usize>(n: (usize, usize), aniso: bool)
 where

@@ -17,8 +17,8 @@ use rustfft::{Fft, FftPlanner};
 use std::f64::consts::TAU;
 use std::sync::Arc;
 
-use crate::error::{Error, Result};
-use crate::space::Real;
+use aniso_particles::error::{Error, Result};
+use aniso_particles::space::Real;
 
 type C = Complex<Real>;
 

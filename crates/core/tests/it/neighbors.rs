@@ -42,12 +42,12 @@ where
 }
 
 fn random_points<const D: usize>(n: usize, seed: u64) -> Vec<[f64; D]> {
-    let mut r = sample::rng(seed);
+    let mut r = crate::common::rng(seed);
     (0..n).map(|_| std::array::from_fn(|_| r.random::<f64>())).collect()
 }
 
 fn iso_metrics(n: usize, seed: u64) -> Vec<Iso> {
-    let mut r = sample::rng(seed);
+    let mut r = crate::common::rng(seed);
     (0..n).map(|_| Iso::new(r.random_range(0.02..0.08)).unwrap()).collect()
 }
 
@@ -159,7 +159,7 @@ fn periodic_radius_must_fit_the_box() {
 #[test]
 fn strongly_varying_resolution_uses_the_tree() {
     let pts = random_points::<2>(3000, 17);
-    let mut r = sample::rng(18);
+    let mut r = crate::common::rng(18);
     let metrics: Vec<Iso> = (0..3000).map(|_| Iso::new(0.005 * 40f64.powf(r.random::<f64>())).unwrap()).collect();
     let set = ParticleSet::new(pts, metrics).unwrap();
     assert!(matches!(AutoSearch::for_queries(set.positions(), set.metrics(), 1.0).unwrap(), AutoSearch::Tree(_)));

@@ -1,15 +1,16 @@
 //! Time stepping: design order of the Runge–Kutta schemes, the reference solver's exactness and
 //! convergence, periodic boundaries, a collapsing time step, and the files users look at.
 
-use aniso_particles::evolve::burgers::{self, BurgersCase, BurgersOutput, u0};
 use aniso_particles::evolve::models::laplacian_method;
 use aniso_particles::evolve::*;
-use aniso_particles::experiments::{MonitorKind, lattice_start};
 use aniso_particles::io::vtk::{read_pvd, read_vtp_summary};
 use aniso_particles::monitor::{Isotropic, Resolution};
 use aniso_particles::optim::{Backtracking, Lbfgs};
 use aniso_particles::organize::{OrganizeOptions, SelfOrganizer};
 use aniso_particles::prelude::*;
+use paper::burgers::{self, BurgersCase, BurgersOutput, u0};
+use paper::experiments::{MonitorKind, lattice_start};
+use paper::spectral::SpectralBurgers;
 use std::f64::consts::TAU;
 
 fn unit_box() -> PeriodicBox<2> {

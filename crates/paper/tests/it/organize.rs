@@ -5,7 +5,6 @@
 
 use std::ops::ControlFlow;
 
-use aniso_particles::experiments::{MonitorKind, RidgeRun, count_at_error, organize_ridge, ridge, ridge_start};
 use aniso_particles::monitor::{FieldSample, GradientAligned, HessianMetric, Isotropic, Monitor, Resolution};
 use aniso_particles::neighbors::PeriodicBox;
 use aniso_particles::observe::Event;
@@ -13,6 +12,7 @@ use aniso_particles::optim::*;
 use aniso_particles::organize::adapt::needed_neighbors;
 use aniso_particles::organize::{Morse, OrganizeOptions, OrganizeTermination, PairEnergy, SelfOrganizer};
 use aniso_particles::prelude::*;
+use paper::experiments::{MonitorKind, RidgeRun, count_at_error, organize_ridge, ridge, ridge_start};
 
 fn lbfgs() -> Lbfgs<Backtracking> {
     Lbfgs::new(Backtracking::default())

@@ -223,7 +223,7 @@ fn widen_then_lower_the_order_then_fail() {
 /// particle past it; never a silent loss of accuracy.
 #[test]
 fn nearly_collinear_neighbourhoods() {
-    let mut r = sample::rng(4);
+    let mut r = crate::common::rng(4);
     let jitter: Vec<f64> = (0..60).map(|_| r.random::<f64>() - 0.5).collect();
     let mut outcomes = Vec::new();
     for eps in [1.0, 1e-2, 1e-4, 1e-7, 0.0] {
@@ -266,7 +266,7 @@ fn nearly_collinear_neighbourhoods() {
 /// moment systems allow (differences of coordinates near 1 lose 6 digits).
 #[test]
 fn clustered_particles() {
-    let mut r = sample::rng(9);
+    let mut r = crate::common::rng(9);
     let mut pts = Vec::new();
     for i in 0..400 {
         let c = [0.05 * (i % 20) as f64, 0.05 * (i / 20) as f64];

@@ -115,10 +115,12 @@ fn fmt_particle(p: Option<usize>) -> String {
 }
 
 impl Error {
-    pub(crate) fn param(name: &str, reason: impl Into<String>) -> Self {
+    /// An [`Error::InvalidParameter`] naming the parameter and the reason.
+    pub fn param(name: &str, reason: impl Into<String>) -> Self {
         Error::InvalidParameter { name: name.to_string(), reason: reason.into() }
     }
-    pub(crate) fn metric(particle: Option<usize>, reason: impl Into<String>) -> Self {
+    /// An [`Error::InvalidMetric`], of a particle or not.
+    pub fn metric(particle: Option<usize>, reason: impl Into<String>) -> Self {
         Error::InvalidMetric { particle, reason: reason.into() }
     }
     /// The same error with a local particle index `i` replaced by `map[i]` (for errors raised on

@@ -2,7 +2,12 @@
 
 use aniso_particles::dcpse::of_degree;
 use aniso_particles::prelude::*;
-use rand::Rng;
+use rand::{Rng, SeedableRng};
+
+/// The tests' seeded generator.
+pub fn rng(seed: u64) -> rand_chacha::ChaCha8Rng {
+    rand_chacha::ChaCha8Rng::seed_from_u64(seed)
+}
 
 /// A polynomial `Σ c_γ x^γ`.
 pub struct Poly<const D: usize> {
@@ -12,7 +17,7 @@ pub struct Poly<const D: usize> {
 impl<const D: usize> Poly<D> {
     /// All monomials of degree ≤ `degree` with coefficients uniform in [−1, 1].
     pub fn random(degree: usize, seed: u64) -> Self {
-        let mut r = sample::rng(seed);
+        let mut r = rng(seed);
         let terms = (0..=degree).flat_map(of_degree::<D>).map(|g| (r.random_range(-1.0..1.0), g)).collect();
         Poly { terms }
     }

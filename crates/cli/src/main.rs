@@ -395,8 +395,8 @@ fn organize(args: &[String]) -> Result<(), String> {
     match (o.get("case"), o.get("points")) {
         (Some(_), Some(_)) => Err("give either `--case` or `--points`, not both".into()),
         (Some("ridge2d"), None) => {
-            let start = aniso_particles::experiments::ridge_start().map_err(|e| e.to_string())?;
-            let exact = |x: &[f64; 2]| aniso_particles::experiments::ridge(x);
+            let start = paper::experiments::ridge_start().map_err(|e| e.to_string())?;
+            let exact = |x: &[f64; 2]| paper::experiments::ridge(x);
             organize_dim::<2>(&o, start, "u", ([0.0; 2], [1.0; 2]), Some(&exact))
         }
         (Some(c), None) => Err(format!("unknown case `{c}` (available: ridge2d)")),
@@ -546,9 +546,7 @@ where
         }
         .map_err(s)?;
         let errors = match self.exact {
-            Some(f) => Some(
-                aniso_particles::experiments::gradient_error(&r.set, f, 2, 2.0, self.periodic.as_ref()).map_err(s)?,
-            ),
+            Some(f) => Some(paper::experiments::gradient_error(&r.set, f, 2, 2.0, self.periodic.as_ref()).map_err(s)?),
             None => None,
         };
         if let Some(out) = self.o.get("out") {
@@ -609,9 +607,9 @@ where
 
 fn burgers(args: &[String]) -> Result<(), String> {
     use aniso_particles::evolve::Scheme;
-    use aniso_particles::evolve::burgers::{self, BurgersCase, BurgersOutput};
-    use aniso_particles::experiments::MonitorKind;
     use aniso_particles::observe::Progress;
+    use paper::burgers::{self, BurgersCase, BurgersOutput};
+    use paper::experiments::MonitorKind;
     let o = Options::parse(
         args,
         &[

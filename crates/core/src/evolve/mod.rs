@@ -1,8 +1,8 @@
 //! Time-dependent adaptive simulations (METHOD §7.4): explicit Runge–Kutta schemes
 //! ([`rk`]), Lagrangian stepping of particle sets with periodic self-organization
-//! ([`lagrangian`]), built-in models ([`models`]: advection–diffusion, Burgers), an independent
-//! pseudo-spectral reference solver for the Burgers case ([`spectral`]), and the paper's Burgers
-//! experiment end to end ([`burgers`]).
+//! ([`lagrangian`]) and built-in models ([`models`]: advection–diffusion, Burgers). The paper's
+//! Burgers experiment end to end, with its pseudo-spectral reference, is in the workspace's
+//! `aniso-particles-paper` crate.
 //!
 //! ```no_run
 //! use aniso_particles::evolve::{AdvectionDiffusion, EvolveOptions, Lagrangian, Scheme};
@@ -13,7 +13,10 @@
 //!
 //! # fn main() -> aniso_particles::Result<()> {
 //! let domain = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2])?;
-//! let start = aniso_particles::experiments::lattice_start::<2>(40, |x| (6.28 * x[0]).sin())?; // field `u`
+//! let (points, h) = sample::distorted_grid::<2>(40, 0.0, 1.0, 0.0, 0)?; // a 40 × 40 lattice
+//! let u = points.iter().map(|x| (6.28 * x[0]).sin()).collect();
+//! let mut start = ParticleSet::with_uniform_metric(points, Iso::new(h)?)?;
+//! start.add_field("u", u)?;
 //! let organizer = SelfOrganizer::new(
 //!     Isotropic { resolution: Resolution::new(0.02, 0.05, 2.0)? },
 //!     Lbfgs::new(Backtracking::default()),
@@ -28,15 +31,12 @@
 //! # }
 //! ```
 
-pub mod burgers;
 pub mod lagrangian;
 pub mod models;
 pub mod rk;
-pub mod spectral;
 
 pub use lagrangian::{
     EvolveOptions, EvolveTimings, Lagrangian, LagrangianModel, NoReorganization, RateInfo, Reorganizer,
 };
 pub use models::{AdvectionDiffusion, Burgers};
 pub use rk::{RungeKutta, Scheme};
-pub use spectral::{SpectralBurgers, SpectralSolution};

@@ -13,13 +13,13 @@ use std::time::Instant;
 
 use nalgebra::Const;
 
-use crate::dcpse::{DcPse, Operator, SupportFallback};
-use crate::error::Result;
-use crate::kernel::Kernel;
-use crate::metric::{Iso, LocalMetric};
-use crate::particles::ParticleSet;
-use crate::sample;
-use crate::space::{Real, SpaceDim};
+use aniso_particles::dcpse::{DcPse, Operator, SupportFallback};
+use aniso_particles::error::Result;
+use aniso_particles::kernel::Kernel;
+use aniso_particles::metric::{Iso, LocalMetric};
+use aniso_particles::particles::ParticleSet;
+use aniso_particles::sample;
+use aniso_particles::space::{Real, SpaceDim};
 
 /// The test function of a convergence study, with its first and second x-derivatives.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -196,10 +196,10 @@ pub fn triad_bandwidth(n: usize, reps: usize) -> Real {
     median(&mut times).map_or(0.0, |t| 24.0 * n as Real / t)
 }
 
-/// The bytes a [`Stencil::apply`](crate::dcpse::Stencil::apply) streams: per row the offset,
+/// The bytes a [`Stencil::apply`](aniso_particles::dcpse::Stencil::apply) streams: per row the offset,
 /// the diagonal, the row's own value and the output (8 bytes each), per entry the weight
 /// (8), the index (4) and the gathered value (8, an upper bound that assumes no cache reuse).
-pub fn apply_bytes(stencil: &crate::dcpse::Stencil) -> Real {
+pub fn apply_bytes(stencil: &aniso_particles::dcpse::Stencil) -> Real {
     let rows = stencil.rows() as Real;
     let nnz = stencil.weights().len() as Real;
     let diag = if stencil.diagonal().is_some() { 16.0 } else { 0.0 };
@@ -230,7 +230,7 @@ pub fn gradient_error<const D: usize, M: LocalMetric<D>>(
     exact: impl Fn(&[Real; D]) -> (Real, [Real; D]),
     order: usize,
     cutoff: Real,
-    periodic: Option<&crate::neighbors::PeriodicBox<D>>,
+    periodic: Option<&aniso_particles::neighbors::PeriodicBox<D>>,
 ) -> Result<(Real, Real)>
 where
     Const<D>: SpaceDim<D>,
@@ -267,7 +267,7 @@ pub struct OrganizedRun<const D: usize> {
     /// Wall time of self-organization (without the error evaluation).
     pub seconds: Real,
     /// Why it stopped.
-    pub termination: crate::organize::OrganizeTermination,
+    pub termination: aniso_particles::organize::OrganizeTermination,
     /// Outer iterations.
     pub outer: usize,
     /// Descent steps.
@@ -277,7 +277,7 @@ pub struct OrganizedRun<const D: usize> {
     /// Final positions.
     pub positions: Vec<[Real; D]>,
     /// Final target tensors `D_p`.
-    pub tensors: Vec<crate::space::Matrix<D>>,
+    pub tensors: Vec<aniso_particles::space::Matrix<D>>,
     /// The interpolated field on the final particles.
     pub values: Vec<Real>,
     /// Per outer iteration: seconds since the start and the energy.
@@ -316,11 +316,11 @@ pub fn column(x: &[Real; 3]) -> (Real, [Real; 3]) {
 /// Which monitor an experiment uses.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum MonitorKind {
-    /// [`Isotropic`](crate::monitor::Isotropic).
+    /// [`Isotropic`](aniso_particles::monitor::Isotropic).
     Iso,
-    /// [`GradientAligned`](crate::monitor::GradientAligned) with this anisotropy cap.
+    /// [`GradientAligned`](aniso_particles::monitor::GradientAligned) with this anisotropy cap.
     Aniso(Real),
-    /// [`HessianMetric`](crate::monitor::HessianMetric) with accuracy constant `c` and cap.
+    /// [`HessianMetric`](aniso_particles::monitor::HessianMetric) with accuracy constant `c` and cap.
     Hessian {
         /// Lengths are `c / √|λ|`.
         c: Real,
@@ -330,7 +330,7 @@ pub enum MonitorKind {
 }
 
 /// Self-organizes the ridge at `dmax` (`Dmin = 0.001`, `r* = 2`, order 2) with the given monitor.
-pub fn organize_ridge<Min: crate::optim::Minimizer>(
+pub fn organize_ridge<Min: aniso_particles::optim::Minimizer>(
     dmax: Real,
     monitor: MonitorKind,
     minimizer: Min,
@@ -342,7 +342,7 @@ pub fn organize_ridge<Min: crate::optim::Minimizer>(
 /// Self-organizes `start` (field `u`, exact values and gradient `exact`) in the unit box at
 /// `dmax` (`Dmin = 0.001`, `r* = 2`, order 2) with the given monitor, and measures the DC-PSE
 /// gradient error of the result.
-pub fn organize_field<const D: usize, Min: crate::optim::Minimizer>(
+pub fn organize_field<const D: usize, Min: aniso_particles::optim::Minimizer>(
     start: &ParticleSet<D, Iso>,
     exact: impl Fn(&[Real; D]) -> (Real, [Real; D]) + Copy,
     dmax: Real,
@@ -353,10 +353,10 @@ pub fn organize_field<const D: usize, Min: crate::optim::Minimizer>(
 where
     Const<D>: SpaceDim<D>,
 {
-    use crate::monitor::{GradientAligned, HessianMetric, Isotropic, Resolution};
-    use crate::observe::Event;
-    use crate::organize::{OrganizeOptions, SelfOrganizer};
-    let domain = crate::neighbors::PeriodicBox::new([0.0; D], [1.0; D], [false; D])?;
+    use aniso_particles::monitor::{GradientAligned, HessianMetric, Isotropic, Resolution};
+    use aniso_particles::observe::Event;
+    use aniso_particles::organize::{OrganizeOptions, SelfOrganizer};
+    let domain = aniso_particles::neighbors::PeriodicBox::new([0.0; D], [1.0; D], [false; D])?;
     let mut opts = OrganizeOptions::new(domain);
     opts.seed = seed;
     let res = Resolution::new(0.001, dmax, 2.0)?;
@@ -370,7 +370,7 @@ where
     };
     fn finish<const D: usize, M: LocalMetric<D>>(
         dmax: Real,
-        r: crate::organize::Organized<D, M>,
+        r: aniso_particles::organize::Organized<D, M>,
         seconds: Real,
         exact: impl Fn(&[Real; D]) -> (Real, [Real; D]),
         energy_history: Vec<(Real, Real)>,
@@ -531,7 +531,7 @@ impl CloudSlopes {
 /// paper's random tensors (lengths in `[h/1.5, 1.5h]`), `∂x` built on its own supports and
 /// `(∂xx, Δ)` on theirs by `method(m)`, a DC-PSE method for a largest basis of `m` monomials.
 pub fn cloud_level<const D: usize>(
-    cloud: sample::Cloud,
+    cloud: crate::clouds::Cloud,
     n: usize,
     aniso: bool,
     order: usize,
@@ -551,7 +551,7 @@ where
 }
 
 fn cloud_level_on<const D: usize, M: LocalMetric<D>>(
-    cloud: sample::Cloud,
+    cloud: crate::clouds::Cloud,
     set: &ParticleSet<D, M>,
     h: Real,
     order: usize,
@@ -598,7 +598,8 @@ where
     lvl.seconds = t0.elapsed().as_secs_f64();
     let vol: Real = {
         let (lo, hi) = cloud.bounds::<D>();
-        (0..D).map(|k| hi[k] - lo[k]).product::<Real>() * if cloud == sample::Cloud::Clusters { 0.8 } else { 1.0 }
+        (0..D).map(|k| hi[k] - lo[k]).product::<Real>()
+            * if cloud == crate::clouds::Cloud::Clusters { 0.8 } else { 1.0 }
     };
     let probe = 0.3 * (vol / set.len() as Real).powf(1.0 / D as Real);
     lvl.fill = [
@@ -606,4 +607,24 @@ where
         cloud.fill_distance(set.positions(), |_| true, probe, 4)?,
     ];
     Ok(lvl)
+}
+
+/// The benchmark pair used by the report and the criterion benches: a distorted grid of `n_axis`
+/// points per axis on `[0, 1]^D` (distortion 0.25 of the spacing `h`, seed 1), once with the
+/// isotropic metric `h` and once with random tensors of anisotropy up to 4 (seed 2).
+pub fn benchmark_sets<const D: usize>(
+    n_axis: usize,
+) -> Result<(
+    aniso_particles::particles::ParticleSet<D, aniso_particles::metric::Iso>,
+    aniso_particles::particles::ParticleSet<D, aniso_particles::metric::Tensor<D>>,
+)>
+where
+    Const<D>: SpaceDim<D>,
+{
+    use aniso_particles::metric::Iso;
+    use aniso_particles::particles::ParticleSet;
+    let (pts, h) = sample::distorted_grid::<D>(n_axis, 0.0, 1.0, 0.25, 1)?;
+    let iso = ParticleSet::with_uniform_metric(pts.clone(), Iso::new(h)?)?;
+    let t = sample::random_tensors::<D>(pts.len(), h, 4.0, 2)?;
+    Ok((iso, ParticleSet::new(pts, t)?))
 }
