@@ -1,273 +1,776 @@
-//! The command-line tool: correct derivatives file-in file-out, the JSON report, and exit code 2
-//! with a clear message (never a panic) on every kind of bad input.
+//! The command-line tool, run as a user runs it: results and reports; `--help`; and what a tool
+//! must do under a hostile afternoon — nothing lost (an input is never overwritten, outputs are all
+//! or nothing, also on a full disk), nothing runaway (memory budgets, particle bounds), nothing
+//! wrong in silence (located messages, suspects, warnings, valid JSON, exact numbers).
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use aniso_particles::io::csv;
 use aniso_particles::prelude::*;
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("aniso-cli-{}", std::process::id()));
+/// A fresh folder for one test.
+fn folder(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("aniso-cli-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
-    d.join(name)
+    d
 }
 
-fn tool(args: &[&str]) -> (i32, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_aniso-particles")).args(args).output().unwrap();
-    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stderr).to_string())
+struct Run {
+    code: i32,
+    stdout: String,
+    stderr: String,
 }
 
-fn write(path: &Path, text: &str) {
-    std::fs::write(path, text).unwrap();
+fn tool_env(args: &[&str], env: &[(&str, &str)]) -> Run {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_aniso-particles"));
+    c.args(args);
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    let out = c.output().unwrap();
+    Run {
+        code: out.status.code().unwrap_or(-1),
+        stdout: String::from_utf8_lossy(&out.stdout).to_string(),
+        stderr: String::from_utf8_lossy(&out.stderr).to_string(),
+    }
 }
 
+fn tool(args: &[&str]) -> Run {
+    tool_env(args, &[])
+}
+
+/// Every file under `dir` with its bytes: to check that a failed run changed nothing.
+fn snapshot(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+    let mut m = BTreeMap::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p.clone());
+                m.insert(p, Vec::new());
+            } else {
+                m.insert(p.clone(), std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    m
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// A 25 × 25 distorted grid on [0,1]² with u = x² − 2xy + y (exact for order 2) and a second field.
 fn points_2d(path: &Path) -> Vec<[f64; 2]> {
     let (pts, _) = sample::distorted_grid::<2>(25, 0.0, 1.0, 0.25, 3).unwrap();
-    let mut s = String::from("x,y,u,v\n");
+    let mut t = String::from("x,y,u,v\n");
     for p in &pts {
-        s += &format!("{},{},{},{}\n", p[0], p[1], p[0] * p[0] - 2.0 * p[0] * p[1] + p[1], 1.0);
+        t += &format!("{},{},{},{}\n", p[0], p[1], p[0] * p[0] - 2.0 * p[0] * p[1] + p[1], 1.0);
     }
-    write(path, &s);
+    std::fs::write(path, t).unwrap();
     pts
 }
 
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
 #[test]
-fn derive_2d_isotropic_with_report() {
-    let (p, o, r) = (tmp("p2.csv"), tmp("o2.csv"), tmp("r2.json"));
+fn help_and_usage() {
+    for args in
+        [vec!["--help"], vec!["derive", "--help"], vec!["organize", "--help"], vec!["burgers", "--help"], vec!["help"]]
+    {
+        let r = tool(&args);
+        assert_eq!(r.code, 0, "{args:?}: {}", r.stderr);
+        assert!(r.stdout.contains("Usage"), "{args:?}: {}", r.stdout);
+    }
+    for args in [vec!["derive", "--bogus", "1"], vec!["frobnicate"], vec![], vec!["derive"]] {
+        let r = tool(&args);
+        assert_eq!(r.code, 2, "{args:?}");
+        assert!(!r.stderr.is_empty() && !r.stderr.contains("panicked"), "{args:?}: {}", r.stderr);
+    }
+}
+
+#[test]
+fn derive_2d_columns_and_report() {
+    let d = folder("d2");
+    let (p, o, r) = (d.join("p.csv"), d.join("o.csv"), d.join("r.json"));
     let pts = points_2d(&p);
-    let (code, err) = tool(&[
+    let run = tool(&[
         "derive",
         "--points",
-        p.to_str().unwrap(),
+        s(&p),
         "--field",
         "u",
         "--op",
         "grad,dxy,d[2,0]",
-        "--order",
-        "2",
         "--out",
-        o.to_str().unwrap(),
+        s(&o),
         "--report",
-        r.to_str().unwrap(),
-        "--widen",
+        s(&r),
     ]);
-    assert_eq!(code, 0, "{err}");
+    assert_eq!(run.code, 0, "{}", run.stderr);
     let t = csv::read(&o).unwrap();
-    assert_eq!(t.header, vec!["dx", "dy", "dxy", "d_2_0"]);
+    assert_eq!(t.header, vec!["x", "y", "dx", "dy", "dxy", "d_2_0"]);
     for (i, x) in pts.iter().enumerate() {
+        assert_eq!([t.columns[0][i], t.columns[1][i]], *x, "coordinates are written back exactly");
         let exact = [2.0 * x[0] - 2.0 * x[1], -2.0 * x[0] + 1.0, -2.0, 2.0];
         for (c, e) in exact.iter().enumerate() {
-            assert!((t.columns[c][i] - e).abs() < 1e-8, "row {i} column {c}: {} vs {e}", t.columns[c][i]);
+            assert!((t.columns[2 + c][i] - e).abs() < 1e-8, "row {i} column {c}: {} vs {e}", t.columns[2 + c][i]);
         }
     }
-    let rep = std::fs::read_to_string(&r).unwrap();
-    for key in [
-        "\"n\": 625",
-        "\"dim\": 2",
-        "\"order\": 2",
-        "\"neighbors\"",
-        "\"stencil\"",
-        "\"apply\"",
-        "\"total\"",
-        "\"min\"",
-        "\"cond_max\"",
-    ] {
-        assert!(rep.contains(key), "report lacks {key}: {rep}");
+    let j = json(&r);
+    assert_eq!(j["n"], 625);
+    assert_eq!(j["dim"], 2);
+    assert_eq!(j["support_rule"]["rule"], "count");
+    for k in ["read", "neighbors", "stencil", "apply", "estimate", "write", "total"] {
+        assert!(j["timings_s"][k].as_f64().unwrap() >= 0.0, "timings_s.{k}");
+    }
+    assert!(j["timings_s"]["neighbors"].as_f64().unwrap() > 0.0, "the search time is its own");
+    let m = 9; // order-2 basis of the second derivatives in 2D
+    assert!(j["support"]["min"].as_u64().unwrap() >= 2 * m + 4, "every support holds k = 2m + 4");
+    assert!(j["cond_max"].as_f64().unwrap() > 1.0);
+    assert!(j["worst_condition"]["line"].as_u64().unwrap() >= 2);
+    // A quadratic: every estimated error vanishes (the third derivatives are zero).
+    for e in j["estimated_error"].as_array().unwrap() {
+        assert!(e["max_relative"].as_f64().unwrap() < 1e-6, "{e}");
     }
 }
 
 #[test]
-fn derive_3d_with_tensors() {
-    let (p, tf, o) = (tmp("p3.csv"), tmp("t3.csv"), tmp("o3.csv"));
+fn derive_3d_with_full_and_symmetric_tensors() {
+    let d = folder("d3");
+    let (p, t9, t6, o9, o6) = (d.join("p.csv"), d.join("t9.csv"), d.join("t6.csv"), d.join("o9.csv"), d.join("o6.csv"));
     let (pts, h) = sample::distorted_grid::<3>(10, 0.0, 1.0, 0.25, 4).unwrap();
     let tensors = sample::random_tensors::<3>(pts.len(), h, 4.0, 5).unwrap();
-    let mut s = String::from("x,y,z,u\n");
-    let mut ts = String::from("t00,t01,t02,t10,t11,t12,t20,t21,t22\n");
+    let mut ps = String::from("x,y,z,u\n");
+    let mut s9 = String::from("t00,t01,t02,t10,t11,t12,t20,t21,t22\n");
+    let mut s6 = String::from("t00,t01,t02,t11,t12,t22\n");
     for (x, t) in pts.iter().zip(&tensors) {
-        s += &format!("{},{},{},{}\n", x[0], x[1], x[2], x[0] * x[1] + x[2] * x[2]);
+        ps += &format!("{},{},{},{}\n", x[0], x[1], x[2], x[0] * x[1] + x[2] * x[2]);
         let m = t.smoothing_tensor();
-        let row: Vec<String> = (0..9).map(|k| format!("{:e}", m[(k / 3, k % 3)])).collect();
-        ts += &(row.join(",") + "\n");
+        s9 += &((0..9).map(|k| format!("{:e}", m[(k / 3, k % 3)])).collect::<Vec<_>>().join(",") + "\n");
+        // The same ellipse as a symmetric SPD tensor: T Tᵀ's square root has T's axes and lengths.
+        let (lens, dirs) = t.axes();
+        let sym = (0..3).fold(Matrix::<3>::zeros(), |a, j| a + dirs[j] * dirs[j].transpose() * lens[j]);
+        s6 += &([(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+            .iter()
+            .map(|&(i, j)| format!("{:e}", sym[(i, j)]))
+            .collect::<Vec<_>>()
+            .join(",")
+            + "\n");
     }
-    write(&p, &s);
-    write(&tf, &ts);
-    let (code, err) = tool(&[
-        "derive",
-        "--points",
-        p.to_str().unwrap(),
-        "--field",
-        "u",
-        "--op",
-        "lap,dz",
-        "--tensors",
-        tf.to_str().unwrap(),
-        "--out",
-        o.to_str().unwrap(),
-        "--widen",
-    ]);
-    assert_eq!(code, 0, "{err}");
-    let t = csv::read(&o).unwrap();
+    std::fs::write(&p, ps).unwrap();
+    std::fs::write(&t9, s9).unwrap();
+    std::fs::write(&t6, s6).unwrap();
+    for (t, o) in [(&t9, &o9), (&t6, &o6)] {
+        let r =
+            tool(&["derive", "--points", s(&p), "--field", "u", "--op", "lap,dz", "--tensors", s(t), "--out", s(o)]);
+        assert_eq!(r.code, 0, "{}", r.stderr);
+    }
+    let (a, b) = (csv::read(&o9).unwrap(), csv::read(&o6).unwrap());
     for (i, x) in pts.iter().enumerate() {
-        assert!((t.columns[0][i] - 2.0).abs() < 1e-7, "lap row {i}: {}", t.columns[0][i]);
-        assert!((t.columns[1][i] - 2.0 * x[2]).abs() < 1e-7);
+        assert!((a.columns[3][i] - 2.0).abs() < 1e-7, "lap row {i}: {}", a.columns[3][i]);
+        assert!((a.columns[4][i] - 2.0 * x[2]).abs() < 1e-7);
+        for c in 3..5 {
+            assert!((a.columns[c][i] - b.columns[c][i]).abs() < 1e-9, "full and symmetric tensors differ at row {i}");
+        }
+    }
+}
+
+/// Issue 9 at the tool: ordinary data, no options but the required ones, every operator.
+#[test]
+fn derive_defaults_work_on_clouds_nobody_tuned_for() {
+    let d = folder("clouds");
+    // 2 000 uniform random points, a regular 30 × 30 grid, a shuffled jittered grid on [−1, 1]².
+    let mut sets: Vec<(PathBuf, Vec<[f64; 2]>)> = Vec::new();
+    let rand = sample::uniform_random::<2>(2000, [0.0; 2], [1.0; 2], 77).unwrap();
+    let reg: Vec<[f64; 2]> =
+        (0..900).map(|k| [((k / 30) as f64 + 0.5) / 30.0, ((k % 30) as f64 + 0.5) / 30.0]).collect();
+    let jit = sample::shuffled(sample::distorted_grid::<2>(60, -1.0, 1.0, 0.3, 8).unwrap().0, 9);
+    for (name, pts) in [("rand", rand), ("reg", reg), ("jit", jit)] {
+        let p = d.join(format!("{name}.csv"));
+        let mut t = String::from("x,y,u\n");
+        for x in &pts {
+            t += &format!("{},{},{}\n", x[0], x[1], (3.0 * x[0]).sin() * (2.0 * x[1]).cos());
+        }
+        std::fs::write(&p, t).unwrap();
+        sets.push((p, pts));
+    }
+    for (p, pts) in &sets {
+        for op in ["dx", "dy", "dxx", "dyy", "dxy", "lap", "d[0,0]", "grad", "hess", "d[2,1]"] {
+            let o = d.join("o.csv");
+            let r = tool(&["derive", "--points", s(p), "--field", "u", "--op", op, "--out", s(&o)]);
+            assert_eq!(r.code, 0, "{} --op {op}: {}", p.display(), r.stderr);
+            let t = csv::read(&o).unwrap();
+            assert_eq!(t.rows(), pts.len());
+        }
+        // And ∂x is accurate everywhere, corners included.
+        let o = d.join("dx.csv");
+        assert_eq!(tool(&["derive", "--points", s(p), "--field", "u", "--op", "dx", "--out", s(&o)]).code, 0);
+        let t = csv::read(&o).unwrap();
+        let worst = pts
+            .iter()
+            .enumerate()
+            .map(|(i, x)| (t.columns[2][i] - 3.0 * (3.0 * x[0]).cos() * (2.0 * x[1]).cos()).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 0.05, "{}: max ∂x error {worst}", p.display());
     }
 }
 
 #[test]
-fn failures_exit_with_code_2_and_a_message() {
-    let (p, o) = (tmp("pf.csv"), tmp("of.csv"));
-    points_2d(&p);
-    let ps = p.to_str().unwrap();
-    let os = o.to_str().unwrap();
-    let bad = tmp("bad.csv");
-    write(&bad, "x,y,u\n0,0,1\n0.1,abc,2\n");
-    let tens = tmp("tens.csv");
-    let mut ts = String::from("t00,t01,t10,t11\n");
-    for i in 0..625 {
-        ts += if i == 17 { "0.04,0.04,0.0,0.04\n" } else { "0.04,0,0,0.04\n" };
-    }
-    write(&tens, &ts);
-    let cases: Vec<(Vec<&str>, &str)> = vec![
-        (
-            vec!["derive", "--points", bad.to_str().unwrap(), "--field", "u", "--op", "dx", "--out", os],
-            "line 3, column 2",
-        ),
-        (vec!["derive", "--points", "/nonexistent.csv", "--field", "u", "--op", "dx", "--out", os], "cannot read"),
-        (vec!["derive", "--points", ps, "--field", "w", "--op", "dx", "--out", os], "no column `w`"),
-        (vec!["derive", "--points", ps, "--field", "u", "--op", "dq", "--out", os], "unknown operator"),
-        (vec!["derive", "--points", ps, "--field", "u", "--op", "dz", "--out", os], "unknown operator"),
-        (vec!["derive", "--points", ps, "--field", "u", "--op", "dx", "--order", "0", "--out", os], "--order"),
-        (vec!["derive", "--points", ps, "--field", "u", "--op", "dx", "--spacing", "-1", "--out", os], "--spacing"),
-        (vec!["derive", "--points", ps, "--field", "u", "--op", "dx", "--spacing", "0.001", "--out", os], "neighbours"),
-        (
-            vec![
-                "derive",
-                "--points",
-                ps,
-                "--field",
-                "u",
-                "--op",
-                "dx",
-                "--tensors",
-                tens.to_str().unwrap(),
-                "--out",
-                os,
-            ],
-            "particle 17",
-        ),
-        (vec!["derive", "--points", ps, "--field", "u", "--op", "dx"], "missing `--out`"),
-        (vec!["derive", "--bogus", "1"], "unknown option"),
-        (vec!["frobnicate"], "unknown command"),
-    ];
-    for (args, expect) in cases {
-        let (code, err) = tool(&args);
-        assert_eq!(code, 2, "{args:?}: {err}");
-        assert!(err.contains(expect), "{args:?}: message `{err}` lacks `{expect}`");
-        assert!(!err.contains("panicked"), "{args:?} panicked: {err}");
-    }
-    write(&bad, "x,y,u\n0,0,1\n0.1,0.2,NaN\n");
-    let (code, err) = tool(&["derive", "--points", bad.to_str().unwrap(), "--field", "u", "--op", "dx", "--out", os]);
-    assert_eq!(code, 2);
-    assert!(err.contains("line 3, column 3") && err.contains("not finite"), "{err}");
-}
-
-#[test]
-fn organize_ridge_with_report_and_errors() {
-    let (o, r, v) = (tmp("org.csv"), tmp("org.json"), tmp("org.vtp"));
-    let (code, err) = tool(&[
-        "organize",
-        "--case",
-        "ridge2d",
-        "--monitor",
-        "aniso",
-        "--minimizer",
-        "lbfgs",
-        "--dmax",
-        "0.14",
-        "--out",
-        o.to_str().unwrap(),
-        "--report",
-        r.to_str().unwrap(),
-        "--vtk",
-        v.to_str().unwrap(),
-    ]);
-    assert_eq!(code, 0, "{err}");
-    // The VTK file reads back with the same crate: one point per particle, the field, the 3×3
-    // smoothing tensor and the neighbour count.
+fn organize_ridge_and_its_output_reads_back() {
+    let d = folder("org");
+    let (o, r, v) = (d.join("org.csv"), d.join("org.json"), d.join("org.vtp"));
+    let run =
+        tool(&["organize", "--case", "ridge2d", "--dmax", "0.14", "--out", s(&o), "--report", s(&r), "--vtk", s(&v)]);
+    assert_eq!(run.code, 0, "{}", run.stderr);
     let (n, arrays) = aniso_particles::io::vtk::read_vtp_summary(&v).unwrap();
     assert_eq!(arrays, vec![("u".to_string(), 1), ("smoothing_tensor".to_string(), 9), ("neighbors".to_string(), 1)]);
-    let rep = std::fs::read_to_string(&r).unwrap();
-    for key in [
-        "\"n\"",
-        "\"max_error\"",
-        "\"rms_error\"",
-        "\"timings_s\"",
-        "\"minimize\"",
-        "\"iterations\"",
-        "\"termination\"",
+    let j = json(&r);
+    for k in [
+        "n",
+        "max_error",
+        "rms_error",
+        "timings_s",
+        "iterations",
+        "termination",
+        "demand",
+        "max_particles",
+        "field_scale",
     ] {
-        assert!(rep.contains(key), "report lacks {key}: {rep}");
+        assert!(!j[k].is_null(), "report lacks {k}: {j}");
     }
     let t = csv::read(&o).unwrap();
     assert_eq!(t.rows(), n);
-    assert_eq!(t.header, vec!["x", "y", "u", "d00", "d01", "d10", "d11"]);
-    assert!(t.rows() > 200 && t.rows() < 2000, "{} particles", t.rows());
-    // The interpolated field matches the ridge.
+    assert_eq!(t.header, vec!["x", "y", "u", "t00", "t01", "t10", "t11"]);
     for i in 0..t.rows() {
         let exact = (-50.0 * (t.columns[0][i] - 0.5f64).powi(2)).exp();
         assert!((t.columns[2][i] - exact).abs() < 0.05, "row {i}");
     }
-    // The same from a points file, and the errors.
-    let (code, err) =
-        tool(&["organize", "--points", o.to_str().unwrap(), "--field", "u", "--dmax", "0.2", "--monitor", "iso"]);
-    assert_eq!(code, 0, "{err}");
-    for (args, expect) in [
-        (vec!["organize", "--case", "ridge2d", "--dmax", "0.01", "--dmin", "0.1"], "dmax"),
-        (vec!["organize", "--case", "ridge2d", "--dmax", "0.1", "--monitor", "magic"], "unknown monitor"),
-        (vec!["organize", "--case", "ridge2d", "--dmax", "0.1", "--minimizer", "newton"], "unknown minimizer"),
-        (vec!["organize", "--case", "torus", "--dmax", "0.1"], "unknown case"),
-        (vec!["organize", "--case", "ridge2d"], "--dmax"),
+    // Fed back: as points (its tensors are the start tensors) and as --tensors of derive.
+    let r2 = tool(&["organize", "--points", s(&o), "--field", "u", "--dmax", "0.2", "--monitor", "iso"]);
+    assert_eq!(r2.code, 0, "{}", r2.stderr);
+    let dd = d.join("dd.csv");
+    let r3 = tool(&["derive", "--points", s(&o), "--tensors", s(&o), "--field", "u", "--op", "dx", "--out", s(&dd)]);
+    assert_eq!(r3.code, 0, "{}", r3.stderr);
+}
+
+/// No output path may coincide with an input or another output; the files stay untouched.
+#[test]
+fn every_pair_of_paths_that_may_coincide_is_refused() {
+    let d = folder("same");
+    let p = d.join("p.csv");
+    points_2d(&p);
+    let tt = d.join("t.csv");
+    let mut ts = String::from("t00,t01,t10,t11\n");
+    for _ in 0..625 {
+        ts += "0.04,0,0,0.04\n";
+    }
+    std::fs::write(&tt, ts).unwrap();
+    let link = d.join("link.csv");
+    std::os::unix::fs::symlink(&p, &link).unwrap();
+    let hard = d.join("hard.csv");
+    std::fs::hard_link(&p, &hard).unwrap();
+    let dotted = format!("{}/./p.csv", d.display());
+    let o = d.join("o.csv");
+    let base = ["derive", "--points", s(&p), "--field", "u", "--op", "dx", "--tensors", s(&tt)];
+    let cases: Vec<Vec<&str>> = vec![
+        vec!["--out", s(&p)],
+        vec!["--out", s(&tt)],
+        vec!["--out", s(&link)],
+        vec!["--out", s(&hard)],
+        vec!["--out", &dotted],
+        vec!["--out", s(&o), "--report", s(&p)],
+        vec!["--out", s(&o), "--report", s(&tt)],
+        vec!["--out", s(&o), "--report", s(&o)],
+    ];
+    let before = snapshot(&d);
+    for extra in cases {
+        let args: Vec<&str> = base.iter().copied().chain(extra.iter().copied()).collect();
+        let run = tool(&args);
+        assert_eq!(run.code, 2, "{extra:?}");
+        assert!(run.stderr.contains("same"), "{extra:?}: {}", run.stderr);
+        assert_eq!(snapshot(&d), before, "{extra:?} changed the folder");
+    }
+    let org = ["organize", "--points", s(&p), "--field", "u", "--dmax", "0.2", "--monitor", "iso"];
+    let (v, rr) = (d.join("v.vtp"), d.join("rr.json"));
+    for extra in [
+        vec!["--out", s(&p)],
+        vec!["--vtk", s(&p)],
+        vec!["--report", s(&link)],
+        vec!["--out", s(&v), "--vtk", s(&v)],
+        vec!["--out", s(&rr), "--report", s(&rr)],
+        vec!["--vtk", s(&rr), "--report", s(&rr)],
     ] {
-        let (code, err) = tool(&args);
-        assert_eq!(code, 2, "{args:?}: {err}");
-        assert!(err.contains(expect), "{args:?}: `{err}` lacks `{expect}`");
+        let args: Vec<&str> = org.iter().copied().chain(extra.iter().copied()).collect();
+        let run = tool(&args);
+        assert_eq!(run.code, 2, "{extra:?}");
+        assert_eq!(snapshot(&d), before, "{extra:?} changed the folder");
+    }
+    // A folder, a device: not regular files, refused.
+    for target in [s(&d), "/dev/null"] {
+        let args: Vec<&str> = base.iter().copied().chain(["--out", target]).collect();
+        let run = tool(&args);
+        assert_eq!(run.code, 2, "{target}");
+        assert!(run.stderr.contains("not a regular file"), "{}", run.stderr);
+    }
+}
+
+/// A failure at any point, a full disk included, leaves nothing of the run; an old file at a
+/// target survives.
+#[test]
+fn outputs_are_all_or_nothing() {
+    let d = folder("atomic");
+    let p = d.join("p.csv");
+    points_2d(&p);
+    let o = d.join("o.csv");
+    std::fs::write(&o, "old").unwrap();
+    let args = |out: &Path, extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = ["derive", "--points", s(&p), "--field", "u", "--op", "grad", "--out", s(out)]
+            .iter()
+            .map(|x| x.to_string())
+            .collect();
+        v.extend(extra.iter().map(|x| x.to_string()));
+        v
+    };
+    let run_args =
+        |v: &[String], env: &[(&str, &str)]| tool_env(&v.iter().map(|x| x.as_str()).collect::<Vec<_>>(), env);
+    // A report in a folder that does not exist: refused before anything runs.
+    let before = snapshot(&d);
+    let missing = d.join("missing").join("r.json");
+    let r = run_args(&args(&o, &["--report", s(&missing)]), &[]);
+    assert_eq!(r.code, 2);
+    assert_eq!(snapshot(&d), before);
+    // A full disk (injected) in the CSV, then in the report after the CSV: nothing changes.
+    let rep = d.join("r.json");
+    for limit in ["2000", "40000"] {
+        let r = run_args(&args(&o, &["--report", s(&rep)]), &[("ANISO_PARTICLES_WRITE_LIMIT", limit)]);
+        assert_eq!(r.code, 2, "limit {limit}");
+        assert!(r.stderr.contains("No space left"), "{}", r.stderr);
+        assert_eq!(snapshot(&d), before, "limit {limit}: a partial file or a temporary remains");
+    }
+    // Without the limit the same run writes both.
+    let r = run_args(&args(&o, &["--report", s(&rep)]), &[]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    assert!(std::fs::read_to_string(&o).unwrap().starts_with("x,y,dx,dy"));
+    // organize: --vtk fails on a full disk after --out was written: --out is not left behind.
+    let (oo, vv) = (d.join("oo.csv"), d.join("vv.vtp"));
+    let before = snapshot(&d);
+    let r = tool_env(
+        &["organize", "--case", "ridge2d", "--dmax", "0.2", "--out", s(&oo), "--vtk", s(&vv)],
+        &[("ANISO_PARTICLES_WRITE_LIMIT", "20000")],
+    );
+    assert_eq!(r.code, 2, "{}", r.stderr);
+    assert_eq!(snapshot(&d), before);
+    // burgers: the report fails after the VTK series and pictures: no files of the run remain.
+    let (vd, pd, br) = (d.join("vtk"), d.join("png"), d.join("b.json"));
+    let r = tool_env(
+        &[
+            "burgers",
+            "--monitor",
+            "iso",
+            "--dmin",
+            "0.04",
+            "--reference-n",
+            "32",
+            "--t-end",
+            "0.0002",
+            "--vtk-dir",
+            s(&vd),
+            "--png",
+            s(&pd),
+            "--report",
+            s(&br),
+        ],
+        &[("ANISO_PARTICLES_WRITE_LIMIT", "10")],
+    );
+    assert_eq!(r.code, 2, "{}", r.stderr);
+    assert_eq!(snapshot(&d), before, "burgers left files");
+}
+
+/// Allocations sized by the user are checked before they are made; particle counts are bounded.
+#[test]
+fn budgets_and_bounds() {
+    let d = folder("budget");
+    let p = d.join("p.csv");
+    points_2d(&p);
+    let o = d.join("o.csv");
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (
+            vec!["derive", "--points", s(&p), "--field", "u", "--op", "dx", "--out", s(&o), "--support", "1000000"],
+            "needs more than",
+        ),
+        (
+            vec![
+                "derive",
+                "--points",
+                s(&p),
+                "--field",
+                "u",
+                "--op",
+                "dx",
+                "--out",
+                s(&o),
+                "--support",
+                "600",
+                "--max-memory",
+                "1M",
+            ],
+            "budget",
+        ),
+        (vec!["derive", "--points", s(&p), "--field", "u", "--op", "d[10,0]", "--out", s(&o), "--widen"], "degree"),
+        (vec!["derive", "--points", s(&p), "--field", "u", "--op", "d[12,0]", "--out", s(&o)], "at most 10"),
+        (vec!["burgers", "--reference-n", "100000000"], "power of two"),
+        (vec!["burgers", "--reference-n", "134217728"], "budget"),
+        (vec!["burgers", "--dmax", "0.5"], "half the period"),
+        (vec!["burgers", "--max-particles", "10"], "demand"),
+        (
+            vec!["organize", "--case", "ridge2d", "--dmax", "0.05", "--monitor", "hessian", "--max-anisotropy", "0.5"],
+            "at least 1",
+        ),
+        (vec!["organize", "--case", "ridge2d", "--dmax", "0.05", "--max-particles", "100"], "demand"),
+        (
+            vec!["organize", "--case", "ridge2d", "--dmax", "0.01", "--dmin", "0.001", "--max-memory", "8M"],
+            "memory budget",
+        ),
+    ];
+    for (args, needle) in cases {
+        let r = tool(&args);
+        assert_eq!(r.code, 2, "{args:?}: {}", r.stderr);
+        assert!(r.stderr.contains(needle), "{args:?}: `{}` lacks `{needle}`", r.stderr);
+        assert!(!r.stderr.contains("panicked") && !r.stderr.contains("memory allocation"), "{}", r.stderr);
+    }
+    assert!(!o.exists());
+}
+
+/// The monitors read the field over its range: the same field in other units gives the same
+/// particles.
+#[test]
+fn monitors_do_not_depend_on_the_field_units() {
+    let d = folder("units");
+    let p = d.join("p.csv");
+    let (pts, _) = sample::distorted_grid::<2>(30, 0.0, 1.0, 0.2, 5).unwrap();
+    let mut t = String::from("x,y,u,big\n");
+    for x in &pts {
+        let u = (-50.0 * (x[0] - 0.5f64).powi(2)).exp();
+        t += &format!("{},{},{},{}\n", x[0], x[1], u, 10.0 * u + 3.0);
+    }
+    std::fs::write(&p, t).unwrap();
+    let count = |field: &str| -> String {
+        let r = tool(&["organize", "--points", s(&p), "--field", field, "--dmax", "0.1", "--monitor", "iso"]);
+        assert_eq!(r.code, 0, "{}", r.stderr);
+        r.stdout.split(',').next().unwrap().to_string()
+    };
+    assert_eq!(count("u"), count("big"));
+}
+
+#[test]
+fn organize_refuses_what_would_be_wrong_in_silence() {
+    let d = folder("silent");
+    let p = d.join("p.csv");
+    points_2d(&p);
+    let base = ["organize", "--points", s(&p), "--field", "u", "--dmax", "0.2"];
+    for (extra, needle) in [
+        (vec!["--box", "-1,2,-1,2"], "extrapolated"),
+        (vec!["--periodic"], "--periodic needs --box"),
+        (vec!["--monitor", "iso", "--c", "0.1"], "--c applies only"),
+        (vec!["--monitor", "iso", "--max-anisotropy", "3"], "does not apply"),
+        (vec!["--field-scale", "-1"], "--field-scale"),
+    ] {
+        let args: Vec<&str> = base.iter().copied().chain(extra.iter().copied()).collect();
+        let r = tool(&args);
+        assert_eq!(r.code, 2, "{extra:?}");
+        assert!(r.stderr.contains(needle), "{extra:?}: {}", r.stderr);
+    }
+    let r = tool(&["organize", "--case", "ridge2d", "--field", "u", "--dmax", "0.2"]);
+    assert_eq!(r.code, 2, "--field does not apply to --case");
+    // A strip thinner than the target resolution: the run may not report Converged with particles
+    // short of neighbours.
+    let strip = d.join("strip.csv");
+    let pts = sample::uniform_random::<2>(400, [0.0, 0.0], [1.0, 0.01], 3).unwrap();
+    let mut t = String::from("x,y,u\n");
+    for x in &pts {
+        t += &format!("{},{},{}\n", x[0], x[1], x[0].sin());
+    }
+    std::fs::write(&strip, t).unwrap();
+    let rep = d.join("strip.json");
+    let r = tool(&["organize", "--points", s(&strip), "--field", "u", "--dmax", "0.05", "--report", s(&rep)]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let j = json(&rep);
+    let (short, term) = (j["short"].as_u64().unwrap(), j["termination"].as_str().unwrap().to_string());
+    assert!(!(short > 0 && term == "Converged"), "short {short} with termination {term}");
+    if short > 0 {
+        assert!(r.stderr.contains("lack the neighbours"), "{}", r.stderr);
+    }
+}
+
+/// Rotated 4:1 ellipses: every particle whose error is an outlier of its neighbourhood is flagged,
+/// and the estimates track the true errors.
+#[test]
+fn suspects_and_estimates_track_the_true_errors() {
+    let d = folder("suspect");
+    let (p, t, o, r) = (d.join("p.csv"), d.join("t.csv"), d.join("o.csv"), d.join("r.json"));
+    let (pts, h) = sample::distorted_grid::<2>(50, 0.0, 1.0, 0.3, 21).unwrap();
+    let tensors = sample::random_tensors::<2>(pts.len(), h, 4.0, 22).unwrap();
+    let f = |x: &[f64; 2]| (3.0 * x[0]).sin() * (2.0 * x[1]).cos();
+    let (mut ps, mut ts) = (String::from("x,y,u\n"), String::from("t00,t01,t10,t11\n"));
+    for (x, m) in pts.iter().zip(&tensors) {
+        ps += &format!("{},{},{}\n", x[0], x[1], f(x));
+        let a = m.smoothing_tensor();
+        ts += &format!("{:e},{:e},{:e},{:e}\n", a[(0, 0)], a[(0, 1)], a[(1, 0)], a[(1, 1)]);
+    }
+    std::fs::write(&p, ps).unwrap();
+    std::fs::write(&t, ts).unwrap();
+    let run = tool(&[
+        "derive",
+        "--points",
+        s(&p),
+        "--tensors",
+        s(&t),
+        "--field",
+        "u",
+        "--op",
+        "lap",
+        "--estimates",
+        "--out",
+        s(&o),
+        "--report",
+        s(&r),
+    ]);
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let out = csv::read(&o).unwrap();
+    let (lap, est) = (out.column("lap").unwrap(), out.column("err_lap").unwrap());
+    let err: Vec<f64> = pts.iter().enumerate().map(|(i, x)| lap[i] + 13.0 * f(x)).collect();
+    // The estimate E_p is the leading term of the error: their ratio is about 1 at most particles.
+    let mut ratio: Vec<f64> = (0..pts.len()).filter(|&i| err[i].abs() > 1e-6).map(|i| est[i] / err[i]).collect();
+    ratio.sort_by(|a, b| a.total_cmp(b));
+    let (p10, p50, p90) = (ratio[ratio.len() / 10], ratio[ratio.len() / 2], ratio[9 * ratio.len() / 10]);
+    assert!(
+        (0.9..1.1).contains(&p50) && p10 > 0.5 && p90 < 2.0,
+        "estimate / error: p10 {p10}, median {p50}, p90 {p90}"
+    );
+    // Every true outlier (10× the median of its support's errors, above 1 % of the largest) is a
+    // suspect of the report.
+    let j = json(&r);
+    let flagged: Vec<u64> =
+        j["suspect"]["first"].as_array().unwrap().iter().map(|v| v["particle"].as_u64().unwrap()).collect();
+    let count = j["suspect"]["count"].as_u64().unwrap() as usize;
+    let set = ParticleSet::new(pts.clone(), tensors.clone()).unwrap();
+    let list = DcPse::new(2).unwrap().supports(&set, &[Operator::laplacian()], None).unwrap().list;
+    let emax = err.iter().fold(0.0_f64, |a, e| a.max(e.abs()));
+    let mut outliers = Vec::new();
+    for i in 0..pts.len() {
+        let mut near: Vec<f64> = list.row(i).iter().map(|&q| err[q as usize].abs()).collect();
+        near.sort_by(|a, b| a.total_cmp(b));
+        if err[i].abs() >= 0.02 * emax && err[i].abs() > 20.0 * near[near.len() / 2] {
+            outliers.push(i as u64);
+        }
+    }
+    assert!(count >= outliers.len(), "{count} suspects for {} true outliers", outliers.len());
+    for o in outliers.iter().filter(|&&o| count <= 10 || o < flagged.last().copied().unwrap_or(0)) {
+        assert!(flagged.contains(o), "true outlier {o} not flagged ({flagged:?})");
     }
 }
 
 #[test]
-fn burgers_with_report_and_errors() {
-    let r = tmp("burgers.json");
-    let args = ["burgers", "--monitor", "iso", "--dmin", "0.04", "--reference-n", "32", "--t-end", "0.0002"];
-    let mut with_report: Vec<&str> = args.to_vec();
-    let rs = r.display().to_string();
-    with_report.extend(["--report", rs.as_str()]);
-    let (code, err) = tool(&with_report);
-    assert_eq!(code, 0, "{err}");
-    let json = std::fs::read_to_string(&r).unwrap();
-    for key in
-        ["\"n\"", "\"n_history\"", "\"max_error\"", "\"rms_error\"", "\"timings_s\"", "\"reference\"", "\"total\""]
-    {
-        assert!(json.contains(key), "{key} missing from {json}");
+fn output_is_exact_valid_and_warned() {
+    let d = folder("out");
+    let p = d.join("p.csv");
+    let (pts, _) = sample::distorted_grid::<2>(20, 0.0, 1.0, 0.25, 3).unwrap();
+    let mut t = String::from("x,y,u\n");
+    for x in &pts {
+        t += &format!("{},{},{}\n", x[0], x[1], 1e300 * x[0]);
     }
-    let max_error: f64 = json
-        .split("\"max_error\": ")
-        .nth(1)
-        .and_then(|s| s.split(',').next())
-        .and_then(|v| v.trim().parse().ok())
-        .unwrap();
+    std::fs::write(&p, t).unwrap();
+    let (o, r) = (d.join("o.csv"), d.join("r.json"));
+    // A tab inside the operator list: trimmed, and the report stays valid JSON.
+    let run =
+        tool(&["derive", "--points", s(&p), "--field", "u", "--op", "dx,\tdy", "--out", s(&o), "--report", s(&r)]);
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let j = json(&r);
+    assert_eq!(j["op"], serde_json::json!(["dx", "dy"]));
+    let text = std::fs::read_to_string(&o).unwrap();
+    assert!(
+        text.lines().skip(1).all(|l| l.split(',').all(|v| v.len() <= 24)),
+        "a number was written in more than 24 characters"
+    );
+    assert!(text.contains("e300") || text.contains("e299"), "no exponent form");
+    let back = csv::read(&o).unwrap();
+    for (i, x) in pts.iter().enumerate() {
+        assert!((back.column("dx").unwrap()[i] / 1e300 - 1.0).abs() < 1e-8, "row {i}");
+        assert_eq!(back.column("x").unwrap()[i], x[0]);
+    }
+    // Duplicated operators are refused, not written as two columns of one name.
+    let run = tool(&["derive", "--points", s(&p), "--field", "u", "--op", "dx,grad", "--out", s(&o)]);
+    assert_eq!(run.code, 2);
+    assert!(run.stderr.contains("twice"), "{}", run.stderr);
+    // A kernel width far from the data's spacing is warned about, on screen and in the report.
+    let run = tool(&[
+        "derive",
+        "--points",
+        s(&p),
+        "--field",
+        "u",
+        "--op",
+        "dx",
+        "--spacing",
+        "10",
+        "--out",
+        s(&o),
+        "--report",
+        s(&r),
+    ]);
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    assert!(run.stderr.contains("warning"), "{}", run.stderr);
+    assert!(!json(&r)["warnings"].as_array().unwrap().is_empty());
+}
+
+/// Messages name the cause, the 1-based line and the coordinates.
+#[test]
+fn messages_name_the_cause_the_line_and_the_place() {
+    let d = folder("msg");
+    let o = d.join("o.csv");
+    let write = |name: &str, text: &str| -> PathBuf {
+        let p = d.join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    };
+    let grid = |f: &dyn Fn(usize, f64, f64) -> String| -> String {
+        let (pts, _) = sample::distorted_grid::<2>(12, 0.0, 1.0, 0.25, 3).unwrap();
+        let mut t = String::from("x,y,u\n");
+        for (i, x) in pts.iter().enumerate() {
+            t += &f(i, x[0], x[1]);
+        }
+        t
+    };
+    let huge =
+        write("huge.csv", &grid(&|i, x, y| if i == 7 { format!("1e160,{y},1\n") } else { format!("{x},{y},1\n") }));
+    let dup = write(
+        "dup.csv",
+        &grid(&|i, x, y| {
+            if i == 5 {
+                "0.5,0.5,1\n\n".to_string()
+            } else if i == 40 {
+                "0.5,0.5,2\n".into()
+            } else {
+                format!("{x},{y},1\n")
+            }
+        }),
+    );
+    let bad = write("bad.csv", "x,y,u\n0,0,1\n0.1,abc,2\n");
+    let nan = write("nan.csv", "x,y,u\n0,0,1\n0.1,0.2,NaN\n");
+    let same = write("same.csv", &("x,y,u\n".to_string() + &"0.3,0.3,1\n".repeat(30)));
+    let base = write("base.csv", &grid(&|_, x, y| format!("{x},{y},1\n")));
+    let mut ts = String::from("t00,t01,t10,t11\n");
+    for i in 0..144 {
+        ts += match i {
+            17 => "0.04,0.04,0.01,0.04\n",
+            30 => "1e200,0,0,1e200\n",
+            _ => "0.04,0,0,0.04\n",
+        };
+    }
+    let tens = write("tens.csv", &ts);
+    let cases: Vec<(Vec<&str>, Vec<&str>)> = vec![
+        (vec!["--points", s(&huge)], vec!["line 9", "1e160", "rescale"]),
+        (vec!["--points", s(&dup)], vec!["same position", "line 7", "line 43", "(0.5, 0.5)"]),
+        (vec!["--points", s(&bad)], vec!["line 3, column 2", "abc"]),
+        (vec!["--points", s(&nan)], vec!["line 3, column 3", "not finite"]),
+        (vec!["--points", s(&same)], vec!["same position"]),
+        (vec!["--points", s(&base), "--tensors", s(&tens)], vec!["line 19", "particle 17"]),
+        (vec!["--points", "/nonexistent.csv"], vec!["cannot read"]),
+        (vec!["--points", s(&base), "--op", "dq"], vec!["unknown operator"]),
+        (vec!["--points", s(&base), "--op", "dz"], vec!["unknown operator"]),
+        (vec!["--points", s(&base), "--field", "w"], vec!["no column `w`"]),
+        (vec!["--points", s(&base), "--order", "0"], vec!["--order"]),
+        (vec!["--points", s(&base), "--spacing", "-1"], vec!["--spacing"]),
+        (vec!["--points", s(&base), "--support", "3", "--op", "lap"], vec!["cannot determine a basis"]),
+        (
+            vec!["--points", s(&base), "--spacing", "0.001", "--cutoff", "2"],
+            vec!["found 0 neighbours", "line", "--widen"],
+        ),
+    ];
+    for (extra, needles) in cases {
+        let mut args = vec!["derive", "--field", "u", "--op", "dx", "--out", s(&o)];
+        // Later options win where one is repeated (--op, --field).
+        let mut extra = extra.clone();
+        for key in ["--op", "--field"] {
+            if let Some(i) = extra.iter().position(|a| *a == key) {
+                let pos = args.iter().position(|a| *a == key).unwrap();
+                args[pos + 1] = extra[i + 1];
+                extra.drain(i..i + 2);
+            }
+        }
+        args.extend(extra.iter());
+        let r = tool(&args);
+        assert_eq!(r.code, 2, "{args:?}");
+        for n in &needles {
+            assert!(r.stderr.contains(n), "{args:?}: `{}` lacks `{n}`", r.stderr.trim());
+        }
+        assert!(!r.stderr.contains("panicked"), "{}", r.stderr);
+    }
+    // The tensor of particle 30 is refused with the right cause, not "zero length".
+    let mut ts = String::from("t00,t01,t10,t11\n");
+    for i in 0..144 {
+        ts += if i == 30 { "1e200,0,0,1e200\n" } else { "0.04,0,0,0.04\n" };
+    }
+    let t2 = write("t2.csv", &ts);
+    let r = tool(&["derive", "--points", s(&base), "--tensors", s(&t2), "--field", "u", "--op", "dx", "--out", s(&o)]);
+    assert_eq!(r.code, 2);
+    assert!(
+        r.stderr.contains("line 32") && r.stderr.contains("1e200") && r.stderr.contains("rescale the data"),
+        "{}",
+        r.stderr
+    );
+}
+
+#[test]
+fn burgers_run_and_report() {
+    let d = folder("burgers");
+    let (r, v, p) = (d.join("b.json"), d.join("vtk"), d.join("png"));
+    let run = tool(&[
+        "burgers",
+        "--monitor",
+        "iso",
+        "--dmin",
+        "0.04",
+        "--reference-n",
+        "32",
+        "--t-end",
+        "0.0002",
+        "--report",
+        s(&r),
+        "--vtk-dir",
+        s(&v),
+        "--png",
+        s(&p),
+    ]);
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let j = json(&r);
+    for k in ["n", "n_history", "max_error", "rms_error", "timings_s", "steps"] {
+        assert!(!j[k].is_null(), "{k} missing from {j}");
+    }
+    let max_error = j["max_error"].as_f64().unwrap();
     assert!(max_error.is_finite() && max_error < 0.05, "max error {max_error}");
+    let series = aniso_particles::io::vtk::read_pvd(&v.join("burgers_iso.pvd")).unwrap();
+    assert!(series.len() >= 2 && series.iter().all(|(_, f)| f.exists()), "{series:?}");
+    assert!(p.join("burgers_iso_final.png").exists());
     for (bad, needle) in [
         (vec!["burgers", "--monitor", "tensor"], "--monitor"),
         (vec!["burgers", "--re", "-1"], "--re"),
-        (vec!["burgers", "--scheme", "rk3"], "scheme"),
-        (vec!["burgers", "--reference-n", "7"], "grid size"),
+        (vec!["burgers", "--scheme", "rk3"], "--scheme"),
+        (vec!["burgers", "--reference-n", "7"], "power of two"),
         (vec!["burgers", "--vicinity", "far"], "--vicinity"),
         (vec!["burgers", "--t-end", "nan"], "--t-end"),
         (vec!["burgers", "--re", "0"], "--t-end"),
+        (vec!["burgers", "--monitor", "iso", "--c", "0.1"], "--c applies only"),
     ] {
-        let (code, err) = tool(&bad);
-        assert_eq!(code, 2, "{bad:?}: {err}");
-        assert!(err.contains(needle) && !err.contains("panicked"), "{bad:?}: {err}");
+        let run = tool(&bad);
+        assert_eq!(run.code, 2, "{bad:?}: {}", run.stderr);
+        assert!(run.stderr.contains(needle) && !run.stderr.contains("panicked"), "{bad:?}: {}", run.stderr);
     }
 }

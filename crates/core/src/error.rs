@@ -25,6 +25,20 @@ pub enum Error {
         /// The offending value.
         value: f64,
     },
+    /// A value beyond the range the library computes with (squares would overflow).
+    #[error(
+        "{what} of particle {index}: {value:e} is beyond ±{limit:e}, where squared distances overflow (rescale the data)"
+    )]
+    OutOfRange {
+        /// What held the value ("position", …).
+        what: String,
+        /// The particle.
+        index: usize,
+        /// The value.
+        value: f64,
+        /// The largest magnitude accepted.
+        limit: f64,
+    },
     /// A smoothing tensor or metric that does not define a proper ellipsoid.
     #[error("invalid metric{}: {reason}", fmt_particle(*particle))]
     InvalidMetric {
@@ -78,6 +92,18 @@ pub enum Error {
         min_dt: f64,
         /// The particle whose limit set the step.
         particle: usize,
+    },
+    /// A run would create more particles than its bound allows.
+    #[error("{what}: {requested} particles, more than the bound of {limit} ({why})")]
+    TooManyParticles {
+        /// What asked for them ("the monitor's demand", "outer iteration 17", …).
+        what: String,
+        /// The particles asked for (or reached).
+        requested: usize,
+        /// The bound.
+        limit: usize,
+        /// Where the bound comes from.
+        why: String,
     },
     /// Two particles share a position.
     #[error("particles {first} and {second} have the same position")]

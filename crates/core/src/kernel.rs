@@ -86,7 +86,7 @@ pub const COUNT_FACTOR: Real = 2.0;
 
 /// The margin of count-based supports: a basis of `m` monomials gets
 /// `⌈COUNT_FACTOR · m⌉ + COUNT_MARGIN` neighbours (see [`default_count`]).
-pub const COUNT_MARGIN: usize = 0;
+pub const COUNT_MARGIN: usize = 4;
 
 /// The default neighbour count of a support by count for a basis of `m` monomials in `dim`
 /// dimensions: `⌈COUNT_FACTOR · m⌉ + COUNT_MARGIN` (METHOD §8).

@@ -22,6 +22,10 @@ use crate::space::{Matrix, Real, SpaceDim, Vector};
 /// coordinates lose more than half of the available digits.
 pub const MAX_ANISOTROPY: Real = 1e8;
 
+/// The range of lengths (semi-axes, smoothing lengths) and coordinates the library accepts:
+/// within `[1e-100, 1e100]` squared lengths and metrics neither overflow nor underflow.
+pub const LENGTH_RANGE: (Real, Real) = (1e-100, 1e100);
+
 /// Relative tolerance for the orthogonality of the axes of a tensor given as a matrix or axes.
 pub const ORTHOGONALITY_TOLERANCE: Real = 1e-8;
 
@@ -64,11 +68,22 @@ pub struct Iso {
 impl Iso {
     /// A metric of smoothing length `h`; `h` must be positive and finite.
     pub fn new(h: Real) -> Result<Self> {
-        if h.is_finite() && h > 0.0 {
-            Ok(Iso { h })
-        } else {
-            Err(Error::metric(None, format!("isotropic smoothing length must be positive and finite, got {h}")))
+        if !(h.is_finite() && h > 0.0) {
+            return Err(Error::metric(
+                None,
+                format!("isotropic smoothing length must be positive and finite, got {h}"),
+            ));
         }
+        if !(LENGTH_RANGE.0..=LENGTH_RANGE.1).contains(&h) {
+            return Err(Error::metric(
+                None,
+                format!(
+                    "smoothing length {h:e} is outside [{:e}, {:e}] (squared lengths would overflow or underflow; rescale the data)",
+                    LENGTH_RANGE.0, LENGTH_RANGE.1
+                ),
+            ));
+        }
+        Ok(Iso { h })
     }
     /// The smoothing length `h`.
     pub fn h(&self) -> Real {
@@ -137,6 +152,15 @@ where
                     format!("axis {j} has length {l}; lengths must be positive and finite"),
                 ));
             }
+            if !(LENGTH_RANGE.0..=LENGTH_RANGE.1).contains(&l) {
+                return Err(Error::metric(
+                    None,
+                    format!(
+                        "axis {j} has length {l:e}, outside [{:e}, {:e}] (squared lengths would overflow or underflow; rescale the data)",
+                        LENGTH_RANGE.0, LENGTH_RANGE.1
+                    ),
+                ));
+            }
             let n = d.norm();
             if !n.is_finite() || d.iter().any(|v| !v.is_finite()) {
                 return Err(Error::metric(None, format!("axis {j} direction is not finite")));
@@ -156,10 +180,25 @@ where
         if let Some(v) = t.iter().find(|v| !v.is_finite()) {
             return Err(Error::metric(None, format!("tensor entry {v} is not finite")));
         }
+        let (lo, hi) = LENGTH_RANGE;
+        if let Some(v) = t.iter().find(|v| v.abs() > hi) {
+            return Err(Error::metric(
+                None,
+                format!(
+                    "tensor entry {v:e} exceeds the largest length {hi:e} (squared lengths would overflow; rescale the data)"
+                ),
+            ));
+        }
         let norms: [Real; D] = std::array::from_fn(|j| t.column(j).norm());
         for (j, &n) in norms.iter().enumerate() {
-            if n == 0.0 || !n.is_finite() {
+            if n == 0.0 {
                 return Err(Error::metric(None, format!("axis {j} has zero length")));
+            }
+            if n < lo {
+                return Err(Error::metric(
+                    None,
+                    format!("axis {j} has length {n:e}, below the smallest length {lo:e} (rescale the data)"),
+                ));
             }
         }
         for i in 0..D {
@@ -191,8 +230,14 @@ where
         }
         let scale = m.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
         let asym = (m - m.transpose()).iter().fold(0.0_f64, |a, v| a.max(v.abs()));
-        if scale == 0.0 || asym > 1e-10 * scale {
-            return Err(Error::metric(None, format!("metric is zero or not symmetric (asymmetry {asym:.3e})")));
+        if scale == 0.0 {
+            return Err(Error::metric(None, "the metric is zero (lengths beyond the representable range?)"));
+        }
+        if asym > 1e-10 * scale {
+            return Err(Error::metric(
+                None,
+                format!("the metric is not symmetric (asymmetry {asym:.3e} of {scale:.3e})"),
+            ));
         }
         let (vals, vecs) = <Const<D> as SpaceDim<D>>::symmetric_eigen(&(0.5 * (m + m.transpose())));
         let lmin = vals[D - 1];

@@ -8,6 +8,21 @@ use crate::error::{Error, Result, check_finite, check_len};
 use crate::metric::LocalMetric;
 use crate::space::{Real, SpaceDim};
 
+/// Checks that every coordinate is finite and within ±[`LENGTH_RANGE`](crate::metric::LENGTH_RANGE)`.1`,
+/// where squared distances cannot overflow.
+fn check_positions<const D: usize>(positions: &[[Real; D]]) -> Result<()> {
+    let hi = crate::metric::LENGTH_RANGE.1;
+    for (i, p) in positions.iter().enumerate() {
+        if let Some(v) = p.iter().find(|v| !v.is_finite()) {
+            return Err(Error::NonFinite { what: "position".into(), index: i, value: *v });
+        }
+        if let Some(v) = p.iter().find(|v| v.abs() > hi) {
+            return Err(Error::OutOfRange { what: "position".into(), index: i, value: *v, limit: hi });
+        }
+    }
+    Ok(())
+}
+
 /// A set of particles in `D` dimensions with metric type `M`.
 #[derive(Clone, Debug)]
 pub struct ParticleSet<const D: usize, M> {
@@ -24,11 +39,7 @@ where
     /// non-finite coordinate (naming the particle).
     pub fn new(positions: Vec<[Real; D]>, metrics: Vec<M>) -> Result<Self> {
         check_len("metrics (one per particle)", positions.len(), metrics.len())?;
-        for (i, p) in positions.iter().enumerate() {
-            if let Some(v) = p.iter().find(|v| !v.is_finite()) {
-                return Err(Error::NonFinite { what: "position".into(), index: i, value: *v });
-            }
-        }
+        check_positions(&positions)?;
         Ok(ParticleSet { positions, metrics, fields: Vec::new() })
     }
 
@@ -65,11 +76,7 @@ where
     /// coordinate, leaving the set unchanged.
     pub fn set_positions(&mut self, positions: Vec<[Real; D]>) -> Result<()> {
         check_len("positions (one per particle)", self.len(), positions.len())?;
-        for (i, p) in positions.iter().enumerate() {
-            if let Some(v) = p.iter().find(|v| !v.is_finite()) {
-                return Err(Error::NonFinite { what: "position".into(), index: i, value: *v });
-            }
-        }
+        check_positions(&positions)?;
         self.positions = positions;
         Ok(())
     }

@@ -67,6 +67,8 @@ pub struct BurgersCase {
     pub interpolation_order: usize,
     /// Seed of every random choice (1).
     pub seed: u64,
+    /// The particle bound of every self-organization (the library's default).
+    pub max_particles: aniso_particles::organize::ParticleLimit,
 }
 
 impl BurgersCase {
@@ -86,7 +88,48 @@ impl BurgersCase {
             vicinity: Vicinity::Corrected,
             interpolation_order: 4,
             seed: 1,
+            max_particles: aniso_particles::organize::ParticleLimit::default(),
         }
+    }
+
+    /// Checks the case's parameters before anything is computed (the reference solve takes
+    /// seconds): spacings, times, the schedule, and that the neighbourhoods stay within half the
+    /// period.
+    pub fn validate(&self) -> Result<()> {
+        Resolution::new(self.dmin, self.dmax, R_STAR)?;
+        if !(self.re >= 0.0 && self.re.is_finite()) {
+            return Err(Error::param("re", format!("must be finite and non-negative, got {}", self.re)));
+        }
+        if !(self.t_end > 0.0 && self.t_end.is_finite()) {
+            return Err(Error::param("t_end", format!("must be positive and finite, got {}", self.t_end)));
+        }
+        if self.reorganize_every == 0 {
+            return Err(Error::param("reorganize_every", "must be at least 1 step"));
+        }
+        let o = OrganizeOptions::new(PeriodicBox::fully_periodic([0.0; 2], [1.0; 2])?);
+        let reach = o.r_star * (1.0 + o.skin) * self.dmax;
+        if 2.0 * reach >= 1.0 {
+            return Err(Error::param(
+                "dmax",
+                format!(
+                    "Dmax = {}: the particle neighbourhood r*(1 + skin) Dmax = {reach} is not below half the period 1 (Dmax < {:.4})",
+                    self.dmax,
+                    0.5 / (o.r_star * (1.0 + o.skin))
+                ),
+            ));
+        }
+        if !self.reference_n.is_power_of_two() || self.reference_n < 8 {
+            return Err(Error::param(
+                "reference_n",
+                format!("the reference grid size must be a power of two of at least 8, got {}", self.reference_n),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Bytes the reference solve holds (its complex fields and FFT scratch), for memory budgets.
+    pub fn reference_bytes(&self) -> f64 {
+        (self.reference_n as f64).powi(2) * 16.0 * 12.0
     }
 
     /// The reference solution at `t_end` on `reference_n²` points.
@@ -176,16 +219,14 @@ pub fn run<Obs: Observer>(
             format!("solved to t = {}, the case ends at {}", reference.t, case.t_end),
         ));
     }
-    if !(case.t_end > 0.0) || case.reorganize_every == 0 {
-        return Err(Error::param("case", "need t_end > 0 and reorganize_every ≥ 1"));
-    }
+    case.validate()?;
     let mut res = Resolution::new(case.dmin, case.dmax, R_STAR)?;
     res.vicinity = case.vicinity;
     match case.monitor {
         MonitorKind::Iso => run_with(case, Isotropic { resolution: res }, reference, output, observer),
         MonitorKind::Aniso(cap) => run_with(case, GradientAligned::new(res, cap)?, reference, output, observer),
         MonitorKind::Hessian { c, cap } => {
-            run_with(case, HessianMetric { resolution: res, c, max_anisotropy: cap }, reference, output, observer)
+            run_with(case, HessianMetric::new(res, c, cap)?, reference, output, observer)
         }
     }
 }
@@ -214,6 +255,7 @@ where
     let start = lattice_start::<2>(case.start_n, |x| u0(x[0], x[1]))?;
     let mut opts = OrganizeOptions::new(domain);
     opts.seed = case.seed;
+    opts.max_particles = case.max_particles;
     opts.interpolation_order = case.interpolation_order;
     let mut organizer = SelfOrganizer::new(monitor.clone(), Lbfgs::new(Backtracking::default()), opts);
     let mut set = organizer.run(&start, "u", &mut ())?.set;

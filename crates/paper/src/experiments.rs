@@ -407,7 +407,7 @@ where
             finish(dmax, r, t, exact, energy_history)
         }
         MonitorKind::Hessian { c, cap } => {
-            let mon = HessianMetric { resolution: res, c, max_anisotropy: cap };
+            let mon = HessianMetric::new(res, c, cap)?;
             let r = SelfOrganizer::new(mon, minimizer, opts).run(start, "u", &mut obs)?;
             let t = t0.elapsed().as_secs_f64();
             finish(dmax, r, t, exact, energy_history)

@@ -20,13 +20,14 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use nalgebra::Const;
 use rayon::prelude::*;
 
+use super::multi_index::Basis;
 use super::operator::{CompiledOperator, Operator};
 use super::qr;
 use super::stencil::{Diagnostics, Stencil, StencilSet};
 use crate::error::{Error, Result, check_len};
 use crate::kernel::{DEFAULT_CUTOFF, Gaussian, Kernel, Window, default_count};
 use crate::metric::LocalMetric;
-use crate::neighbors::{AutoSearch, CountRule, CountedList, NeighborList, PeriodicBox, Rule};
+use crate::neighbors::{AutoSearch, CountRule, CountedList, NeighborList, PeriodicBox};
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim, Vector};
 
@@ -53,6 +54,24 @@ pub struct DcPse<W: Window = Gaussian> {
     pub max_condition: Real,
     /// What [`DcPse::stencils`] does for a particle whose support cannot determine its stencil.
     pub fallback: SupportFallback,
+    /// Which per-particle quality measures the build computes (the residual moments by default).
+    pub quality: Quality,
+}
+
+/// Per-particle quality measures a build computes besides the condition estimate.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Quality {
+    /// The condition estimate only (the fastest build; the default).
+    #[default]
+    ConditionOnly,
+    /// Also the residual moments of every stencil ([`Diagnostics::moments`], METHOD §9): for the
+    /// first degree `K = |β| + r` the stencil does not reproduce, `M_α = Σ_q K_pq (x_q − x_p)^α`
+    /// for every `|α| = K`. With estimates of the `K`-th derivatives of a field they give the
+    /// leading term of each particle's error ([`estimate::leading_term`](super::estimate)),
+    /// which flags what the condition estimate misses (neighbours squeezed into a thin band, a
+    /// one-sided support across an elongated kernel). Costs one pass over each support per
+    /// operator and `binom(K + D − 1, D − 1)` numbers per particle and operator.
+    Moments,
 }
 
 /// How a particle's support (the neighbours its stencil uses) is chosen.
@@ -159,12 +178,21 @@ struct Supports {
 
 impl DcPse<Gaussian> {
     /// Order `r` with the defaults: a Gaussian window with cut-off [`DEFAULT_CUTOFF`] kernel
-    /// widths at the support's edge, supports by count ([`Support::count`]), no fallback.
+    /// widths at the support's edge, supports by count ([`Support::count`]), and
+    /// [`DcPse::DEFAULT_FALLBACK`] for the few particles whose nearest neighbours cannot
+    /// determine the basis (on a lattice wall the nearest `2m + 4` points can lie on too few
+    /// lattice lines for a degree-4 basis); they are reported in [`Diagnostics::widened`].
     pub fn new(order: usize) -> Result<Self> {
         let mut d = DcPse::with_kernel(order, Kernel::gaussian(DEFAULT_CUTOFF)?)?;
         d.support = Support::count();
+        d.fallback = Self::DEFAULT_FALLBACK;
         Ok(d)
     }
+
+    /// The fallback of [`DcPse::new`]: a particle whose moment system is rank deficient gets
+    /// 1.5 times the neighbours, up to four times (at most about 5× the count); then the call
+    /// fails with its error.
+    pub const DEFAULT_FALLBACK: SupportFallback = SupportFallback::Widen { factor: 1.5, max_rounds: 4 };
 
     /// Order `r` with the radius rule: neighbours within `cutoff` in each particle's metric,
     /// Gaussian window.
@@ -180,7 +208,14 @@ impl<W: Window> DcPse<W> {
         if order == 0 || order > 8 {
             return Err(Error::param("order", format!("must be between 1 and 8, got {order}")));
         }
-        Ok(DcPse { order, kernel, support: Support::Radius, max_condition: 1e10, fallback: SupportFallback::Fail })
+        Ok(DcPse {
+            order,
+            kernel,
+            support: Support::Radius,
+            max_condition: 1e10,
+            fallback: SupportFallback::Fail,
+            quality: Quality::ConditionOnly,
+        })
     }
 
     /// The same method with another support rule.
@@ -204,20 +239,37 @@ impl<W: Window> DcPse<W> {
         Ok(m)
     }
 
-    /// The neighbour count of count-based supports for a largest basis of `m` monomials.
-    fn count_rule<const D: usize>(&self, m: usize) -> Result<Option<CountRule>>
+    /// The neighbour count of count-based supports for a largest basis of `m` monomials among
+    /// `available` candidate neighbours (`N − 1` within one set, `N` across two). Checked before
+    /// any search: a basis larger than what the set can determine is refused at once; with a
+    /// fallback, a default count beyond the set takes every other particle.
+    fn count_rule<const D: usize>(&self, m: usize, available: usize, targets: usize) -> Result<Option<CountRule>>
     where
         Const<D>: SpaceDim<D>,
     {
+        // Every particle is short when the basis exceeds the set: the lowest one is reported, at
+        // once, before any search.
+        if m > available && targets > 0 {
+            return Err(Error::TooFewNeighbors { particle: 0, found: available, needed: m });
+        }
         match self.support {
             Support::Radius => Ok(None),
             Support::Count { neighbors, tie } => {
-                let k = neighbors.unwrap_or_else(|| default_count(D, m));
+                let mut k = neighbors.unwrap_or_else(|| default_count(D, m));
                 if k < m {
                     return Err(Error::param(
                         "neighbors",
                         format!("a support of {k} neighbours cannot determine a basis of {m} monomials"),
                     ));
+                }
+                if k > available && targets > 0 {
+                    if self.fallback == SupportFallback::Fail {
+                        return Err(Error::param(
+                            "neighbors",
+                            format!("a support of {k} neighbours needs more than the {available} particles available"),
+                        ));
+                    }
+                    k = available;
                 }
                 Ok(Some(CountRule { k, tie }))
             }
@@ -246,7 +298,8 @@ impl<W: Window> DcPse<W> {
 
     /// The supports [`DcPse::stencils`] builds `ops` on (before any fallback grows some): every
     /// particle's neighbour list and the radius `R_p` (in its reference units) on which its
-    /// kernel's cut-off sits. A stage of its own, for users who need only the neighbourhoods.
+    /// kernel's cut-off sits. A stage of its own: for users who need only the neighbourhoods, and
+    /// for timing the search apart from the build ([`DcPse::stencils_from`]).
     pub fn supports<const D: usize, M: LocalMetric<D>>(
         &self,
         set: &ParticleSet<D, M>,
@@ -257,7 +310,7 @@ impl<W: Window> DcPse<W> {
         Const<D>: SpaceDim<D>,
     {
         let m = self.largest_basis(ops, Form::WithinSet)?;
-        match self.count_rule::<D>(m)? {
+        match self.count_rule::<D>(m, set.len().saturating_sub(1), set.len())? {
             None => {
                 let rc = self.kernel.cutoff();
                 let list = NeighborList::gather(set, rc, periodic)?;
@@ -267,7 +320,8 @@ impl<W: Window> DcPse<W> {
         }
     }
 
-    /// Builds every particle's support by the support rule, and the stencils of `ops`.
+    /// Builds every particle's support by the support rule, and the stencils of `ops`
+    /// ([`DcPse::supports`], then [`DcPse::stencils_from`]).
     pub fn stencils<const D: usize, M: LocalMetric<D>>(
         &self,
         set: &ParticleSet<D, M>,
@@ -277,40 +331,48 @@ impl<W: Window> DcPse<W> {
     where
         Const<D>: SpaceDim<D>,
     {
+        let supports = self.supports(set, ops, periodic)?;
+        self.stencils_from(set, supports, ops, periodic)
+    }
+
+    /// The stencils of `ops` on given supports (from [`DcPse::supports`], or any list with the
+    /// radius of every row), with the fallback policy for particles whose system cannot be solved.
+    pub fn stencils_from<const D: usize, M: LocalMetric<D>>(
+        &self,
+        set: &ParticleSet<D, M>,
+        supports: CountedList,
+        ops: &[Operator<D>],
+        periodic: Option<&PeriodicBox<D>>,
+    ) -> Result<StencilSet>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let n = set.len();
+        check_len("support rows (one per particle)", n, supports.list.len())?;
+        check_len("support sources", n, supports.list.n_sources())?;
+        check_len("support radii (one per particle)", n, supports.radius.len())?;
         let m = self.largest_basis(ops, Form::WithinSet)?;
-        let rule = self.count_rule::<D>(m)?;
+        let rule = self.count_rule::<D>(m, n.saturating_sub(1), n)?;
         let fallback = self.fallback_params()?;
         let rc = self.kernel.cutoff();
-        let n = set.len();
-        // The search structure is built once; widening re-queries only the particles it grows.
+        let mut sup = Supports { list: Arc::new(supports.list), radius: supports.radius };
+        let all = Targets { positions: set.positions(), metrics: set.metrics(), ids: None };
+        let Some((factor, max_rounds, min_order)) = fallback else {
+            let mut st = self.assemble(&all, &sup, set.positions(), ops, Form::WithinSet, periodic, OnFailure::Stop)?.0;
+            st.diagnostics.radius = sup.radius;
+            return Ok(st);
+        };
+        // The search structure for re-queries, built once; widening re-queries only the
+        // particles it grows.
         enum Search<const D: usize> {
             Radius(AutoSearch<D>),
             Count(AutoSearch<D>, CountRule),
         }
         let search = match rule {
             None => Search::Radius(AutoSearch::for_queries(set.positions(), set.metrics(), rc)?),
-            Some(mut r) => {
-                // Fewer than k others in the whole set: with a fallback, take them all.
-                if fallback.is_some() && n > m && r.k > n - 1 {
-                    r.k = n - 1;
-                }
-                let s = AutoSearch::for_count(set.positions(), set.metrics(), |i| set.positions()[i], r.k)?;
-                Search::Count(s, r)
+            Some(r) => {
+                Search::Count(AutoSearch::for_count(set.positions(), set.metrics(), |i| set.positions()[i], r.k)?, r)
             }
-        };
-        let mut sup = match &search {
-            Search::Radius(s) => {
-                let list = NeighborList::within_set(s, set, rc, periodic, Rule::Gather)?;
-                Supports { list: Arc::new(list), radius: vec![rc; n] }
-            }
-            Search::Count(s, r) => {
-                let c = NeighborList::by_count_with(s, set, *r, periodic)?;
-                Supports { list: Arc::new(c.list), radius: c.radius }
-            }
-        };
-        let all = Targets { positions: set.positions(), metrics: set.metrics(), ids: None };
-        let Some((factor, max_rounds, min_order)) = fallback else {
-            return Ok(self.assemble(&all, &sup, set.positions(), ops, Form::WithinSet, periodic, OnFailure::Stop)?.0);
         };
         // Grows the supports of `ids` (sorted) by `factor`: the radius, or the neighbour count.
         let mut scale = vec![1.0; n];
@@ -507,7 +569,7 @@ impl<W: Window> DcPse<W> {
     {
         check_len("target metrics", targets.len(), target_metrics.len())?;
         let m = self.largest_basis(ops, Form::Cross)?;
-        let sup = match self.count_rule::<D>(m)? {
+        let sup = match self.count_rule::<D>(m, sources.len(), targets.len())? {
             None => {
                 let rc = self.kernel.cutoff();
                 let list = NeighborList::cross(targets, target_metrics, sources, rc, periodic)?;
@@ -584,8 +646,14 @@ impl<W: Window> DcPse<W> {
             let basis = ops[members[0]].basis(self.order, within_set)?;
             let compiled: Vec<CompiledOperator> =
                 members.iter().map(|&i| ops[i].compile(&basis, within_set)).collect::<Result<_>>()?;
-            groups.push((basis, members, compiled));
+            // The first degree the stencils do not reproduce: its moments are the leading error
+            // term (METHOD §9).
+            let residual = Basis::<D>::graded(basis.max_degree() + 1, basis.max_degree() + 1)?;
+            let k_res = basis.max_degree() + 1;
+            groups.push((basis, members, compiled, residual, k_res, deg));
         }
+        let check = self.quality == Quality::Moments;
+        let mr_max = groups.iter().map(|g| g.3.len()).max().unwrap_or(0);
         let basis_sizes: Vec<usize> = groups.iter().map(|g| g.0.len()).collect();
         let m_max = basis_sizes.iter().copied().max().unwrap_or(0);
         let Targets { positions: targets, metrics, ids } = *targets;
@@ -614,11 +682,24 @@ impl<W: Window> DcPse<W> {
         let mut diag: Vec<Vec<Real>> = (0..n_diag).map(|_| touched(n)).collect();
         let mut support = vec![0u32; n];
         let mut condition = vec![0.0; n];
+        // Per operator: n × (number of degree-K monomials) moments, row by row.
+        let mr_of: Vec<usize> = {
+            let mut v = vec![0; ops.len()];
+            for g in &groups {
+                for &i in &g.1 {
+                    v[i] = g.3.len();
+                }
+            }
+            v
+        };
+        let mut moments: Vec<Vec<Real>> =
+            (0..ops.len()).map(|i| if check { vec![0.0; n * mr_of[i]] } else { Vec::new() }).collect();
         struct Out<'a> {
             weights: Vec<&'a mut [Real]>,
             diag: Vec<&'a mut [Real]>,
             support: &'a mut [u32],
             condition: &'a mut [Real],
+            moments: Vec<&'a mut [Real]>,
         }
         let mut outs: Vec<Out<'_>> = Vec::with_capacity(n_chunks);
         {
@@ -626,6 +707,7 @@ impl<W: Window> DcPse<W> {
             let mut d_rest: Vec<&mut [Real]> = diag.iter_mut().map(|d| d.as_mut_slice()).collect();
             let mut s_rest = support.as_mut_slice();
             let mut c_rest = condition.as_mut_slice();
+            let mut m_rest: Vec<&mut [Real]> = moments.iter_mut().map(|m| m.as_mut_slice()).collect();
             for c in 0..n_chunks {
                 let (lo, hi) = (c * BUILD_CHUNK, ((c + 1) * BUILD_CHUNK).min(n));
                 let nnz = offsets[hi] - offsets[lo];
@@ -643,9 +725,16 @@ impl<W: Window> DcPse<W> {
                 }
                 let (sh, st) = std::mem::take(&mut s_rest).split_at_mut(hi - lo);
                 let (ch, ct) = std::mem::take(&mut c_rest).split_at_mut(hi - lo);
+                let mut m_chunk = Vec::with_capacity(ops.len());
+                for (i, r) in m_rest.iter_mut().enumerate() {
+                    let len = if check { (hi - lo) * mr_of[i] } else { 0 };
+                    let (head, tail) = std::mem::take(r).split_at_mut(len);
+                    m_chunk.push(head);
+                    *r = tail;
+                }
                 s_rest = st;
                 c_rest = ct;
-                outs.push(Out { weights: w_chunk, diag: d_chunk, support: sh, condition: ch });
+                outs.push(Out { weights: w_chunk, diag: d_chunk, support: sh, condition: ch, moments: m_chunk });
             }
         }
 
@@ -672,6 +761,9 @@ impl<W: Window> DcPse<W> {
                 let mut cbuf = vec![0.0; m_max];
                 let mut work = vec![0.0; m_max];
                 let mut y: Vec<Real> = Vec::new();
+                let mut res_mono: Vec<Real> = Vec::new();
+                let mut dxs: Vec<[Real; D]> = Vec::new();
+                let mut one = vec![0.0; mr_max];
                 let mut failed: Vec<usize> = Vec::new();
                 'particles: for p in range.clone() {
                     // A particle before this one failed: nothing here can be the first error.
@@ -688,6 +780,7 @@ impl<W: Window> DcPse<W> {
                     let xp = targets[p];
                     zs.clear();
                     wq.clear();
+                    dxs.clear();
                     for &q in row {
                         let xq = &sources[q as usize];
                         let mut dx: [Real; D] = std::array::from_fn(|k| xp[k] - xq[k]);
@@ -702,10 +795,13 @@ impl<W: Window> DcPse<W> {
                         let z: Vector<D> = g_hat * Vector::<D>::from(dx);
                         wq.push(window.weight(rc * rc * z.norm_squared()).sqrt());
                         zs.push(z.into());
+                        if check {
+                            dxs.push(std::array::from_fn(|k| -dx[k]));
+                        }
                     }
                     let mut cond_p: Real = 0.0;
                     y.resize(nq, 0.0);
-                    for (basis, members, compiled) in &groups {
+                    for (basis, members, compiled, res_basis, _, _) in &groups {
                         let m = basis.len();
                         if nq < m {
                             if collect_failures {
@@ -735,6 +831,16 @@ impl<W: Window> DcPse<W> {
                             return fail(p, Error::RankDeficient { particle: global(p), condition: cond, support: nq });
                         }
                         cond_p = cond_p.max(cond);
+                        // The residual monomials (x_q − x_p)^α at every neighbour, shared by the group's
+                        // operators.
+                        let mr = res_basis.len();
+                        if check {
+                            res_mono.resize(nq * mr, 0.0);
+                            for (i, d) in dxs.iter().enumerate() {
+                                res_basis.eval_into(d, &mut one[..mr]);
+                                res_mono[i * mr..(i + 1) * mr].copy_from_slice(&one[..mr]);
+                            }
+                        }
                         for (&op_i, cop) in members.iter().zip(compiled) {
                             if M::ISOTROPIC {
                                 cop.rhs_iso(g_hat[(0, 0)], &mut rhs[..m]);
@@ -750,6 +856,17 @@ impl<W: Window> DcPse<W> {
                             }
                             if within_set {
                                 out.diag[op_i][p - range.start] = cop.identity - sum;
+                            }
+                            if check {
+                                // M_α = Σ_q K_pq (x_q − x_p)^α for |α| = K (METHOD §9).
+                                let lp = p - range.start;
+                                let mo = &mut out.moments[op_i][lp * mr..(lp + 1) * mr];
+                                mo.fill(0.0);
+                                for (i, &w) in wout.iter().enumerate() {
+                                    for (o, &v) in mo.iter_mut().zip(&res_mono[i * mr..(i + 1) * mr]) {
+                                        *o += w * v;
+                                    }
+                                }
                             }
                         }
                     }
@@ -778,6 +895,16 @@ impl<W: Window> DcPse<W> {
                 diagnostics: Diagnostics {
                     support,
                     condition,
+                    moments,
+                    moment_degree: {
+                        let mut v = vec![0; ops.len()];
+                        for g in &groups {
+                            for &i in &g.1 {
+                                v[i] = g.4;
+                            }
+                        }
+                        v
+                    },
                     radius: sup.radius.clone(),
                     basis_sizes,
                     widened: Vec::new(),

@@ -2,12 +2,13 @@
 //! approximation (*how*) and stencils (*result*).
 
 mod approximation;
+pub mod estimate;
 mod multi_index;
 mod operator;
 mod qr;
 mod stencil;
 
-pub use approximation::{DcPse, Support, SupportFallback};
-pub use multi_index::{Basis, MultiIndex, of_degree};
+pub use approximation::{DcPse, Quality, Support, SupportFallback};
+pub use multi_index::{Basis, MAX_DEGREE, MultiIndex, of_degree};
 pub use operator::Operator;
 pub use stencil::{CsrMatrix, Diagnostics, DiagnosticsSummary, Stencil, StencilSet};

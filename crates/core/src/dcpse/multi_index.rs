@@ -74,6 +74,10 @@ pub fn of_degree<const D: usize>(k: usize) -> Vec<MultiIndex<D>> {
     out
 }
 
+/// The largest basis degree `|β| + r − 1` (a monomial basis of higher degree on `|z| ≤ 1` has a
+/// moment system whose condition exceeds what double precision resolves).
+pub const MAX_DEGREE: usize = 10;
+
 /// The monomials `z^γ` with `min_degree ≤ |γ| ≤ max_degree`, graded.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Basis<const D: usize> {

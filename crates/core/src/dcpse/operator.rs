@@ -128,6 +128,17 @@ impl<const D: usize> Operator<D> {
             return Err(Error::param("order", "the order of accuracy must be at least 1"));
         }
         let hi = self.degree() + order - 1;
+        if hi > super::multi_index::MAX_DEGREE {
+            return Err(Error::param(
+                "order",
+                format!(
+                    "{} at order {order} needs a basis of degree {hi}, beyond the largest degree {} whose monomial \
+                     moment system double precision resolves",
+                    self.name(),
+                    super::multi_index::MAX_DEGREE
+                ),
+            ));
+        }
         let lo = if within_set { 1 } else { 0 };
         Basis::graded(lo.min(hi), hi)
     }

@@ -185,6 +185,15 @@ pub struct Diagnostics {
     /// 1-norm condition estimate of every particle's weighted Vandermonde factor (the largest over
     /// the bases built for it).
     pub condition: Vec<Real>,
+    /// Per operator, the residual moments `M_α = Σ_q K_pq (x_q − x_p)^α` of every particle for
+    /// every `|α| = K` ([`Diagnostics::moment_degree`]), `α` in the order of
+    /// [`of_degree`](super::of_degree), row by row (`n × binom(K + D − 1, D − 1)` numbers; `NaN`
+    /// for a particle whose order a fallback lowered); empty unless built with
+    /// [`Quality::Moments`](super::Quality::Moments) (METHOD §9).
+    pub moments: Vec<Vec<Real>>,
+    /// Per operator, the degree `K = |β| + r` of its residual moments (the first degree its
+    /// stencils do not reproduce).
+    pub moment_degree: Vec<usize>,
     /// The radius of every particle's support in its own reference units (`|G_p dx| ≤ R_p`): the
     /// kernel's cut-off sits there (METHOD §8). The cut-off `r_c` in the radius rule.
     pub radius: Vec<Real>,
@@ -288,6 +297,18 @@ impl StencilSet {
         for (i, &p) in rows.iter().enumerate() {
             diagnostics.support[p] = sub.diagnostics.support[i];
             diagnostics.condition[p] = sub.diagnostics.condition[i];
+            for (m, sm) in diagnostics.moments.iter_mut().zip(&sub.diagnostics.moments) {
+                if m.is_empty() {
+                    continue;
+                }
+                let w = m.len() / n;
+                let row = &mut m[p * w..(p + 1) * w];
+                // A row built at a lower order has moments of a lower degree: not comparable.
+                match sm.len().checked_div(rows.len()) {
+                    Some(sw) if sw == w => row.copy_from_slice(&sm[i * w..(i + 1) * w]),
+                    _ => row.fill(Real::NAN),
+                }
+            }
             diagnostics.radius[p] = sub.diagnostics.radius[i];
         }
         StencilSet { stencils, diagnostics }

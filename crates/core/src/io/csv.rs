@@ -1,6 +1,9 @@
-//! Numeric CSV tables with a header line. Errors name the file, line and column.
+//! Numeric CSV tables with a header line, through the `csv` crate (RFC 4180: quoted fields,
+//! CRLF line ends, a byte-order mark) and `ryu` (the shortest decimal that reads back to the same
+//! `f64`, in exponent form where that is shorter: `1e300`, not 301 digits). Errors name the file,
+//! the 1-based line and column.
 
-use std::fmt::Write as _;
+use std::io::Write;
 use std::path::Path;
 
 use crate::error::{Error, Result};
@@ -13,6 +16,9 @@ pub struct Table {
     pub header: Vec<String>,
     /// Column values.
     pub columns: Vec<Vec<Real>>,
+    /// The 1-based line of every data row in its file (blank lines are skipped, so rows and lines
+    /// need not differ by a constant).
+    pub lines: Vec<usize>,
 }
 
 impl Table {
@@ -24,66 +30,165 @@ impl Table {
     pub fn column(&self, name: &str) -> Option<&[Real]> {
         self.header.iter().position(|h| h == name).map(|i| self.columns[i].as_slice())
     }
+    /// The 1-based file line of data row `row` (row + 2 for a table built in memory).
+    pub fn line_of(&self, row: usize) -> usize {
+        self.lines.get(row).copied().unwrap_or(row + 2)
+    }
 }
 
-/// Parses CSV text: a header line, then one row of numbers per line; blank lines are skipped.
-/// Every value must be a finite number.
-pub fn parse(text: &str, file: &str) -> Result<Table> {
+/// Parses CSV: a header line, then one row of numbers per line; blank lines are skipped. Every
+/// value must be a finite number; column names must be unique and not empty.
+pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
     let err =
         |line: usize, column: usize, reason: String| Error::Parse { file: file.to_string(), line, column, reason };
-    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
-    let (hl, header_line) = lines.next().ok_or_else(|| err(1, 1, "empty file: a header line is required".into()))?;
-    let header: Vec<String> =
-        header_line.split(',').map(|s| s.trim().trim_start_matches('\u{feff}').to_string()).collect();
-    for (j, h) in header.iter().enumerate() {
-        if h.is_empty() {
-            return Err(err(hl + 1, j + 1, "empty column name".into()));
+    let data = data.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(data);
+    let mut rd = ::csv::ReaderBuilder::new().has_headers(false).flexible(true).trim(::csv::Trim::All).from_reader(data);
+    let mut rec = ::csv::ByteRecord::new();
+    let mut header: Option<Vec<String>> = None;
+    let mut columns: Vec<Vec<Real>> = Vec::new();
+    let mut lines = Vec::new();
+    loop {
+        let more = rd.read_byte_record(&mut rec).map_err(|e| {
+            let line = e.position().map_or(1, |p| p.line() as usize);
+            err(line, 1, format!("malformed CSV: {e}"))
+        })?;
+        if !more {
+            break;
         }
-        if header[..j].contains(h) {
-            return Err(err(hl + 1, j + 1, format!("duplicate column name `{h}`")));
+        let line = rec.position().map_or(1, |p| p.line() as usize);
+        if rec.iter().all(|f| f.is_empty()) {
+            continue;
         }
-    }
-    let mut columns = vec![Vec::new(); header.len()];
-    for (i, line) in lines {
-        let fields: Vec<&str> = line.split(',').collect();
-        if fields.len() != header.len() {
-            return Err(err(
-                i + 1,
-                fields.len().min(header.len()) + 1,
-                format!("expected {} values, found {}", header.len(), fields.len()),
-            ));
-        }
-        for (j, f) in fields.iter().enumerate() {
-            let t = f.trim();
-            let v: Real = t.parse().map_err(|_| err(i + 1, j + 1, format!("`{t}` is not a number")))?;
-            if !v.is_finite() {
-                return Err(err(i + 1, j + 1, format!("`{t}` is not finite")));
+        match &header {
+            None => {
+                let mut h = Vec::with_capacity(rec.len());
+                for (j, f) in rec.iter().enumerate() {
+                    let name =
+                        std::str::from_utf8(f).map_err(|_| err(line, j + 1, "column name is not UTF-8".into()))?;
+                    if name.is_empty() {
+                        return Err(err(line, j + 1, "empty column name".into()));
+                    }
+                    if h.iter().any(|x: &String| x == name) {
+                        return Err(err(line, j + 1, format!("duplicate column name `{name}`")));
+                    }
+                    h.push(name.to_string());
+                }
+                columns = vec![Vec::new(); h.len()];
+                header = Some(h);
             }
-            columns[j].push(v);
+            Some(h) => {
+                if rec.len() != h.len() {
+                    return Err(err(
+                        line,
+                        rec.len().min(h.len()) + 1,
+                        format!("expected {} values, found {}", h.len(), rec.len()),
+                    ));
+                }
+                for (j, f) in rec.iter().enumerate() {
+                    let t = std::str::from_utf8(f).unwrap_or("");
+                    let v: Real = t
+                        .parse()
+                        .map_err(|_| err(line, j + 1, format!("`{}` is not a number", String::from_utf8_lossy(f))))?;
+                    if !v.is_finite() {
+                        return Err(err(line, j + 1, format!("`{t}` is not finite")));
+                    }
+                    columns[j].push(v);
+                }
+                lines.push(line);
+            }
         }
     }
-    Ok(Table { header, columns })
+    let header = header.ok_or_else(|| err(1, 1, "empty file: a header line is required".into()))?;
+    Ok(Table { header, columns, lines })
+}
+
+/// Parses CSV text (see [`parse_bytes`]).
+pub fn parse(text: &str, file: &str) -> Result<Table> {
+    parse_bytes(text.as_bytes(), file)
 }
 
 /// Reads and parses a CSV file.
 pub fn read(path: &Path) -> Result<Table> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::Io(format!("cannot read {}: {e}", path.display())))?;
-    parse(&text, &path.display().to_string())
+    let data = std::fs::read(path).map_err(|e| Error::Io(format!("cannot read {}: {e}", path.display())))?;
+    parse_bytes(&data, &path.display().to_string())
 }
 
-/// Writes named columns as CSV (shortest round-trip decimal representation).
-pub fn write(path: &Path, header: &[String], columns: &[Vec<Real>]) -> Result<()> {
+/// Appends the shortest decimal that reads back to `v`, in exponent form where that is shorter.
+fn push_number(out: &mut Vec<u8>, buf: &mut ryu::Buffer, exp: &mut String, v: Real) {
+    use std::fmt::Write as _;
+    if v.is_finite() {
+        let s = buf.format_finite(v);
+        // ryu writes integers as `1.0`; drop the `.0` (a shorter, equally exact form).
+        let s = s.strip_suffix(".0").unwrap_or(s);
+        if s.len() > 6 {
+            // `{:e}` is the shortest round-trip mantissa with an exponent: `1e10`, `1.5e-7`.
+            exp.clear();
+            let _ = write!(exp, "{v:e}");
+            if exp.len() < s.len() {
+                out.extend_from_slice(exp.as_bytes());
+                return;
+            }
+        }
+        out.extend_from_slice(s.as_bytes());
+    } else {
+        out.extend_from_slice(if v.is_nan() {
+            b"NaN"
+        } else if v > 0.0 {
+            b"inf"
+        } else {
+            b"-inf"
+        });
+    }
+}
+
+/// Writes named columns as CSV to `w`. Column names must be unique, not empty and free of
+/// commas, quotes and line breaks; every column must have the same length.
+pub fn write_to<W: Write + ?Sized>(w: &mut W, header: &[String], columns: &[Vec<Real>]) -> Result<()> {
+    crate::error::check_len("columns (one per header name)", header.len(), columns.len())?;
+    for (j, h) in header.iter().enumerate() {
+        if h.is_empty() || h.contains([',', '"', '\n', '\r']) {
+            return Err(Error::param(
+                "header",
+                format!("column name `{h}` is empty or holds a comma, quote or line break"),
+            ));
+        }
+        if header[..j].contains(h) {
+            return Err(Error::param("header", format!("column name `{h}` appears twice")));
+        }
+    }
     let n = columns.first().map_or(0, |c| c.len());
-    let mut s = header.join(",");
-    s.push('\n');
+    for (h, c) in header.iter().zip(columns) {
+        crate::error::check_len(&format!("column `{h}`"), n, c.len())?;
+    }
+    let io = |e: std::io::Error| Error::Io(format!("write failed: {e}"));
+    let mut out = Vec::with_capacity(1 << 16);
+    out.extend_from_slice(header.join(",").as_bytes());
+    out.push(b'\n');
+    let mut buf = ryu::Buffer::new();
+    let mut exp = String::new();
     for i in 0..n {
         for (j, c) in columns.iter().enumerate() {
             if j > 0 {
-                s.push(',');
+                out.push(b',');
             }
-            let _ = write!(s, "{}", c[i]);
+            push_number(&mut out, &mut buf, &mut exp, c[i]);
         }
-        s.push('\n');
+        out.push(b'\n');
+        if out.len() >= 1 << 16 {
+            w.write_all(&out).map_err(io)?;
+            out.clear();
+        }
     }
-    std::fs::write(path, s).map_err(|e| Error::Io(format!("cannot write {}: {e}", path.display())))
+    w.write_all(&out).map_err(io)?;
+    w.flush().map_err(io)
+}
+
+/// Writes named columns as CSV to the file `path` (see [`write_to`]).
+pub fn write(path: &Path, header: &[String], columns: &[Vec<Real>]) -> Result<()> {
+    let f = std::fs::File::create(path).map_err(|e| Error::Io(format!("cannot write {}: {e}", path.display())))?;
+    let mut w = std::io::BufWriter::new(f);
+    write_to(&mut w, header, columns).map_err(|e| match e {
+        Error::Io(m) => Error::Io(format!("cannot write {}: {m}", path.display())),
+        other => other,
+    })
 }

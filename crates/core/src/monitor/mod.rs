@@ -69,6 +69,11 @@ pub struct Resolution {
     pub r_star: Real,
     /// Which vicinity the neighbourhood rules (Eq. 11 and §4.1.3) take their minimum over.
     pub vicinity: Vicinity,
+    /// The field's scale `S`: the monitors read `u / S` (its gradient `∇u / S`, its Hessian
+    /// `H / S`), so that the resolution does not depend on the field's units. `1` (the default)
+    /// is the paper's Eq. 10 as written, for fields of range about 1 on domains of size about 1;
+    /// the command-line tool takes the field's range.
+    pub field_scale: Real,
 }
 
 /// The vicinity of a particle in the neighbourhood rules of the monitors (Eq. 11, §4.1.3).
@@ -99,14 +104,30 @@ impl Resolution {
         if !(r_star > 0.0 && r_star.is_finite()) {
             return Err(Error::param("r_star", format!("must be positive and finite, got {r_star}")));
         }
-        Ok(Resolution { dmin, dmax, r_star, vicinity: Vicinity::Provisional })
+        Ok(Resolution { dmin, dmax, r_star, vicinity: Vicinity::Provisional, field_scale: 1.0 })
+    }
+    /// The same bounds with the field scale `S > 0` (see [`Resolution::field_scale`]).
+    pub fn with_field_scale(mut self, s: Real) -> Result<Self> {
+        if !(s > 0.0 && s.is_finite()) {
+            return Err(Error::param("field_scale", format!("must be positive and finite, got {s}")));
+        }
+        self.field_scale = s;
+        Ok(self)
     }
     fn clamp(&self, h: Real) -> Real {
         h.clamp(self.dmin, self.dmax)
     }
-    /// `max(Dmin, Dmax / √(1 + g²))` (METHOD Eq. 10).
+    /// `max(Dmin, Dmax / √(1 + (g/S)²))` (METHOD Eq. 10, `g` a gradient norm or component of
+    /// the field, `S` the [field scale](Resolution::field_scale)).
     pub fn spacing(&self, g: Real) -> Real {
+        let g = g / self.field_scale;
         self.clamp(self.dmax / (1.0 + g * g).sqrt())
+    }
+    fn check(&self) -> Result<()> {
+        if !(self.field_scale > 0.0 && self.field_scale.is_finite()) {
+            return Err(Error::param("field_scale", format!("must be positive and finite, got {}", self.field_scale)));
+        }
+        Ok(())
     }
 }
 
@@ -154,6 +175,7 @@ where
     type Metric = Iso;
     fn resolution(&self, s: &FieldSample<'_, D>) -> Result<Vec<Iso>> {
         check_sample(s)?;
+        self.resolution.check()?;
         let r = &self.resolution;
         let tilde: Vec<Iso> =
             s.gradient.iter().map(|g| Iso::new(r.spacing(Vector::<D>::from(*g).norm()))).collect::<Result<_>>()?;
@@ -273,6 +295,7 @@ where
     type Metric = Tensor<D>;
     fn resolution(&self, s: &FieldSample<'_, D>) -> Result<Vec<Tensor<D>>> {
         check_sample(s)?;
+        self.resolution.check()?;
         let r = &self.resolution;
         let grads: Vec<Vector<D>> = s.gradient.iter().map(|g| Vector::<D>::from(*g)).collect();
         // Provisional isotropic neighbourhoods for the ν_j maxima (METHOD Eq. 23).
@@ -366,6 +389,19 @@ pub struct HessianMetric {
     pub max_anisotropy: Real,
 }
 
+impl HessianMetric {
+    /// The monitor with accuracy constant `c > 0` and anisotropy cap `≥ 1`.
+    pub fn new(resolution: Resolution, c: Real, max_anisotropy: Real) -> Result<Self> {
+        if !(c > 0.0 && c.is_finite()) {
+            return Err(Error::param("c", format!("must be positive and finite, got {c}")));
+        }
+        if !(max_anisotropy >= 1.0 && max_anisotropy.is_finite()) {
+            return Err(Error::param("max_anisotropy", format!("must be at least 1, got {max_anisotropy}")));
+        }
+        Ok(HessianMetric { resolution, c, max_anisotropy })
+    }
+}
+
 impl<const D: usize> Monitor<D> for HessianMetric
 where
     Const<D>: SpaceDim<D>,
@@ -376,8 +412,12 @@ where
     }
     fn resolution(&self, s: &FieldSample<'_, D>) -> Result<Vec<Tensor<D>>> {
         check_sample(s)?;
+        self.resolution.check()?;
         if !(self.c > 0.0 && self.c.is_finite()) {
             return Err(Error::param("c", format!("must be positive and finite, got {}", self.c)));
+        }
+        if !(self.max_anisotropy >= 1.0 && self.max_anisotropy.is_finite()) {
+            return Err(Error::param("max_anisotropy", format!("must be at least 1, got {}", self.max_anisotropy)));
         }
         let hess = s.hessian.ok_or_else(|| Error::param("hessian", "the Hessian monitor needs the Hessian"))?;
         let r = &self.resolution;
@@ -389,8 +429,9 @@ where
                     return Err(Error::NonFinite { what: "hessian".into(), index: p, value: *v });
                 }
                 let (vals, vecs) = <Const<D> as SpaceDim<D>>::symmetric_eigen(&(0.5 * (h + h.transpose())));
-                let mut lengths: [Real; D] =
-                    std::array::from_fn(|j| if vals[j] == 0.0 { r.dmax } else { self.c / vals[j].abs().sqrt() });
+                let mut lengths: [Real; D] = std::array::from_fn(|j| {
+                    if vals[j] == 0.0 { r.dmax } else { self.c / (vals[j].abs() / r.field_scale).sqrt() }
+                });
                 cap_lengths(&mut lengths, self.max_anisotropy, r);
                 let dirs: [Vector<D>; D] = std::array::from_fn(|j| vecs.column(j).into_owned());
                 Tensor::from_axes(dirs, lengths).map_err(|e| e.at_particle(p))

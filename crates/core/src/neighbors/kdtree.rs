@@ -36,6 +36,21 @@ impl<const D: usize> NeighborSearch<D> for KdTree<D> {
 }
 
 impl<const D: usize> KdTree<D> {
+    /// `(squared distance, index)` of the `k` nearest points to `center` (a point at `center`
+    /// counts), ascending; fewer when the set is smaller.
+    pub fn nearest(&self, center: &[Real; D], k: usize) -> Vec<(Real, u32)> {
+        match (&self.tree, std::num::NonZero::new(k)) {
+            (Some(tree), Some(k)) => tree
+                .query(center)
+                .nearest_n::<SquaredEuclidean<Real>>(k)
+                .execute()
+                .iter()
+                .map(|h| (h.distance, h.item))
+                .collect(),
+            _ => Vec::new(),
+        }
+    }
+
     /// Squared distances from `center` to its `k` nearest points (a point at `center` counts),
     /// ascending; fewer when the set is smaller.
     pub fn nearest_distances(&self, center: &[Real; D], k: usize) -> Vec<Real> {

@@ -782,10 +782,15 @@ pub fn local_spacing<const D: usize>(points: &[[Real; D]]) -> Result<Vec<Real>> 
         .par_iter()
         .enumerate()
         .map(|(p, x)| {
-            let d = tree.nearest_distances(x, k + 1);
-            // The first hit is the point itself (or a duplicate at distance 0).
-            let h = d.iter().skip(1).map(|d2| d2.sqrt()).sum::<Real>() / k as Real;
-            if h > 0.0 { Ok(h) } else { Err(Error::DuplicateParticles { first: p, second: p }) }
+            let d = tree.nearest(x, k + 1);
+            // The point itself is among the hits at distance 0 (with any duplicate of it).
+            let h = d.iter().map(|h| h.0.sqrt()).sum::<Real>() / k as Real;
+            if h > 0.0 {
+                Ok(h)
+            } else {
+                let other = d.iter().map(|h| h.1 as usize).find(|&q| q != p).unwrap_or(p);
+                Err(Error::DuplicateParticles { first: p.min(other), second: p.max(other) })
+            }
         })
         .collect()
 }

@@ -68,8 +68,10 @@ pub struct OrganizeOptions<const D: usize> {
     pub min_steps: usize,
     /// Relative energy change per outer iteration below which the energy counts as converged.
     pub energy_tolerance: Real,
-    /// The largest particle count allowed (a monitor asking for more is an error).
-    pub max_particles: usize,
+    /// The largest particle count the run may reach ([`ParticleLimit`]): a monitor whose demand
+    /// exceeds it is refused before anything is inserted, and a run that grows past it stops
+    /// with [`Error::TooManyParticles`].
+    pub max_particles: ParticleLimit,
     /// Seed of every random choice.
     pub seed: u64,
     /// Verlet skin of the pair lists, as a fraction of `r*`.
@@ -93,7 +95,7 @@ impl<const D: usize> OrganizeOptions<D> {
             steps_per_outer: 5,
             min_steps: 60,
             energy_tolerance: 1e-3,
-            max_particles: 5_000_000,
+            max_particles: ParticleLimit::default(),
             seed: 1,
             skin: 0.3,
             max_move: 0.3,
@@ -101,11 +103,59 @@ impl<const D: usize> OrganizeOptions<D> {
     }
 }
 
+/// The bound on the particle count of a run.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum ParticleLimit {
+    /// `factor` times the monitor's pointwise demand `∫ 1/det D` (the particles its target
+    /// spacing asks for, estimated on the start set as `Σ_p det T_p / det D_p` with `T_p` the
+    /// start particles' own tensors) plus twice the start count, and never more than `cap`. A
+    /// demand above `cap` is refused before the first insertion; growth past the bound (insertion
+    /// that does not settle) stops the run.
+    Demand {
+        /// Headroom over the demand (4 by default: distributions reach 1–2× the demand).
+        factor: Real,
+        /// A hard cap whatever the demand (e.g. what memory allows; 5·10⁷ by default).
+        cap: usize,
+    },
+    /// A fixed bound.
+    Fixed(usize),
+}
+
+impl Default for ParticleLimit {
+    fn default() -> Self {
+        ParticleLimit::Demand { factor: 4.0, cap: 50_000_000 }
+    }
+}
+
+impl ParticleLimit {
+    /// The bound for a demand and a start count, and where it comes from.
+    pub fn bound(&self, demand: Real, start: usize) -> (usize, String) {
+        match *self {
+            ParticleLimit::Fixed(n) => (n, "the given maximum".to_string()),
+            ParticleLimit::Demand { factor, cap } => {
+                let b = factor * demand + 2.0 * start as Real;
+                if b >= cap as Real {
+                    (cap, "the cap on the particle count".to_string())
+                } else {
+                    (
+                        b.ceil() as usize,
+                        format!("{factor} × the monitor's demand {demand:.0} + 2 × the {start} start particles"),
+                    )
+                }
+            }
+        }
+    }
+}
+
 /// Why self-organization stopped.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum OrganizeTermination {
-    /// No insertion or removal, energy converged.
+    /// No insertion or removal, energy converged, and every particle has the neighbours it needs.
     Converged,
+    /// No insertion or removal and the energy converged, but some particles lack the neighbours
+    /// they need and no insertion could place one near them (a domain thinner than the target
+    /// resolution, a crowded corner): [`Organized::short`] counts them.
+    ShortOfNeighbors,
     /// Insertions and removals kept cycling at a steady count.
     Cycling,
     /// `max_outer` reached.
@@ -148,6 +198,10 @@ pub struct Organized<const D: usize, M> {
     pub descent_steps: usize,
     /// Particles still short of their required neighbours at the end.
     pub short: usize,
+    /// The monitor's pointwise demand `∫ 1/det D` on the start set (see [`ParticleLimit`]).
+    pub demand: Real,
+    /// The particle bound the run kept to.
+    pub max_particles: usize,
     /// Time per phase.
     pub timings: Timings,
 }
@@ -206,6 +260,20 @@ where
         }
         if start.is_empty() {
             return Err(Error::param("particles", "the start set is empty"));
+        }
+        // A pair list reaches r*(1 + skin) Dmax: within half of every period.
+        let (lo, hi, per) = (o.domain.lo(), o.domain.hi(), o.domain.periodic());
+        for k in 0..D {
+            let reach = o.r_star * (1.0 + o.skin) * dmax;
+            if per[k] && 2.0 * reach >= hi[k] - lo[k] {
+                return Err(Error::param(
+                    "dmax",
+                    format!(
+                        "Dmax = {dmax}: the pair neighbourhood r*(1 + skin) Dmax = {reach} is not below half the period {} of axis {k}",
+                        hi[k] - lo[k]
+                    ),
+                ));
+            }
         }
         start.field(field)?;
         let (lo, hi) = (o.domain.lo(), o.domain.hi());
@@ -276,6 +344,24 @@ where
         check_len("monitor output", start.len(), d_old.len())?;
         timings.monitor = t.elapsed().as_secs_f64();
         let old_pos = start.positions();
+        // The monitor's demand ∫ 1/det D, with the start particles' own cells as the quadrature,
+        // checked against the bound before anything is inserted.
+        let det = |m: Matrix<D>| <Const<D> as SpaceDim<D>>::determinant(&m).abs();
+        let demand: Real = start
+            .metrics()
+            .iter()
+            .zip(&d_old)
+            .map(|(a, b)| det(a.smoothing_tensor()) / det(b.smoothing_tensor()))
+            .sum();
+        let (max_particles, why) = o.max_particles.bound(demand, start.len());
+        if demand > max_particles as Real {
+            return Err(Error::TooManyParticles {
+                what: "the monitor's demand ∫ 1/det D".into(),
+                requested: demand.min(usize::MAX as Real) as usize,
+                limit: max_particles,
+                why,
+            });
+        }
 
         // 3. The new set starts as the old one, coarsened where it is denser than the target
         // (no pair closer than 0.9 target spacings), so that the final count does not depend on
@@ -315,15 +401,13 @@ where
             let inserted = new_p.len();
             pos.extend(new_p);
             met.extend(new_m);
-            if pos.len() > o.max_particles {
-                return Err(Error::param(
-                    "max_particles",
-                    format!(
-                        "the monitor asks for more than {} particles (reached {} at outer iteration {it})",
-                        o.max_particles,
-                        pos.len()
-                    ),
-                ));
+            if pos.len() > max_particles {
+                return Err(Error::TooManyParticles {
+                    what: format!("insertion at outer iteration {it} (the demand is {demand:.0})"),
+                    requested: pos.len(),
+                    limit: max_particles,
+                    why: why.clone(),
+                });
             }
             timings.adapt += t.elapsed().as_secs_f64();
             // Converged: the energy settled in the previous iteration and the state it left needs
@@ -435,7 +519,10 @@ where
             nn.support_sizes().zip(&need).filter(|(c, n)| c < n).count()
         };
         let _ = short_now;
-        Ok(Organized { set, history, termination, descent_steps: steps, short, timings })
+        if termination == OrganizeTermination::Converged && short > 0 {
+            termination = OrganizeTermination::ShortOfNeighbors;
+        }
+        Ok(Organized { set, history, termination, descent_steps: steps, short, demand, max_particles, timings })
     }
 }
 

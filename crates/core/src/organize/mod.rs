@@ -5,5 +5,5 @@ pub mod adapt;
 pub mod driver;
 pub mod potential;
 
-pub use driver::{OrganizeOptions, OrganizeTermination, Organized, SelfOrganizer, Timings};
+pub use driver::{OrganizeOptions, OrganizeTermination, Organized, ParticleLimit, SelfOrganizer, Timings};
 pub use potential::{Morse, PairEnergy};

@@ -1,6 +1,7 @@
-//! Convergence: the measured slope of the error against h is within 0.25 of the design order r
-//! for ∂x and ∂xx, r = 1, 2, 3, isotropic and anisotropic, 2D and 3D (METHOD §4.1, §7.1), on a
-//! smooth function at test-sized N (h halved once).
+//! Convergence on distorted grids: the measured slope of the error against h is at least the
+//! design order r less 0.25 (and not more than 0.5 above it) for ∂x and ∂xx, r = 1, 2, 3,
+//! isotropic and anisotropic, 2D and 3D (METHOD §4.1, §7.1), on a smooth function at test-sized N
+//! (h halved once), with the default supports by count.
 //!
 //! The slope is that of the relative RMS error over the interior. The max error over a randomly
 //! distorted grid also falls at the design rate, but the maximum over 4× (2D) or 8× (3D) more
@@ -29,9 +30,12 @@ where
             a.dxx_rms,
             b.dxx_rms
         );
+        // At least the design order less 0.25; at most 0.5 above it (coarse levels can be
+        // pre-asymptotic, faster than the design rate, but not by a whole order).
         let r = order as f64;
-        assert!((sx - r).abs() <= 0.25, "{label}");
-        assert!((sxx - r).abs() <= 0.25, "{label}");
+        for slope in [sx, sxx] {
+            assert!(slope >= r - 0.25 && slope <= r + 0.5, "{label}");
+        }
         assert!(b.dx_max < a.dx_max || order == 1, "{label}: max error of dx did not fall");
     }
 }

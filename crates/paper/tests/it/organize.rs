@@ -208,12 +208,19 @@ fn bad_parameters_and_unreachable_targets() {
         SelfOrganizer::new(Isotropic { resolution: res }, lbfgs(), opts).run(&start, "missing", &mut ()),
         Err(Error::UnknownField(_))
     ));
-    // A monitor asking for more particles than allowed: a typed error, not a runaway.
+    // A monitor asking for more particles than allowed: a typed error before any insertion, not
+    // a runaway. Spacings of at most Dmax = 0.01 on the unit square demand at least 1/Dmax² = 10⁴
+    // particles (det D ≤ Dmax²), which the start lattice's cells integrate exactly.
     let mut capped = OrganizeOptions::new(domain);
-    capped.max_particles = 2000;
+    capped.max_particles = aniso_particles::organize::ParticleLimit::Fixed(2000);
     let fine = Resolution::new(0.001, 0.01, 2.0).unwrap();
     let e = SelfOrganizer::new(Isotropic { resolution: fine }, lbfgs(), capped).run(&start, "u", &mut ()).unwrap_err();
-    assert!(e.to_string().contains("max_particles"), "{e}");
+    match e {
+        Error::TooManyParticles { ref what, requested, limit, .. } => {
+            assert!(what.contains("demand") && limit == 2000 && requested >= 10_000, "{e}")
+        }
+        other => panic!("expected TooManyParticles, got {other}"),
+    }
     // A run cut short stops with a report saying so.
     let mut short = OrganizeOptions::new(domain);
     short.max_outer = 2;

@@ -1,0 +1,486 @@
+//! `derive`: DC-PSE derivatives of a field on a point cloud.
+
+use std::time::Instant;
+
+use aniso_particles::dcpse::{Quality, Support, SupportFallback, estimate};
+use aniso_particles::io::csv;
+use aniso_particles::kernel::{Kernel, default_support};
+use aniso_particles::neighbors::local_spacing;
+use aniso_particles::prelude::*;
+use nalgebra::Const;
+use serde::Serialize;
+
+use crate::args::DeriveArgs;
+use crate::budget::Budget;
+use crate::input::{self, AXES, Points};
+use crate::output::Outputs;
+
+/// Splits an operator list on commas outside brackets and parses every entry.
+pub fn parse_ops<const D: usize>(spec: &str) -> Result<Vec<Operator<D>>, String>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let mut parts = Vec::new();
+    let (mut depth, mut cur) = (0i32, String::new());
+    for ch in spec.chars() {
+        match ch {
+            '[' => depth += 1,
+            ']' => depth -= 1,
+            ',' if depth == 0 => {
+                parts.push(std::mem::take(&mut cur));
+                continue;
+            }
+            _ => {}
+        }
+        cur.push(ch);
+    }
+    parts.push(cur);
+    let axis = |c: char| "xyz".find(c).filter(|&a| a < D);
+    let mut ops: Vec<Operator<D>> = Vec::new();
+    for p in parts.iter().map(|p| p.trim()) {
+        let shown: String = p.escape_default().collect();
+        let bad = || {
+            format!(
+                "unknown operator `{shown}` for {D}D data (use dx dy dz dxx dyy dzz dxy dxz dyz lap grad hess d[..])"
+            )
+        };
+        if p == "grad" {
+            ops.extend(Operator::<D>::gradient());
+        } else if p == "hess" {
+            ops.extend(Operator::<D>::hessian());
+        } else if p == "lap" {
+            ops.push(Operator::laplacian());
+        } else if let Some(inner) = p.strip_prefix("d[").and_then(|s| s.strip_suffix(']')) {
+            let v: Vec<u8> =
+                inner.split(',').map(|s| s.trim().parse::<u8>()).collect::<Result<_, _>>().map_err(|_| bad())?;
+            if v.len() != D || v.iter().map(|&b| b as usize).sum::<usize>() > 10 {
+                return Err(format!("`{shown}` needs {D} entries with a total order of at most 10"));
+            }
+            // A comma-free column name for the output CSV: d[2,1] → d_2_1.
+            let name = format!("d_{}", v.iter().map(|b| b.to_string()).collect::<Vec<_>>().join("_"));
+            ops.push(Operator::derivative(MultiIndex(std::array::from_fn(|k| v[k]))).named(&name));
+        } else if let Some(ax) = p.strip_prefix('d') {
+            let chars: Vec<char> = ax.chars().collect();
+            match chars.as_slice() {
+                [a] => ops.push(Operator::partial(axis(*a).ok_or_else(bad)?, 1).map_err(|e| e.to_string())?),
+                [a, b] => {
+                    let (i, j) = (axis(*a).ok_or_else(bad)?, axis(*b).ok_or_else(bad)?);
+                    ops.push(Operator::second(i, j).map_err(|e| e.to_string())?);
+                }
+                _ => return Err(bad()),
+            }
+        } else {
+            return Err(bad());
+        }
+    }
+    // One column per operator: the same one twice (`dx,grad`) is refused, not renamed.
+    for (i, op) in ops.iter().enumerate() {
+        if let Some(prev) = ops[..i].iter().find(|o| o.terms() == op.terms()) {
+            return Err(format!("operator `{}` requested twice (as `{}` and `{}`)", op.name(), prev.name(), op.name()));
+        }
+    }
+    Ok(ops)
+}
+
+#[derive(Serialize)]
+struct Timings {
+    read: f64,
+    neighbors: f64,
+    stencil: f64,
+    apply: f64,
+    estimate: f64,
+    write: f64,
+    total: f64,
+}
+
+#[derive(Serialize)]
+struct SupportRule {
+    rule: &'static str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    neighbors: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    tie: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    cutoff: Option<f64>,
+}
+
+#[derive(Serialize)]
+struct SupportStats {
+    min: usize,
+    mean: f64,
+    max: usize,
+}
+
+#[derive(Serialize, Clone)]
+struct Located {
+    particle: usize,
+    line: usize,
+    position: Vec<f64>,
+    value: f64,
+}
+
+#[derive(Serialize)]
+struct OpEstimate {
+    op: String,
+    max: f64,
+    median: f64,
+    max_relative: f64,
+    worst: Located,
+}
+
+#[derive(Serialize)]
+struct Suspects {
+    count: usize,
+    factor: f64,
+    first: Vec<Located>,
+}
+
+#[derive(Serialize)]
+struct Report {
+    n: usize,
+    dim: usize,
+    op: Vec<String>,
+    order: u8,
+    support_rule: SupportRule,
+    timings_s: Timings,
+    support: SupportStats,
+    cond_max: f64,
+    worst_condition: Located,
+    widened: usize,
+    lowered: usize,
+    estimated_error: Vec<OpEstimate>,
+    suspect: Suspects,
+    warnings: Vec<String>,
+}
+
+/// The median of a slice (sorted copy; 0 for an empty one).
+fn median(v: &[f64]) -> f64 {
+    let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    if s.is_empty() {
+        return 0.0;
+    }
+    let k = s.len() / 2;
+    *s.select_nth_unstable_by(k, |a, b| a.total_cmp(b)).1
+}
+
+/// Runs `derive`.
+pub fn run(a: &DeriveArgs, budget: &Budget) -> Result<(), String> {
+    let t_total = Instant::now();
+    let mut out = Outputs::new();
+    out.input("--points", &a.points)?;
+    if let Some(t) = &a.tensors {
+        out.input("--tensors", t)?;
+    }
+    out.output("--out", &a.out)?;
+    if let Some(r) = &a.report {
+        out.output("--report", r)?;
+    }
+    if let Some(s) = a.spacing
+        && !(s.is_finite() && s > 0.0)
+    {
+        return Err(format!("--spacing must be positive and finite, got {s}"));
+    }
+    if let Some(c) = a.cutoff
+        && !(c.is_finite() && c > 0.0)
+    {
+        return Err(format!("--cutoff must be positive and finite, got {c}"));
+    }
+    if !(a.suspect_factor.is_finite() && a.suspect_factor > 1.0) {
+        return Err(format!("--suspect-factor must exceed 1, got {}", a.suspect_factor));
+    }
+    let t = Instant::now();
+    let table = input::read_table(&a.points, budget)?;
+    let dim = input::dimension(&table, &a.points)?;
+    let read = t.elapsed().as_secs_f64();
+    if dim == 3 {
+        derive_dim::<3>(a, budget, table, read, out, t_total)
+    } else {
+        derive_dim::<2>(a, budget, table, read, out, t_total)
+    }
+}
+
+fn derive_dim<const D: usize>(
+    a: &DeriveArgs,
+    budget: &Budget,
+    table: csv::Table,
+    mut t_read: f64,
+    mut outputs: Outputs,
+    t_total: Instant,
+) -> Result<(), String>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let pts = Points::<D>::new(&a.points, table)?;
+    let n = pts.positions.len();
+    let u = pts.field(&a.field)?.to_vec();
+    if AXES[..D].contains(&a.field.as_str()) {
+        return Err(format!("--field {} is a coordinate column", a.field));
+    }
+    let ops = parse_ops::<D>(&a.op)?;
+    let order = a.order as usize;
+    let m = ops
+        .iter()
+        .map(|op| op.basis(order, true).map(|b| b.len()))
+        .collect::<Result<Vec<_>>>()
+        .map_err(|e| e.to_string())?;
+    let m = m.into_iter().max().unwrap_or(1);
+    let mut warnings = Vec::new();
+
+    // The method: supports by count (default) or the radius rule.
+    let radius_rule = a.cutoff.is_some() || a.spacing.is_some();
+    let mut dcpse = if radius_rule {
+        let cutoff = match a.cutoff {
+            Some(c) => c,
+            None => (default_support(D, m) / <Const<D> as SpaceDim<D>>::UNIT_BALL_VOLUME).powf(1.0 / D as f64),
+        };
+        DcPse::with_kernel(order, Kernel::gaussian(cutoff).map_err(|e| e.to_string())?).map_err(|e| e.to_string())?
+    } else {
+        let mut d = DcPse::new(order).map_err(|e| e.to_string())?;
+        if let Some(k) = a.support {
+            d.support = Support::neighbors(k);
+        }
+        d
+    };
+    dcpse.quality = Quality::Moments;
+    dcpse.fallback = match (a.widen, a.min_order) {
+        (false, _) => dcpse.fallback,
+        (true, None) => SupportFallback::Widen { factor: 1.25, max_rounds: 30 },
+        (true, Some(min_order)) => SupportFallback::WidenThenLower { factor: 1.25, max_rounds: 30, min_order },
+    };
+    let k_expected = match dcpse.support {
+        Support::Count { neighbors, .. } => neighbors.unwrap_or_else(|| aniso_particles::kernel::default_count(D, m)),
+        Support::Radius => default_support(D, m).ceil() as usize,
+    };
+    if n >= 2 && k_expected > n - 1 && !a.widen && !radius_rule {
+        return Err(format!(
+            "a support of {k_expected} neighbours needs more than the {} other particles of {} (--support K with K < {n}, or --widen to take them all)",
+            n - 1,
+            a.points.display()
+        ));
+    }
+
+    // Metrics: the tensors' shape, or a circle; the radius rule also needs their size.
+    let t = Instant::now();
+    let tensors = match &a.tensors {
+        Some(path) => {
+            let tt = if path == &a.points { None } else { Some(input::read_table(path, budget)?) };
+            Some(input::read_tensors::<D>(path, tt.as_ref().unwrap_or(&pts.table), n)?)
+        }
+        None => None,
+    };
+    t_read += t.elapsed().as_secs_f64();
+    // The data's median spacing, for the warnings of the radius rule.
+    let data_spacing = || -> Result<f64, String> {
+        Ok(median(&local_spacing(&pts.positions).map_err(|e| input::describe(&e, &pts))?))
+    };
+    let widths = |set_widths: &[f64], what: &str, warnings: &mut Vec<String>| -> Result<(), String> {
+        let h = data_spacing()?;
+        let w = median(set_widths);
+        if w > 4.0 * h || w < 0.25 * h {
+            warnings.push(format!(
+                "{what} ({w:.3e} median) is {:.1}× the data's median spacing {h:.3e}: with the radius rule every support \
+                 holds about {:.0} particles (the count rule, without --cutoff or --spacing, needs no width)",
+                w / h,
+                (<Const<D> as SpaceDim<D>>::UNIT_BALL_VOLUME * (dcpse.kernel.cutoff() * w / h).powi(D as i32)).min(n as f64)
+            ));
+        }
+        Ok(())
+    };
+    // Memory: supports (indices), weights per operator, moments, outputs.
+    let k_mem = if radius_rule { k_expected.max(m + 2) } else { k_expected } as f64;
+    let mr = ops
+        .iter()
+        .map(|o| o.degree() + order)
+        .map(|kk| aniso_particles::dcpse::of_degree::<D>(kk).len())
+        .sum::<usize>();
+    let per = k_mem * (4.0 + 8.0 * ops.len() as f64) + 8.0 * (mr as f64 + 4.0 * ops.len() as f64 + D as f64 + 8.0);
+    budget.check(
+        &format!("stencils of {} operators on {n} particles with about {k_mem:.0} neighbours each", ops.len()),
+        per * n as f64,
+    )?;
+
+    let names: Vec<String> = ops.iter().map(|o| o.name().to_string()).collect();
+    let built = match tensors {
+        Some(t) => {
+            if radius_rule {
+                widths(&t.iter().map(|m| m.extent()).collect::<Vec<_>>(), "the tensors' longest axis", &mut warnings)?;
+            }
+            let set = ParticleSet::new(pts.positions.clone(), t).map_err(|e| input::describe(&e, &pts))?;
+            build(&dcpse, &set, &ops, &pts, &u)?
+        }
+        None => {
+            let metrics: Vec<Iso> = match (radius_rule, a.spacing) {
+                (false, _) => vec![Iso::new(1.0).expect("positive"); n],
+                (true, Some(h)) => {
+                    widths(&[h], "--spacing", &mut warnings)?;
+                    vec![Iso::new(h).map_err(|e| e.to_string())?; n]
+                }
+                (true, None) => local_spacing(&pts.positions)
+                    .map_err(|e| input::describe(&e, &pts))?
+                    .into_iter()
+                    .map(Iso::new)
+                    .collect::<Result<_>>()
+                    .map_err(|e| e.to_string())?,
+            };
+            let set = ParticleSet::new(pts.positions.clone(), metrics).map_err(|e| input::describe(&e, &pts))?;
+            build(&dcpse, &set, &ops, &pts, &u)?
+        }
+    };
+    let Built { stencils, columns, estimates, t_neighbors: t_nb, t_stencil: t_st, t_apply, t_estimate: t_est } = built;
+
+    // Estimated errors and suspects.
+    let locate = |p: usize, value: f64| Located {
+        particle: p,
+        line: pts.table.line_of(p),
+        position: pts.positions.get(p).map_or(vec![], |x| x.to_vec()),
+        value,
+    };
+    let mut est_report = Vec::new();
+    let mut suspects: Vec<(usize, f64)> = Vec::new();
+    for (j, (e, col)) in estimates.iter().zip(&columns).enumerate() {
+        let abs: Vec<f64> = e.iter().map(|v| v.abs()).collect();
+        let med = median(&abs);
+        let (worst, max) = abs
+            .iter()
+            .enumerate()
+            .filter(|(_, v)| v.is_finite())
+            .fold((0, 0.0), |b, (i, &v)| if v > b.1 { (i, v) } else { b });
+        let scale = col.iter().fold(0.0_f64, |a, v| a.max(v.abs())).max(f64::MIN_POSITIVE);
+        est_report.push(OpEstimate {
+            op: names[j].clone(),
+            max,
+            median: med,
+            max_relative: max / scale,
+            worst: locate(worst, e[worst]),
+        });
+        // An outlier of its own support (the field is smooth between neighbours, their errors
+        // alike) among the errors that matter (at least 1 % of the largest).
+        let list = stencils.stencils[j].neighbors();
+        let mut near = Vec::new();
+        for (p, &v) in abs.iter().enumerate() {
+            if !(v >= 0.01 * max) {
+                continue;
+            }
+            near.clear();
+            near.extend(list.row(p).iter().map(|&q| abs[q as usize]));
+            if v > a.suspect_factor * median(&near) {
+                suspects.push((p, v / scale));
+            }
+        }
+    }
+    suspects.sort_by(|x, y| x.0.cmp(&y.0).then(y.1.total_cmp(&x.1)));
+    suspects.dedup_by_key(|s| s.0);
+    if !suspects.is_empty() {
+        warnings.push(format!(
+            "{} particles have an estimated error above {}× the median of their neighbours' (see `suspect` in the report; the first: {})",
+            suspects.len(),
+            a.suspect_factor,
+            pts.describe(suspects[0].0)
+        ));
+    }
+
+    // The output table.
+    let t = Instant::now();
+    let mut header: Vec<String> = AXES[..D].iter().map(|s| s.to_string()).collect();
+    let mut cols: Vec<Vec<f64>> = (0..D).map(|k| pts.positions.iter().map(|p| p[k]).collect()).collect();
+    for (name, c) in names.iter().zip(columns) {
+        header.push(name.clone());
+        cols.push(c);
+    }
+    if a.estimates {
+        for (name, e) in names.iter().zip(&estimates) {
+            header.push(format!("err_{name}"));
+            cols.push(e.clone());
+        }
+    }
+    outputs.write_file(&a.out, |w| csv::write_to(w, &header, &cols).map_err(|e| e.to_string()))?;
+    let t_write = t.elapsed().as_secs_f64();
+
+    let diag = &stencils.diagnostics;
+    let s = diag.summary(1);
+    let (worst_p, worst_c) = s.worst.first().copied().unwrap_or((0, 0.0));
+    for w in &warnings {
+        eprintln!("aniso-particles: warning: {w}");
+    }
+    if let Some(path) = &a.report {
+        let report = Report {
+            n,
+            dim: D,
+            op: names.clone(),
+            order: a.order,
+            support_rule: match dcpse.support {
+                Support::Count { tie, .. } => SupportRule {
+                    rule: "count",
+                    neighbors: Some(k_expected),
+                    tie: Some(tie),
+                    cutoff: Some(dcpse.kernel.cutoff()),
+                },
+                Support::Radius => {
+                    SupportRule { rule: "radius", neighbors: None, tie: None, cutoff: Some(dcpse.kernel.cutoff()) }
+                }
+            },
+            timings_s: Timings {
+                read: t_read,
+                neighbors: t_nb,
+                stencil: t_st,
+                apply: t_apply,
+                estimate: t_est,
+                write: t_write,
+                total: t_total.elapsed().as_secs_f64(),
+            },
+            support: SupportStats { min: s.support.min, mean: s.support.mean, max: s.support.max },
+            cond_max: s.cond_max,
+            worst_condition: locate(worst_p, worst_c),
+            widened: diag.widened.len(),
+            lowered: diag.lowered.len(),
+            estimated_error: est_report,
+            suspect: Suspects {
+                count: suspects.len(),
+                factor: a.suspect_factor,
+                first: suspects.iter().take(10).map(|&(p, v)| locate(p, v)).collect(),
+            },
+            warnings,
+        };
+        let json = serde_json::to_string_pretty(&report).map_err(|e| e.to_string())? + "\n";
+        outputs.write_file(path, |w| w.write_all(json.as_bytes()).map_err(|e| e.to_string()))?;
+    }
+    outputs.commit()?;
+    Ok(())
+}
+
+/// The stencils, the derivatives, their estimated errors, and the phase times.
+struct Built {
+    stencils: StencilSet,
+    columns: Vec<Vec<f64>>,
+    estimates: Vec<Vec<f64>>,
+    t_neighbors: f64,
+    t_stencil: f64,
+    t_apply: f64,
+    t_estimate: f64,
+}
+
+fn build<const D: usize, M: LocalMetric<D>>(
+    dcpse: &DcPse,
+    set: &ParticleSet<D, M>,
+    ops: &[Operator<D>],
+    pts: &Points<D>,
+    u: &[f64],
+) -> Result<Built, String>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let d = |e: Error| input::describe(&e, pts);
+    let t = Instant::now();
+    let supports = dcpse.supports(set, ops, None).map_err(d)?;
+    let t_neighbors = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let stencils = dcpse.stencils_from(set, supports, ops, None).map_err(d)?;
+    let t_stencil = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let columns = stencils.apply_all(u).map_err(d)?;
+    let t_apply = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let estimates = estimate::leading_term(set, &stencils, u, None).map_err(d)?;
+    let t_estimate = t.elapsed().as_secs_f64();
+    Ok(Built { stencils, columns, estimates, t_neighbors, t_stencil, t_apply, t_estimate })
+}

@@ -1,0 +1,402 @@
+//! `organize`: self-organized particles for a field (Algorithm 1).
+
+use aniso_particles::io::{csv, vtk};
+use aniso_particles::monitor::{GradientAligned, HessianMetric, Isotropic, Monitor, Resolution};
+use aniso_particles::neighbors::local_spacing;
+use aniso_particles::observe::Progress;
+use aniso_particles::optim::{Backtracking, Bfgs, Lbfgs, Minimizer, NonlinearCg, SteepestDescent, StrongWolfe};
+use aniso_particles::organize::{OrganizeOptions, Organized, ParticleLimit, SelfOrganizer};
+use aniso_particles::prelude::*;
+use nalgebra::Const;
+use serde::Serialize;
+
+use crate::args::{Case, MinimizerArg, MonitorArg, OrganizeArgs};
+use crate::budget::{Budget, show};
+use crate::input::{self, AXES, Points};
+use crate::output::Outputs;
+
+/// Heap bytes a particle of self-organization holds at most (positions, target tensor, its share
+/// of the pair and neighbour lists, the minimizer's history), for the memory budget.
+pub const BYTES_PER_PARTICLE: f64 = 2048.0;
+
+type Exact<'a, const D: usize> = Option<&'a dyn Fn(&[f64; D]) -> (f64, [f64; D])>;
+
+/// The monitor-independent parts of a run.
+struct Job<'a, const D: usize> {
+    args: &'a OrganizeArgs,
+    outputs: Outputs,
+    field: String,
+    exact: Exact<'a, D>,
+    periodic: Option<PeriodicBox<D>>,
+    budget_particles: usize,
+}
+
+/// Parses `--box lo,hi,...`.
+fn parse_box<const D: usize>(s: &str) -> Result<([f64; D], [f64; D]), String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|t| t.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| format!("--box must be {} numbers lo,hi per axis, got `{s}`", 2 * D))?;
+    if v.len() != 2 * D {
+        return Err(format!("--box must be {} numbers lo,hi per axis for {D}D data, got {}", 2 * D, v.len()));
+    }
+    Ok((std::array::from_fn(|k| v[2 * k]), std::array::from_fn(|k| v[2 * k + 1])))
+}
+
+/// Runs `organize`.
+pub fn run(a: &OrganizeArgs, budget: &Budget) -> Result<(), String> {
+    let mut outputs = Outputs::new();
+    if let Some(p) = &a.points {
+        outputs.input("--points", p)?;
+    }
+    for (label, path) in [("--out", &a.out), ("--vtk", &a.vtk), ("--report", &a.report)] {
+        if let Some(p) = path {
+            outputs.output(label, p)?;
+        }
+    }
+    // Options that do not apply to the chosen monitor are refused, not ignored.
+    if a.c.is_some() && a.monitor != MonitorArg::Hessian {
+        return Err("--c applies only to --monitor hessian".into());
+    }
+    if a.max_anisotropy.is_some() && a.monitor == MonitorArg::Iso {
+        return Err("--max-anisotropy does not apply to --monitor iso".into());
+    }
+    if let Some(cap) = a.max_anisotropy
+        && !(cap >= 1.0 && cap.is_finite())
+    {
+        return Err(format!(
+            "--max-anisotropy must be at least 1 (the ratio of the longest to the shortest axis), got {cap}"
+        ));
+    }
+    let budget_particles = (budget.bytes / BYTES_PER_PARTICLE) as usize;
+    match (a.case, &a.points) {
+        (Some(Case::Ridge2d), _) => {
+            let start = paper::experiments::ridge_start().map_err(|e| e.to_string())?;
+            let exact = |x: &[f64; 2]| paper::experiments::ridge(x);
+            let domain = ([0.0; 2], [1.0; 2]);
+            let job =
+                Job { args: a, outputs, field: "u".into(), exact: Some(&exact), periodic: None, budget_particles };
+            job.monitor(start, domain, None)
+        }
+        (None, Some(path)) => {
+            let table = input::read_table(path, budget)?;
+            if input::dimension(&table, path)? == 3 {
+                points::<3>(a, outputs, table, budget_particles)
+            } else {
+                points::<2>(a, outputs, table, budget_particles)
+            }
+        }
+        (None, None) => Err("give --case ridge2d or --points P.csv --field u".into()),
+    }
+}
+
+fn points<const D: usize>(
+    a: &OrganizeArgs,
+    outputs: Outputs,
+    table: csv::Table,
+    budget_particles: usize,
+) -> Result<(), String>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let path = a.points.as_ref().expect("points given");
+    let field = a.field.clone().expect("clap requires --field with --points");
+    let pts = Points::<D>::new(path, table)?;
+    if AXES[..D].contains(&field.as_str()) || input::is_tensor_column(&field, D) {
+        return Err(format!("--field {field} is a coordinate or tensor column"));
+    }
+    pts.field(&field)?;
+    // The data's bounding box and spacing: the box may not reach beyond the data.
+    let n = pts.positions.len();
+    let mut lo = [f64::INFINITY; D];
+    let mut hi = [f64::NEG_INFINITY; D];
+    for p in &pts.positions {
+        for k in 0..D {
+            lo[k] = lo[k].min(p[k]);
+            hi[k] = hi[k].max(p[k]);
+        }
+    }
+    let h = local_spacing(&pts.positions).map_err(|e| input::describe(&e, &pts))?;
+    let mut hs = h.clone();
+    hs.sort_by(|x, y| x.total_cmp(y));
+    let h_med = hs[n / 2];
+    let domain = match &a.domain {
+        None if a.periodic => {
+            return Err("--periodic needs --box: the period cannot be inferred from the points (the last point of a \
+                        period is not on its upper face)"
+                .into());
+        }
+        None => (lo, hi),
+        Some(b) => {
+            let (blo, bhi) = parse_box::<D>(b)?;
+            for k in 0..D {
+                if !(blo[k] < bhi[k]) {
+                    return Err(format!("--box: axis {k} needs lo < hi, got [{}, {}]", blo[k], bhi[k]));
+                }
+                if !a.periodic && (blo[k] < lo[k] - 0.5 * h_med || bhi[k] > hi[k] + 0.5 * h_med) {
+                    return Err(format!(
+                        "--box [{}, {}] on axis {} reaches beyond the data [{}, {}] by more than half their spacing \
+                         ({:.3e}): the field would be extrapolated there; give a box within the data",
+                        blo[k],
+                        bhi[k],
+                        AXES[k],
+                        lo[k],
+                        hi[k],
+                        0.5 * h_med
+                    ));
+                }
+                if a.periodic && (lo[k] < blo[k] || hi[k] >= bhi[k]) {
+                    return Err(format!(
+                        "--box [{}, {}) on axis {} does not hold the data [{}, {}] (periodic boxes are half-open)",
+                        blo[k], bhi[k], AXES[k], lo[k], hi[k]
+                    ));
+                }
+            }
+            (blo, bhi)
+        }
+    };
+    let periodic = if a.periodic {
+        Some(PeriodicBox::fully_periodic(domain.0, domain.1).map_err(|e| e.to_string())?)
+    } else {
+        None
+    };
+    // Fields: every column but the coordinates and the tensor entries.
+    let fields: Vec<(&String, &Vec<f64>)> = pts
+        .table
+        .header
+        .iter()
+        .zip(&pts.table.columns)
+        .filter(|(name, _)| !AXES[..D].contains(&name.as_str()) && !input::is_tensor_column(name, D))
+        .collect();
+    let has_tensors = input::tensor_layout(path, &pts.table, D)?.is_some();
+    let job = Job { args: a, outputs, field, exact: None, periodic, budget_particles };
+    if has_tensors {
+        let t = input::read_tensors::<D>(path, &pts.table, n)?;
+        let mut start = ParticleSet::new(pts.positions.clone(), t).map_err(|e| input::describe(&e, &pts))?;
+        for (name, col) in &fields {
+            start.add_field(name, col.to_vec()).map_err(|e| e.to_string())?;
+        }
+        job.monitor(start, domain, Some(&pts))
+    } else {
+        let metrics = h.into_iter().map(Iso::new).collect::<Result<Vec<_>>>().map_err(|e| e.to_string())?;
+        let mut start = ParticleSet::new(pts.positions.clone(), metrics).map_err(|e| input::describe(&e, &pts))?;
+        for (name, col) in &fields {
+            start.add_field(name, col.to_vec()).map_err(|e| e.to_string())?;
+        }
+        job.monitor(start, domain, Some(&pts))
+    }
+}
+
+#[derive(Serialize)]
+struct Timings {
+    derivatives: f64,
+    monitor: f64,
+    adapt: f64,
+    lists: f64,
+    metric_interpolation: f64,
+    minimize: f64,
+    field_interpolation: f64,
+    total: f64,
+}
+
+#[derive(Serialize)]
+struct Report {
+    n: usize,
+    dim: usize,
+    start: usize,
+    demand: f64,
+    max_particles: usize,
+    field_scale: f64,
+    max_error: Option<f64>,
+    rms_error: Option<f64>,
+    timings_s: Timings,
+    iterations: usize,
+    descent_steps: usize,
+    short: usize,
+    termination: String,
+}
+
+impl<const D: usize> Job<'_, D>
+where
+    Const<D>: SpaceDim<D>,
+{
+    fn monitor<M0: LocalMetric<D>>(
+        self,
+        start: ParticleSet<D, M0>,
+        domain: ([f64; D], [f64; D]),
+        pts: Option<&Points<D>>,
+    ) -> Result<(), String> {
+        let a = self.args;
+        let s = |e: Error| match pts {
+            Some(p) => input::describe(&e, p),
+            None => e.to_string(),
+        };
+        let u = start.field(&self.field).map_err(|e| e.to_string())?;
+        let (umin, umax) = u.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |b, &v| (b.0.min(v), b.1.max(v)));
+        let field_scale = match a.field_scale {
+            Some(v) if v.is_finite() && v > 0.0 => v,
+            Some(v) => return Err(format!("--field-scale must be positive and finite, got {v}")),
+            None if umax > umin => umax - umin,
+            None => 1.0,
+        };
+        let mut res = Resolution::new(a.dmin, a.dmax, 2.0).map_err(s)?;
+        res.field_scale = field_scale;
+        let pb = PeriodicBox::new(domain.0, domain.1, [a.periodic; D]).map_err(s)?;
+        let mut opts = OrganizeOptions::new(pb);
+        opts.seed = a.seed;
+        if let Some(k) = a.max_outer {
+            if k == 0 {
+                return Err("--max-outer must be at least 1".into());
+            }
+            opts.max_outer = k;
+        }
+        // The particle bound: the given maximum (within the memory budget), else the demand rule
+        // capped by what the budget holds.
+        opts.max_particles = match a.max_particles {
+            Some(0) => return Err("--max-particles must be at least 1".into()),
+            Some(m) if m > self.budget_particles => {
+                return Err(format!(
+                    "--max-particles {m} would need about {}, more than the memory budget (--max-memory) holds",
+                    show(m as f64 * BYTES_PER_PARTICLE)
+                ));
+            }
+            Some(m) => ParticleLimit::Fixed(m),
+            None => ParticleLimit::Demand { factor: 4.0, cap: self.budget_particles },
+        };
+        let cap = a.max_anisotropy.unwrap_or(5.0);
+        let field_scale_used = field_scale;
+        macro_rules! with_minimizer {
+            ($mon:expr) => {
+                match a.minimizer {
+                    MinimizerArg::Sd => self.run(
+                        $mon,
+                        SteepestDescent::new(Backtracking::default()),
+                        opts,
+                        &start,
+                        field_scale_used,
+                        pts,
+                    ),
+                    MinimizerArg::Cg => {
+                        self.run($mon, NonlinearCg::new(StrongWolfe::for_cg()), opts, &start, field_scale_used, pts)
+                    }
+                    MinimizerArg::Bfgs => {
+                        self.run($mon, Bfgs::new(StrongWolfe::default()), opts, &start, field_scale_used, pts)
+                    }
+                    MinimizerArg::Lbfgs => {
+                        self.run($mon, Lbfgs::new(Backtracking::default()), opts, &start, field_scale_used, pts)
+                    }
+                }
+            };
+        }
+        match a.monitor {
+            MonitorArg::Iso => with_minimizer!(Isotropic { resolution: res }),
+            MonitorArg::Aniso => with_minimizer!(GradientAligned::new(res, cap).map_err(s)?),
+            MonitorArg::Hessian => {
+                let c = a.c.unwrap_or(a.dmax);
+                if !(c.is_finite() && c > 0.0) {
+                    return Err(format!("--c must be positive and finite, got {c}"));
+                }
+                with_minimizer!(HessianMetric::new(res, c, cap).map_err(s)?)
+            }
+        }
+    }
+
+    fn run<Mon: Monitor<D>, Min: Minimizer, M0: LocalMetric<D>>(
+        mut self,
+        monitor: Mon,
+        minimizer: Min,
+        opts: OrganizeOptions<D>,
+        start: &ParticleSet<D, M0>,
+        field_scale: f64,
+        pts: Option<&Points<D>>,
+    ) -> Result<(), String> {
+        let a = self.args;
+        let s = |e: Error| match pts {
+            Some(p) => input::describe(&e, p),
+            None => e.to_string(),
+        };
+        let mut so = SelfOrganizer::new(monitor, minimizer, opts);
+        let r: Organized<D, Mon::Metric> = if a.progress {
+            so.run(start, &self.field, &mut Progress::default())
+        } else {
+            so.run(start, &self.field, &mut ())
+        }
+        .map_err(|e| match e {
+            Error::TooManyParticles { .. } if a.max_particles.is_none() => {
+                format!("{} (the cap is what the memory budget holds, at about {} per particle; --max-memory, --max-particles)", s(e), show(BYTES_PER_PARTICLE))
+            }
+            other => s(other),
+        })?;
+        let errors = match self.exact {
+            Some(f) => Some(paper::experiments::gradient_error(&r.set, f, 2, 2.0, self.periodic.as_ref()).map_err(s)?),
+            None => None,
+        };
+        if let Some(out) = &a.out {
+            let mut header: Vec<String> = AXES[..D].iter().map(|s| s.to_string()).collect();
+            let mut cols: Vec<Vec<f64>> = (0..D).map(|k| r.set.positions().iter().map(|p| p[k]).collect()).collect();
+            for f in r.set.field_names() {
+                header.push(f.to_string());
+                cols.push(r.set.field(f).map_err(|e| e.to_string())?.to_vec());
+            }
+            for i in 0..D {
+                for j in 0..D {
+                    header.push(format!("t{i}{j}"));
+                    cols.push(r.set.metrics().iter().map(|m| m.smoothing_tensor()[(i, j)]).collect());
+                }
+            }
+            self.outputs.write_file(out, |w| csv::write_to(w, &header, &cols).map_err(|e| e.to_string()))?;
+        }
+        if let Some(path) = &a.vtk {
+            let nn = NeighborList::gather(&r.set, 2.0, self.periodic.as_ref()).map_err(|e| e.to_string())?;
+            let text = vtk::vtp_string(&r.set, Some(&nn)).map_err(|e| e.to_string())?;
+            self.outputs.write_file(path, |w| w.write_all(text.as_bytes()).map_err(|e| e.to_string()))?;
+        }
+        if let Some(path) = &a.report {
+            let t = r.timings;
+            let report = Report {
+                n: r.set.len(),
+                dim: D,
+                start: start.len(),
+                demand: r.demand,
+                max_particles: r.max_particles,
+                field_scale,
+                max_error: errors.map(|e| e.0),
+                rms_error: errors.map(|e| e.1),
+                timings_s: Timings {
+                    derivatives: t.derivatives,
+                    monitor: t.monitor,
+                    adapt: t.adapt,
+                    lists: t.lists,
+                    metric_interpolation: t.metric_interpolation,
+                    minimize: t.minimize,
+                    field_interpolation: t.field_interpolation,
+                    total: t.total,
+                },
+                iterations: r.history.len(),
+                descent_steps: r.descent_steps,
+                short: r.short,
+                termination: format!("{:?}", r.termination),
+            };
+            let json = serde_json::to_string_pretty(&report).map_err(|e| e.to_string())? + "\n";
+            self.outputs.write_file(path, |w| w.write_all(json.as_bytes()).map_err(|e| e.to_string()))?;
+        }
+        self.outputs.commit()?;
+        match errors {
+            Some((mx, rms)) => println!(
+                "N = {}, max gradient error {mx:.3e}, rms {rms:.3e}, {:.2} s, {:?}",
+                r.set.len(),
+                r.timings.total,
+                r.termination
+            ),
+            None => println!("N = {}, {:.2} s, {:?}", r.set.len(), r.timings.total, r.termination),
+        }
+        if r.short > 0 {
+            eprintln!(
+                "aniso-particles: warning: {} particles lack the neighbours their stencils need (the domain may be thinner than the target resolution)",
+                r.short
+            );
+        }
+        Ok(())
+    }
+}
