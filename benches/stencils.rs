@@ -49,9 +49,15 @@ where
     let rule = CountRule { k: default_count(D, m), tie: Support::TIE };
     let counted = NeighborList::by_count(set, rule, None).expect("count");
     let mean = counted.list.support_stats().mean;
+    // The cut-off whose mean support equals the count rule's (walls thin the radius rule's
+    // supports): a few secant steps on mean(cut-off) ∝ cut-off^D.
     let omega = <Const<D> as SpaceDim<D>>::UNIT_BALL_VOLUME;
-    let cutoff = (mean / omega).powf(1.0 / D as f64);
-    let radius_mean = NeighborList::gather(set, cutoff, None).expect("list").support_stats().mean;
+    let mut cutoff = (mean / omega).powf(1.0 / D as f64);
+    let mut radius_mean = 0.0;
+    for _ in 0..4 {
+        radius_mean = NeighborList::gather(set, cutoff, None).expect("list").support_stats().mean;
+        cutoff *= (mean / radius_mean).powf(1.0 / D as f64);
+    }
     eprintln!(
         "{D}D/{label} N = {n}: count k = {} (mean {mean:.1}), radius {cutoff:.3} (mean {radius_mean:.1})",
         rule.k

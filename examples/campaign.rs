@@ -3,10 +3,17 @@
 //! wrapped in `catch_unwind`. It counts panics (there must be none), typed errors, successes, and
 //! outputs with NaN (there must be none).
 //!
+//! A second phase, the hostile afternoon, runs the tool with output paths that may coincide with
+//! inputs, with one another or with things that are not files (symbolic links, `./` forms,
+//! folders, devices, missing folders), on a full disk (a 64 KiB tmpfs where the machine lets this
+//! process mount one, else the tool's injected write limit), under random memory budgets and
+//! particle bounds. It counts panics, aborts, inputs changed, partial or leftover files, and
+//! runaways (a run past its particle bound, or past a 60 s timeout); there must be none.
+//!
 //! ```text
-//! cargo build --release && cargo run --release --example campaign [-- --inputs 100000 --cli 2000 --seed 1]
+//! cargo build --release && cargo run --release --example campaign [-- --inputs 100000 --cli 2000 --hostile 600 --seed 1]
 //! ```
-//! Exits with code 1 if anything panicked or produced a NaN.
+//! Exits with code 1 if anything panicked, aborted, produced a NaN, lost data or ran away.
 
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::process::Command;
@@ -239,6 +246,12 @@ fn main() {
             }
         }
     }
+    let hostile_runs = arg("hostile", 600) as usize;
+    let hostile_tally =
+        match std::env::current_exe().ok().and_then(|p| p.parent()?.parent().map(|d| d.join("aniso-particles"))) {
+            Some(exe) if exe.exists() && hostile_runs > 0 => Some(hostile(&exe, &dir, hostile_runs, &mut r)),
+            _ => None,
+        };
     let _ = std::fs::remove_dir_all(&dir);
     let _ = std::panic::take_hook();
     println!("seed {seed}: {inputs} library inputs and {cli} tool runs");
@@ -249,9 +262,246 @@ fn main() {
         println!("{name:>22} | {:>8} {:>12} {:>7} {:>7}", x.ok, x.err, x.nan, x.panics);
         bad += x.nan + x.panics;
     }
+    if let Some(h) = &hostile_tally {
+        println!(
+            "\nhostile afternoon ({hostile_runs} tool runs, full disk by {}): {} succeeded, {} refused or failed with exit 2",
+            h.disk, h.ok, h.refused
+        );
+        println!(
+            "  panics {}, aborts {}, inputs changed {}, partial or leftover files {}, runaways {}",
+            h.panics, h.aborts, h.inputs_changed, h.partial, h.runaways
+        );
+        for e in h.examples.iter().take(5) {
+            println!("  e.g. {e}");
+        }
+        bad += h.panics + h.aborts + h.inputs_changed + h.partial + h.runaways;
+    }
     if bad > 0 {
-        println!("FAILED: {bad} inputs panicked or produced NaN");
+        println!("FAILED: {bad} runs panicked, aborted, produced NaN, lost data or ran away");
         std::process::exit(1);
     }
-    println!("0 panics, 0 NaN outputs");
+    println!("0 panics, 0 aborts, 0 NaN outputs, 0 partial files, 0 runaways");
+}
+
+#[derive(Default)]
+struct Hostile {
+    ok: usize,
+    refused: usize,
+    panics: usize,
+    aborts: usize,
+    inputs_changed: usize,
+    partial: usize,
+    runaways: usize,
+    disk: &'static str,
+    examples: Vec<String>,
+}
+
+/// Every regular file of a folder (not descending) with its bytes.
+fn files(dir: &std::path::Path) -> std::collections::BTreeMap<std::path::PathBuf, Vec<u8>> {
+    let mut m = std::collections::BTreeMap::new();
+    if let Ok(rd) = std::fs::read_dir(dir) {
+        for e in rd.flatten() {
+            let p = e.path();
+            if p.is_file() {
+                m.insert(p.clone(), std::fs::read(&p).unwrap_or_default());
+            }
+        }
+    }
+    m
+}
+
+/// Tries to mount a 64 KiB tmpfs (needs privileges the machine may not grant).
+fn small_disk(at: &std::path::Path) -> bool {
+    let _ = std::fs::create_dir_all(at);
+    Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=64k", "tmpfs"])
+        .arg(at)
+        .output()
+        .is_ok_and(|o| o.status.success())
+}
+
+fn hostile(exe: &std::path::Path, dir: &std::path::Path, runs: usize, r: &mut Rng8) -> Hostile {
+    let mut h = Hostile::default();
+    let work = dir.join("hostile");
+    let _ = std::fs::create_dir_all(&work);
+    let full = dir.join("full");
+    let mounted = small_disk(&full);
+    h.disk = if mounted { "a 64 KiB tmpfs" } else { "the injected write limit" };
+    // Inputs: a points file with tensor columns, a separate tensors file, links to them.
+    let (pts, step) = sample::distorted_grid::<2>(40, 0.0, 1.0, 0.25, 5).unwrap();
+    let mut ptext = String::from("x,y,u,t00,t01,t10,t11\n");
+    let mut ttext = String::from("t00,t01,t10,t11\n");
+    for p in &pts {
+        ptext += &format!("{},{},{},{s},0,0,{s}\n", p[0], p[1], (-50.0 * (p[0] - 0.5f64).powi(2)).exp(), s = step);
+        ttext += &format!("{s},0,0,{s}\n", s = 1.5 * step);
+    }
+    let points = work.join("p.csv");
+    let tensors = work.join("t.csv");
+    std::fs::write(&points, &ptext).unwrap();
+    std::fs::write(&tensors, &ttext).unwrap();
+    let link = work.join("link.csv");
+    let _ = std::fs::remove_file(&link);
+    #[cfg(unix)]
+    let _ = std::os::unix::fs::symlink(&points, &link);
+    let sub = work.join("sub");
+    let _ = std::fs::create_dir_all(&sub);
+    let s = |p: &std::path::Path| p.display().to_string();
+    let choose_path = |r: &mut Rng8, name: &str, on_full: bool| -> String {
+        match r.random_range(0..14) {
+            0 => s(&points),
+            1 => s(&tensors),
+            2 => s(&link),
+            3 => format!("{}/./p.csv", work.display()),
+            4 => "/dev/null".into(),
+            5 => s(&sub),
+            6 => s(&work.join("missing").join(name)),
+            7 => s(&work.join("shared.out")),
+            _ if on_full && mounted => s(&full.join(name)),
+            _ => s(&work.join(name)),
+        }
+    };
+    for k in 0..runs {
+        let on_full = r.random_range(0..3) == 0;
+        let mut args: Vec<String> = Vec::new();
+        let mut bound: Option<usize> = None;
+        match r.random_range(0..10) {
+            0..=5 => {
+                args.extend(["derive", "--points", &s(&points), "--field", "u", "--op"].map(String::from));
+                args.push(["dx", "lap", "grad", "hess", "d[2,1]"][r.random_range(0..5)].into());
+                args.extend(["--out".into(), choose_path(r, "o.csv", on_full)]);
+                if r.random_bool(0.5) {
+                    args.extend(["--report".into(), choose_path(r, "r.json", on_full)]);
+                }
+                if r.random_bool(0.3) {
+                    args.extend([
+                        "--tensors".into(),
+                        [s(&tensors), s(&points), s(&link)][r.random_range(0..3)].clone(),
+                    ]);
+                }
+                if r.random_bool(0.3) {
+                    args.extend(["--support".into(), ["1000000", "1500", "40", "3"][r.random_range(0..4)].into()]);
+                }
+            }
+            6..=8 => {
+                args.extend(["organize", "--points", &s(&points), "--field", "u", "--monitor"].map(String::from));
+                args.push(["iso", "aniso", "hessian"][r.random_range(0..3)].into());
+                let dmax = [0.2, 0.1, 0.05, 0.02][r.random_range(0..4)];
+                args.extend([
+                    "--dmax".into(),
+                    format!("{dmax}"),
+                    "--dmin".into(),
+                    format!("{}", dmax * [0.02, 0.2, 1.0][r.random_range(0..3)]),
+                ]);
+                if r.random_bool(0.5) {
+                    let b = [100usize, 500, 2000, 20000][r.random_range(0..4)];
+                    bound = Some(b);
+                    args.extend(["--max-particles".into(), b.to_string()]);
+                }
+                args.extend(["--max-outer".into(), "30".into()]);
+                args.extend(["--out".into(), choose_path(r, "org.csv", on_full)]);
+                if r.random_bool(0.4) {
+                    args.extend(["--vtk".into(), choose_path(r, "org.vtp", on_full)]);
+                }
+                args.extend(["--report".into(), s(&work.join(format!("org{k}.json")))]);
+            }
+            _ => {
+                args.extend(["burgers", "--monitor", "iso", "--dmin", "0.05", "--t-end", "0.0001"].map(String::from));
+                args.extend([
+                    "--reference-n".into(),
+                    ["16", "32", "100000000", "134217728", "7"][r.random_range(0..5)].into(),
+                ]);
+                if r.random_bool(0.5) {
+                    args.extend(["--vtk-dir".into(), choose_path(r, "vtk", on_full)]);
+                }
+                if r.random_bool(0.5) {
+                    args.extend(["--report".into(), choose_path(r, "b.json", on_full)]);
+                }
+            }
+        }
+        if r.random_bool(0.3) {
+            args.extend(["--max-memory".into(), ["64K", "1M", "32M", "1G"][r.random_range(0..4)].into()]);
+        }
+        let limit = (!mounted && on_full).then(|| r.random_range(100..60000).to_string());
+        let before_inputs = (std::fs::read(&points).unwrap_or_default(), std::fs::read(&tensors).unwrap_or_default());
+        let before_work = files(&work);
+        let before_full = files(&full);
+        let mut cmd = Command::new("timeout");
+        cmd.arg("60").arg(exe).args(&args);
+        if let Some(l) = &limit {
+            cmd.env("ANISO_PARTICLES_WRITE_LIMIT", l);
+        }
+        let Ok(out) = cmd.output() else {
+            h.panics += 1;
+            continue;
+        };
+        let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+        let code = out.status.code();
+        let label = format!("{} → {code:?}: {}", args.join(" "), stderr.lines().next().unwrap_or(""));
+        match code {
+            Some(124) => {
+                h.runaways += 1;
+                h.examples.push(format!("timeout: {label}"));
+            }
+            None | Some(134) | Some(137) => {
+                h.aborts += 1;
+                h.examples.push(format!("abort: {label}"));
+            }
+            Some(0) | Some(2) if stderr.contains("panicked") || stderr.contains("internal error") => {
+                h.panics += 1;
+                h.examples.push(format!("panic: {label}"));
+            }
+            Some(0) => h.ok += 1,
+            Some(2) => h.refused += 1,
+            Some(_) => {
+                h.panics += 1;
+                h.examples.push(format!("exit: {label}"));
+            }
+        }
+        if (std::fs::read(&points).unwrap_or_default(), std::fs::read(&tensors).unwrap_or_default()) != before_inputs {
+            h.inputs_changed += 1;
+            h.examples.push(format!("input changed: {label}"));
+            std::fs::write(&points, &ptext).unwrap();
+            std::fs::write(&tensors, &ttext).unwrap();
+        }
+        // Temporary files never remain; a failed run leaves every file as it was.
+        for d in [&work, &full] {
+            let after = files(d);
+            if after.keys().any(|p| p.to_string_lossy().contains(".aniso-")) {
+                h.partial += 1;
+                h.examples.push(format!("temporary left: {label}"));
+            }
+            let before = if d == &work { &before_work } else { &before_full };
+            if code != Some(0) && after.iter().any(|(p, v)| before.get(p) != Some(v)) {
+                h.partial += 1;
+                h.examples.push(format!("changed by a failed run: {label}"));
+            }
+        }
+        if code == Some(0)
+            && let Some(b) = bound
+            && let Some(rep) = args.iter().position(|a| a == "--report").map(|i| std::path::PathBuf::from(&args[i + 1]))
+        {
+            let n = std::fs::read_to_string(&rep).ok().and_then(|t| {
+                t.split("\"n\": ").nth(1).and_then(|v| v.split(',').next()).and_then(|v| v.trim().parse::<usize>().ok())
+            });
+            if n.is_some_and(|n| n > b) {
+                h.runaways += 1;
+                h.examples.push(format!("past the bound {b}: {label}"));
+            }
+        }
+        // Start the next run from a clean folder.
+        for (p, _) in files(&full) {
+            let _ = std::fs::remove_file(p);
+        }
+        for (p, _) in files(&work) {
+            if p != points && p != tensors && p != link {
+                let _ = std::fs::remove_file(p);
+            }
+        }
+        let _ = std::fs::remove_dir_all(work.join("vtk"));
+        let _ = std::fs::remove_dir_all(full.join("vtk"));
+    }
+    if mounted {
+        let _ = Command::new("umount").arg(&full).output();
+    }
+    h
 }

@@ -16,7 +16,10 @@ pub enum Cloud {
     /// Two uniform clusters, `x ∈ [0, 0.4]` and `x ∈ [0.6, 1]` (a gap between them), in `[0, 1]^D`.
     Clusters,
     /// Uniform random points in the thin strip `[0, 1] × [0, 0.01]` (2D) or slab
-    /// `[0, 1]² × [0, 0.01]` (3D).
+    /// `[0, 1]² × [0, 0.05]` (3D). (A slab 0.01 thick is a single sheet of particles below about
+    /// 10⁶ of them, `(0.01/N)^{1/3} > 0.01`: no support can determine derivatives across it, and
+    /// DC-PSE reports it as rank deficient or, at order 2, returns Laplacians 150 % off, which
+    /// the error estimates of `derive` flag.)
     Strip,
 }
 
@@ -38,7 +41,7 @@ impl Cloud {
     pub fn bounds<const D: usize>(&self) -> ([Real; D], [Real; D]) {
         let mut hi = [1.0; D];
         if *self == Cloud::Strip {
-            hi[D - 1] = 0.01;
+            hi[D - 1] = if D == 2 { 0.01 } else { 0.05 };
         }
         ([0.0; D], hi)
     }

@@ -14,11 +14,11 @@ impl<const D: usize> NeighborSearch<D> for BruteForce<D> {
         Ok(BruteForce { points: points.to_vec() })
     }
 
-    fn for_each_within<F: FnMut(u32)>(&self, center: &[Real; D], r2: Real, mut f: F) {
+    fn for_each_within<F: FnMut(u32, &[Real; D])>(&self, center: &[Real; D], r2: Real, mut f: F) {
         for (i, p) in self.points.iter().enumerate() {
             let d2: Real = (0..D).map(|k| (p[k] - center[k]).powi(2)).sum();
             if d2 <= r2 {
-                f(i as u32);
+                f(i as u32, p);
             }
         }
     }

@@ -58,7 +58,10 @@ impl<const D: usize> CellList<D> {
             c
         };
         let mut start = vec![0u32; ncell + 1];
-        let cells: Vec<usize> = points.iter().map(cell_of).collect();
+        let cells: Vec<usize> = {
+            use rayon::prelude::*;
+            points.par_iter().with_min_len(4096).map(cell_of).collect()
+        };
         for &c in &cells {
             start[c + 1] += 1;
         }
@@ -75,6 +78,54 @@ impl<const D: usize> CellList<D> {
             pts[slot] = points[i];
         }
         Ok(CellList { lo, hi, inv, dims, start, idx, pts })
+    }
+
+    /// The points' indices and positions, cell by cell (the order the runs refer to).
+    pub(crate) fn sorted(&self) -> (&[u32], &[[Real; D]]) {
+        (&self.idx, &self.pts)
+    }
+
+    /// Appends to `out` the `(start, end)` ranges of sorted positions of every line of cells
+    /// (contiguous along axis 0) that overlaps the box `center ± half`.
+    #[inline]
+    pub(crate) fn box_runs(&self, center: &[Real; D], half: &[Real; D], out: &mut Vec<(u32, u32)>) {
+        if self.pts.is_empty() {
+            return;
+        }
+        let mut a = [0usize; D];
+        let mut b = [0usize; D];
+        for k in 0..D {
+            let lo = (center[k] - half[k] - self.lo[k]) * self.inv;
+            let hi = (center[k] + half[k] - self.lo[k]) * self.inv;
+            if hi < 0.0 || lo >= self.dims[k] as Real {
+                return;
+            }
+            a[k] = lo.max(0.0) as usize;
+            b[k] = (hi as usize).min(self.dims[k] - 1);
+        }
+        let mut cur = a;
+        loop {
+            let mut c = 0;
+            for k in (1..D).rev() {
+                c = (c + cur[k]) * self.dims[k - 1];
+            }
+            let (s, e) = (self.start[c + a[0]], self.start[c + b[0] + 1]);
+            if e > s {
+                out.push((s, e));
+            }
+            let mut k = 1;
+            loop {
+                if k >= D {
+                    return;
+                }
+                if cur[k] < b[k] {
+                    cur[k] += 1;
+                    break;
+                }
+                cur[k] = a[k];
+                k += 1;
+            }
+        }
     }
 
     /// The cell edge length in use.
@@ -126,8 +177,10 @@ impl<const D: usize> CellList<D> {
         }
     }
 
+    /// Calls `f` with every line of cells (along axis 0, contiguous in memory) that overlaps the
+    /// box `center ± half`, as `(indices, positions)`.
     #[inline]
-    fn visit_box<F: FnMut(u32, &[Real; D])>(&self, center: &[Real; D], half: &[Real; D], mut f: F) {
+    fn visit_runs<F: FnMut(&[u32], &[[Real; D]])>(&self, center: &[Real; D], half: &[Real; D], mut f: F) {
         if self.pts.is_empty() {
             return;
         }
@@ -148,12 +201,9 @@ impl<const D: usize> CellList<D> {
             for k in (1..D).rev() {
                 c = (c + cur[k]) * self.dims[k - 1];
             }
-            // Cells along axis 0 are contiguous: one run per line of cells.
-            let first = c + a[0];
-            let last = c + b[0];
-            let (s, e) = (self.start[first] as usize, self.start[last + 1] as usize);
-            for j in s..e {
-                f(self.idx[j], &self.pts[j]);
+            let (s, e) = (self.start[c + a[0]] as usize, self.start[c + b[0] + 1] as usize);
+            if e > s {
+                f(&self.idx[s..e], &self.pts[s..e]);
             }
             let mut k = 1;
             loop {
@@ -180,17 +230,31 @@ impl<const D: usize> NeighborSearch<D> for CellList<D> {
         Self::with_cell_size(points, if cell.is_finite() && cell > 0.0 { cell } else { 1.0 })
     }
 
-    fn for_each_within<F: FnMut(u32)>(&self, center: &[Real; D], r2: Real, mut f: F) {
+    fn for_each_within<F: FnMut(u32, &[Real; D])>(&self, center: &[Real; D], r2: Real, mut f: F) {
         let r = r2.sqrt();
-        self.visit_box(center, &[r; D], |i, p| {
-            let d2: Real = (0..D).map(|k| (p[k] - center[k]).powi(2)).sum();
-            if d2 <= r2 {
-                f(i)
+        self.visit_runs(center, &[r; D], |idx, pts| {
+            for (i, p) in idx.iter().zip(pts) {
+                let d2: Real = (0..D).map(|k| (p[k] - center[k]).powi(2)).sum();
+                if d2 <= r2 {
+                    f(*i, p)
+                }
             }
         });
     }
 
-    fn for_each_candidate<F: FnMut(u32)>(&self, center: &[Real; D], half: &[Real; D], _r2: Real, mut f: F) {
-        self.visit_box(center, half, |i, _| f(i));
+    fn for_each_candidate<F: FnMut(u32, &[Real; D])>(&self, center: &[Real; D], half: &[Real; D], _r2: Real, mut f: F) {
+        self.visit_runs(center, half, |idx, pts| {
+            for (i, p) in idx.iter().zip(pts) {
+                f(*i, p)
+            }
+        });
+    }
+
+    fn for_each_run<F: FnMut(&[u32], &[[Real; D]])>(&self, center: &[Real; D], half: &[Real; D], _r2: Real, f: F) {
+        self.visit_runs(center, half, f);
+    }
+
+    fn as_cells(&self) -> Option<&CellList<D>> {
+        Some(self)
     }
 }

@@ -20,10 +20,122 @@ use rayon::prelude::*;
 use super::{NeighborList, NeighborSearch, PeriodicBox, SelfIndex, for_each_image};
 use crate::error::{Error, Result};
 use crate::metric::LocalMetric;
-use crate::space::{Real, SpaceDim, Vector};
+use crate::space::{Matrix, Real, SpaceDim, Vector};
 
 /// Targets per parallel chunk (fixed, so the lists do not depend on the thread count).
 const CHUNK: usize = 256;
+
+/// The `k`-th smallest distance of `buf` (squared distances as bits): a max-heap of the `k`
+/// smallest keys, built by one pass (about `n + (n − k) log k` comparisons; a general selection
+/// on slices of a few dozen entries spends most of its time in set-up and unpredictable branches:
+/// measured 6× the instructions on supports of 14).
+fn kth_distance(buf: &[(u64, u32)], k: usize, heap: &mut Vec<u64>) -> Real {
+    debug_assert!(k >= 1 && buf.len() >= k);
+    // Few more candidates than k (a good first guess): the k-th smallest is the t-th largest,
+    // t = n − k + 1, kept in a small sorted array.
+    let t = buf.len() - k + 1;
+    if t <= 8 {
+        let mut top = [0u64; 8];
+        let mut len = 0;
+        for e in buf {
+            let v = e.0;
+            if len < t {
+                let mut i = len;
+                while i > 0 && top[i - 1] < v {
+                    top[i] = top[i - 1];
+                    i -= 1;
+                }
+                top[i] = v;
+                len += 1;
+            } else if v > top[t - 1] {
+                let mut i = t - 1;
+                while i > 0 && top[i - 1] < v {
+                    top[i] = top[i - 1];
+                    i -= 1;
+                }
+                top[i] = v;
+            }
+        }
+        return Real::from_bits(top[t - 1]).sqrt();
+    }
+    heap.clear();
+    heap.extend(buf[..k].iter().map(|e| e.0));
+    // Heapify (max at the root).
+    for i in (0..k / 2).rev() {
+        sift_down(heap, i);
+    }
+    for e in &buf[k..] {
+        if e.0 < heap[0] {
+            heap[0] = e.0;
+            sift_down(heap, 0);
+        }
+    }
+    Real::from_bits(heap[0]).sqrt()
+}
+
+#[inline]
+fn sift_down(h: &mut [u64], mut i: usize) {
+    let n = h.len();
+    loop {
+        let l = 2 * i + 1;
+        if l >= n {
+            return;
+        }
+        let c = if l + 1 < n && h[l + 1] > h[l] { l + 1 } else { l };
+        if h[c] <= h[i] {
+            return;
+        }
+        h.swap(c, i);
+        i = c;
+    }
+}
+
+/// Appends `(d², base + offset)` of every point of the run `pts` within `s2` of `center` in the
+/// isotropic metric `|dx|² · inv_h2` (parameters by value, so that they stay in registers).
+#[inline(always)]
+fn scan_iso<const D: usize>(
+    pts: &[[Real; D]],
+    base: u32,
+    center: [Real; D],
+    inv_h2: Real,
+    s2: Real,
+    me: u32,
+    buf: &mut Vec<(u64, u32)>,
+) {
+    for (off, xq) in pts.iter().enumerate() {
+        let pos = base + off as u32;
+        let mut d2 = 0.0;
+        for j in 0..D {
+            let d = center[j] - xq[j];
+            d2 += d * d;
+        }
+        let d2 = d2 * inv_h2;
+        if d2 <= s2 && pos != me {
+            buf.push((d2.to_bits(), pos));
+        }
+    }
+}
+
+/// As [`scan_iso`] with the metric `|G dx|²`.
+#[inline(always)]
+fn scan_tensor<const D: usize>(
+    pts: &[[Real; D]],
+    base: u32,
+    center: [Real; D],
+    g: Matrix<D>,
+    s2: Real,
+    me: u32,
+    buf: &mut Vec<(u64, u32)>,
+) {
+    for (off, xq) in pts.iter().enumerate() {
+        let pos = base + off as u32;
+        let dx = Vector::<D>::from_fn(|j, _| center[j] - xq[j]);
+        let d2 = (g * dx).norm_squared();
+        if d2 <= s2 && pos != me {
+            buf.push((d2.to_bits(), pos));
+        }
+    }
+}
 
 /// A count-based support rule: at least `k` neighbours, near-ties within a relative `tie`.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -120,6 +232,16 @@ where
     let (lo, hi) = bounds(sources);
     let n = targets.len();
     let grow = 1.0 + tie;
+    // A cell list gets a dedicated kernel over its runs of points, with the inverse of its order
+    // (to recognize the target among the sources).
+    let cells = search.as_cells().map(|cl| {
+        let (ids, pts) = cl.sorted();
+        let mut inv = vec![0u32; ids.len()];
+        for (j, &q) in ids.iter().enumerate() {
+            inv[q as usize] = j as u32;
+        }
+        (cl, ids, pts, inv)
+    });
     // Per chunk: the row lengths, the concatenated rows and the radii.
     type Chunk = (Vec<usize>, Vec<u32>, Vec<Real>);
     let chunks: Vec<Result<Chunk>> = (0..n.div_ceil(CHUNK))
@@ -129,14 +251,28 @@ where
             let mut counts = Vec::with_capacity(range.len());
             let mut radii = Vec::with_capacity(range.len());
             let mut idx: Vec<u32> = Vec::with_capacity(range.len() * (k + k / 2));
-            let mut buf: Vec<(Real, u32)> = Vec::with_capacity(4 * k);
+            // (squared distance as its bit pattern, index): non-negative floats order as their
+            // bits, and integer comparisons select faster.
+            let mut buf: Vec<(u64, u32)> = Vec::with_capacity(4 * k);
+            let mut runs: Vec<(u32, u32)> = Vec::with_capacity(64);
+            let mut heap: Vec<u64> = Vec::with_capacity(k);
             let mut last: Option<Real> = None;
             for p in range {
                 let xp = targets[p];
                 let mp = &metrics[p];
                 let hw = mp.half_widths();
                 let ext = mp.extent();
-                let mut s = last.map_or_else(|| global_guess(mp, k, sources.len(), &lo, &hi), |r| r * 1.02);
+                // Isotropic metrics scale |dx|²; tensors apply G.
+                let iso = M::ISOTROPIC;
+                let g = mp.frame();
+                let inv_h2 = g[(0, 0)] * g[(0, 0)];
+                // The target's own position in the cell list's order (u32::MAX: none).
+                let me_pos = match (self_index, &cells) {
+                    (SelfIndex::Identity, Some((_, _, _, inv))) => inv[p],
+                    (SelfIndex::Ids(ids), Some((_, _, _, inv))) => inv[ids[p]],
+                    _ => u32::MAX,
+                };
+                let mut s = last.map_or_else(|| global_guess(mp, k, sources.len(), &lo, &hi), |r| r * 1.06);
                 let radius = loop {
                     // The ball of radius s in the metric lies in the box x_p ± s·hw.
                     let half: [Real; D] = std::array::from_fn(|j| s * hw[j] * (1.0 + 1e-12));
@@ -157,31 +293,66 @@ where
                     let r = s * ext * (1.0 + 1e-12);
                     let s2 = s * s;
                     buf.clear();
-                    let mut visit = |center: &[Real; D]| {
-                        search.for_each_candidate(center, &half, r * r, |q| {
-                            match self_index {
-                                SelfIndex::Identity if q as usize == p => return,
-                                SelfIndex::Ids(ids) if q as usize == ids[p] => return,
-                                _ => {}
-                            }
-                            let xq = &sources[q as usize];
-                            let dx: [Real; D] = std::array::from_fn(|j| center[j] - xq[j]);
-                            if (0..D).any(|j| dx[j].abs() > half[j]) {
-                                return;
-                            }
-                            let d2 = mp.to_reference(&Vector::<D>::from(dx)).norm_squared();
-                            if d2 <= s2 {
-                                buf.push((d2, q));
-                            }
-                        })
-                    };
+                    // The periodic images of the target whose box reaches into the box.
+                    let mut centers = [[0.0; D]; 27];
+                    let mut nc = 0;
                     match periodic {
-                        None => visit(&xp),
-                        Some(b) => for_each_image(b, &xp, &half, &mut visit),
+                        None => {
+                            centers[0] = xp;
+                            nc = 1;
+                        }
+                        Some(b) => for_each_image(b, &xp, &half, &mut |c: &[Real; D]| {
+                            centers[nc] = *c;
+                            nc += 1;
+                        }),
+                    }
+                    // The metric ball lies in the box: the distance alone decides.
+                    let dist2 = |center: &[Real; D], xq: &[Real; D]| -> Real {
+                        let dx: [Real; D] = std::array::from_fn(|j| center[j] - xq[j]);
+                        if iso { inv_h2 * dx.iter().map(|v| v * v).sum::<Real>() } else { (g * Vector::<D>::from(dx)).norm_squared() }
+                    };
+                    match cells {
+                        Some((cl, ids, pts, _)) => {
+                            // Positions in the cell list's order; mapped to indices at the end.
+                            for center in &centers[..nc] {
+                                runs.clear();
+                                cl.box_runs(center, &half, &mut runs);
+                                for &(a, e) in &runs {
+                                    let run = &pts[a as usize..e as usize];
+                                    if iso {
+                                        scan_iso(run, a, *center, inv_h2, s2, me_pos, &mut buf);
+                                    } else {
+                                        scan_tensor(run, a, *center, g, s2, me_pos, &mut buf);
+                                    }
+                                }
+                            }
+                            let _ = ids;
+                        }
+                        None => {
+                            for center in &centers[..nc] {
+                                search.for_each_run(center, &half, r * r, |qs, pts| {
+                                    for (&q, xq) in qs.iter().zip(pts) {
+                                        let d2 = dist2(center, xq);
+                                        if d2 <= s2 {
+                                            buf.push((d2.to_bits(), q));
+                                        }
+                                    }
+                                });
+                            }
+                        }
+                    }
+                    // The target itself is no neighbour of its own (skipped by the cell kernel).
+                    if cells.is_none()
+                        && let Some(me) = match self_index {
+                            SelfIndex::None => None,
+                            SelfIndex::Identity => Some(p as u32),
+                            SelfIndex::Ids(ids) => Some(ids[p] as u32),
+                        }
+                    {
+                        buf.retain(|e| e.1 != me);
                     }
                     if buf.len() >= k {
-                        let (_, kth, _) = buf.select_nth_unstable_by(k - 1, |a, b| a.0.total_cmp(&b.0));
-                        let rho = kth.0.sqrt();
+                        let rho = kth_distance(&buf, k, &mut heap);
                         let radius = grow * rho;
                         if radius <= s {
                             break radius;
@@ -195,9 +366,24 @@ where
                         s *= f.clamp(1.25, 4.0);
                     }
                 };
-                let r2 = radius * radius;
+                let r2 = (radius * radius).to_bits();
                 let start = idx.len();
-                idx.extend(buf.iter().filter(|e| e.0 <= r2).map(|e| e.1));
+                match &cells {
+                    Some((_, ids, _, _)) => {
+                        for e in &buf {
+                            if e.0 <= r2 {
+                                idx.push(ids[e.1 as usize]);
+                            }
+                        }
+                    }
+                    None => {
+                        for e in &buf {
+                            if e.0 <= r2 {
+                                idx.push(e.1);
+                            }
+                        }
+                    }
+                }
                 idx[start..].sort_unstable();
                 counts.push(idx.len() - start);
                 radii.push(radius);

@@ -12,25 +12,31 @@ use super::NeighborSearch;
 use crate::error::{Error, Result};
 use crate::space::Real;
 
-/// A kd-tree over a fixed point set (kiddo's immutable tree), built once per particle set.
+/// A kd-tree over a fixed point set (kiddo's immutable tree), built once per particle set, with
+/// the points (for the callbacks).
 pub struct KdTree<const D: usize> {
     tree: Option<ImmutableKdTree<Real, D>>,
+    points: Vec<[Real; D]>,
 }
 
 impl<const D: usize> NeighborSearch<D> for KdTree<D> {
     fn build(points: &[[Real; D]]) -> Result<Self> {
         if points.is_empty() {
-            return Ok(KdTree { tree: None });
+            return Ok(KdTree { tree: None, points: Vec::new() });
         }
         let tree = ImmutableKdTree::new_from_slice(points)
             .map_err(|e| Error::Io(format!("kd-tree construction failed: {e:?}")))?;
-        Ok(KdTree { tree: Some(tree) })
+        Ok(KdTree { tree: Some(tree), points: points.to_vec() })
     }
 
     #[inline]
-    fn for_each_within<F: FnMut(u32)>(&self, center: &[Real; D], r2: Real, mut f: F) {
+    fn for_each_within<F: FnMut(u32, &[Real; D])>(&self, center: &[Real; D], r2: Real, mut f: F) {
         if let Some(tree) = &self.tree {
-            tree.query(center).within::<SquaredEuclidean<Real>>(r2).unsorted().visit(|hit| f(hit.item));
+            let pts = &self.points;
+            tree.query(center)
+                .within::<SquaredEuclidean<Real>>(r2)
+                .unsorted()
+                .visit(|hit| f(hit.item, &pts[hit.item as usize]));
         }
     }
 }

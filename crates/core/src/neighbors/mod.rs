@@ -35,19 +35,33 @@ use crate::metric::LocalMetric;
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim, Vector};
 
-/// A spatial search structure over a fixed point set.
+/// A spatial search structure over a fixed point set. Callbacks receive a candidate's index and
+/// its position (the structure's own copy, stored in its traversal order, so that a query reads
+/// memory in sequence whatever the order of the points given).
 pub trait NeighborSearch<const D: usize>: Sized + Sync {
     /// Builds the structure over `points`.
     fn build(points: &[[Real; D]]) -> Result<Self>;
-    /// Calls `f` with the index of every point within squared Euclidean distance `r2` of
-    /// `center` (points at exactly `r2` may or may not be reported; callers filter exactly).
-    fn for_each_within<F: FnMut(u32)>(&self, center: &[Real; D], r2: Real, f: F);
+    /// Calls `f` with the index and position of every point within squared Euclidean distance
+    /// `r2` of `center` (points at exactly `r2` may or may not be reported; callers filter
+    /// exactly).
+    fn for_each_within<F: FnMut(u32, &[Real; D])>(&self, center: &[Real; D], r2: Real, f: F);
     /// Calls `f` with (at least) every point inside both the axis-aligned box `center ± half`
     /// and the ball of squared radius `r2` around `center`; callers filter exactly. The default
     /// queries the ball; structures with cheap box queries (a cell list) use the box.
-    fn for_each_candidate<F: FnMut(u32)>(&self, center: &[Real; D], half: &[Real; D], r2: Real, f: F) {
+    fn for_each_candidate<F: FnMut(u32, &[Real; D])>(&self, center: &[Real; D], half: &[Real; D], r2: Real, f: F) {
         let _ = half;
         self.for_each_within(center, r2, f)
+    }
+    /// Calls `f` with runs of candidates, `(indices, positions)` of equal length, covering (at
+    /// least) the candidates of [`NeighborSearch::for_each_candidate`]: a structure that stores its
+    /// points in runs (a cell list: one run per line of cells) hands them over whole, so that the
+    /// caller's loop over a run is tight. The default hands over one point at a time.
+    fn for_each_run<F: FnMut(&[u32], &[[Real; D]])>(&self, center: &[Real; D], half: &[Real; D], r2: Real, mut f: F) {
+        self.for_each_candidate(center, half, r2, |q, x| f(&[q], std::slice::from_ref(x)))
+    }
+    /// The structure as a cell list, when it is one (the searches have a dedicated kernel for it).
+    fn as_cells(&self) -> Option<&CellList<D>> {
+        None
     }
 }
 
@@ -104,35 +118,63 @@ impl<const D: usize> AutoSearch<D> {
         if sources.len() < 64 || metrics.is_empty() {
             return Ok(AutoSearch::Tree(KdTree::build(sources)?));
         }
-        let coarse = CellList::build(sources)?;
-        let c = coarse.cell_size();
-        let step = metrics.len().div_ceil(2048).max(1);
-        let omega = <Const<D> as SpaceDim<D>>::UNIT_BALL_VOLUME;
-        let mut density = Vec::with_capacity(2048);
-        let mut widths = Vec::with_capacity(2048);
-        for i in (0..metrics.len()).step_by(step) {
-            let (count, vol) = coarse.count_in_cells(&at(i), &[c; D]);
-            let rho = count as Real / vol;
-            let m = &metrics[i];
-            let det = <Const<D> as SpaceDim<D>>::determinant(&m.smoothing_tensor()).abs();
-            let s = (k as Real / (omega * rho * det)).powf(1.0 / D as Real);
-            let w = s * m.half_widths().iter().cloned().fold(0.0, Real::max);
-            if rho > 0.0 && w.is_finite() && w > 0.0 {
-                density.push(rho);
-                widths.push(w);
+        // The expected support from the mean density over the bounding box; a cell list with
+        // cells of half its width; its own occupancy then tells whether the set is quasi-uniform
+        // (the 10th and 90th percentiles of the local densities within a factor of 4) and whether
+        // the local widths agree with the expected one (else it is rebuilt once).
+        let (mut lo, mut hi) = ([Real::INFINITY; D], [Real::NEG_INFINITY; D]);
+        for p in sources {
+            for j in 0..D {
+                lo[j] = lo[j].min(p[j]);
+                hi[j] = hi[j].max(p[j]);
             }
         }
-        if density.len() >= 8 {
+        let omega = <Const<D> as SpaceDim<D>>::UNIT_BALL_VOLUME;
+        let step = metrics.len().div_ceil(2048).max(1);
+        let sample: Vec<usize> = (0..metrics.len()).step_by(step).collect();
+        let width = |m: &M, rho: Real| -> Real {
+            let det = <Const<D> as SpaceDim<D>>::determinant(&m.smoothing_tensor()).abs();
+            (k as Real / (omega * rho * det)).powf(1.0 / D as Real)
+                * m.half_widths().iter().cloned().fold(0.0, Real::max)
+        };
+        let vol: Real = (0..D).map(|j| (hi[j] - lo[j]).max(Real::MIN_POSITIVE)).product();
+        let rho_mean = sources.len() as Real / vol;
+        let mut w: Vec<Real> =
+            sample.iter().map(|&i| width(&metrics[i], rho_mean)).filter(|w| w.is_finite() && *w > 0.0).collect();
+        if w.len() < 8 {
+            return Ok(AutoSearch::Tree(KdTree::build(sources)?));
+        }
+        w.sort_by(|a, b| a.total_cmp(b));
+        let mut cell = 0.5 * w[w.len() / 2];
+        for _ in 0..2 {
+            let cl = CellList::with_cell_size(sources, cell)?;
+            let c = cl.cell_size();
+            let mut density = Vec::with_capacity(sample.len());
+            let mut widths = Vec::with_capacity(sample.len());
+            for &i in &sample {
+                // The density of the cells within two cell sizes (about one support width).
+                let (count, v) = cl.count_in_cells(&at(i), &[2.0 * c; D]);
+                let rho = count as Real / v;
+                let wi = width(&metrics[i], rho);
+                if rho > 0.0 && wi.is_finite() && wi > 0.0 {
+                    density.push(rho);
+                    widths.push(wi);
+                }
+            }
+            if density.len() < 8 {
+                break;
+            }
             density.sort_by(|a, b| a.total_cmp(b));
             widths.sort_by(|a, b| a.total_cmp(b));
             let (p10, p90) = (density[density.len() / 10], density[9 * density.len() / 10]);
-            if p90 <= 4.0 * p10 {
-                let cell = 0.5 * widths[widths.len() / 2];
-                if (cell / c - 1.0).abs() < 0.2 {
-                    return Ok(AutoSearch::Cells(coarse));
-                }
-                return Ok(AutoSearch::Cells(CellList::with_cell_size(sources, cell)?));
+            if p90 > 4.0 * p10 {
+                break;
             }
+            let want = 0.5 * widths[widths.len() / 2];
+            if (want / c - 1.0).abs() <= 0.3 {
+                return Ok(AutoSearch::Cells(cl));
+            }
+            cell = want;
         }
         Ok(AutoSearch::Tree(KdTree::build(sources)?))
     }
@@ -143,17 +185,29 @@ impl<const D: usize> NeighborSearch<D> for AutoSearch<D> {
         Ok(AutoSearch::Tree(KdTree::build(points)?))
     }
     #[inline]
-    fn for_each_within<F: FnMut(u32)>(&self, center: &[Real; D], r2: Real, f: F) {
+    fn for_each_within<F: FnMut(u32, &[Real; D])>(&self, center: &[Real; D], r2: Real, f: F) {
         match self {
             AutoSearch::Cells(c) => c.for_each_within(center, r2, f),
             AutoSearch::Tree(t) => t.for_each_within(center, r2, f),
         }
     }
     #[inline]
-    fn for_each_candidate<F: FnMut(u32)>(&self, center: &[Real; D], half: &[Real; D], r2: Real, f: F) {
+    fn for_each_candidate<F: FnMut(u32, &[Real; D])>(&self, center: &[Real; D], half: &[Real; D], r2: Real, f: F) {
         match self {
             AutoSearch::Cells(c) => c.for_each_candidate(center, half, r2, f),
             AutoSearch::Tree(t) => t.for_each_candidate(center, half, r2, f),
+        }
+    }
+    fn for_each_run<F: FnMut(&[u32], &[[Real; D]])>(&self, center: &[Real; D], half: &[Real; D], r2: Real, f: F) {
+        match self {
+            AutoSearch::Cells(c) => c.for_each_run(center, half, r2, f),
+            AutoSearch::Tree(t) => t.for_each_run(center, half, r2, f),
+        }
+    }
+    fn as_cells(&self) -> Option<&CellList<D>> {
+        match self {
+            AutoSearch::Cells(c) => Some(c),
+            AutoSearch::Tree(_) => None,
         }
     }
 }
@@ -684,13 +738,12 @@ where
                     std::array::from_fn(|k| (cutoff * hw[k] * (1.0 + 1e-12)).min(r))
                 };
                 let mut visit = |center: &[Real; D]| {
-                    search.for_each_candidate(center, &half, r * r, |q| {
+                    search.for_each_candidate(center, &half, r * r, |q, xq| {
                         match self_index {
                             SelfIndex::Identity if q as usize == p => return,
                             SelfIndex::Ids(ids) if q as usize == ids[p] => return,
                             _ => {}
                         }
-                        let xq = &sources[q as usize];
                         // Displacement from this image of x_p; the box test keeps each pair to
                         // the one image whose box holds it (half-widths are below L/2).
                         let dx: [Real; D] = std::array::from_fn(|k| center[k] - xq[k]);

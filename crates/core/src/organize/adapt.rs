@@ -192,8 +192,8 @@ where
     // candidate's (the mother's) metric or the other particle's, whichever is smaller (Eq. 26).
     let clearance = |x: &[Real; D], m: &M, half: &[Real; D], r2: Real| {
         let mut c = Real::INFINITY;
-        let mut visit = |q: u32| {
-            let dx: [Real; D] = std::array::from_fn(|k| x[k] - positions[q as usize][k]);
+        let mut visit = |q: u32, xq: &[Real; D]| {
+            let dx: [Real; D] = std::array::from_fn(|k| x[k] - xq[k]);
             let dx = Vector::<D>::from(domain.min_image(dx));
             c = c.min(m.to_reference(&dx).norm()).min(metrics[q as usize].to_reference(&dx).norm());
         };
@@ -253,7 +253,7 @@ where
         let m = &metrics[*p];
         let half: [Real; D] = [m.extent() * (1.0 + 1e-9); D];
         let mut close = false;
-        grid.for_each_candidate(x, &half, Real::INFINITY, |j| {
+        grid.for_each_candidate(x, &half, Real::INFINITY, |j, _| {
             let j = j as usize;
             if j < i && accepted[j] {
                 let dx = Vector::<D>::from(domain.min_image(std::array::from_fn(|k| x[k] - pts[j][k])));
