@@ -422,7 +422,15 @@ fn hostile(exe: &std::path::Path, dir: &std::path::Path, runs: usize, r: &mut Rn
             args.extend(["--max-memory".into(), ["64K", "1M", "32M", "1G"][r.random_range(0..4)].into()]);
         }
         let limit = (!mounted && on_full).then(|| r.random_range(100..60000).to_string());
-        let before_inputs = (std::fs::read(&points).unwrap_or_default(), std::fs::read(&tensors).unwrap_or_default());
+        // The run's own inputs: the points of derive and organize, the file given as --tensors.
+        let mut inputs: Vec<std::path::PathBuf> = Vec::new();
+        if args[0] != "burgers" {
+            inputs.push(points.clone());
+        }
+        if let Some(i) = args.iter().position(|a| a == "--tensors") {
+            inputs.push(std::path::PathBuf::from(&args[i + 1]));
+        }
+        let before_inputs: Vec<Vec<u8>> = inputs.iter().map(|p| std::fs::read(p).unwrap_or_default()).collect();
         let before_work = files(&work);
         let before_full = files(&full);
         let mut cmd = Command::new("timeout");
@@ -457,7 +465,7 @@ fn hostile(exe: &std::path::Path, dir: &std::path::Path, runs: usize, r: &mut Rn
                 h.examples.push(format!("exit: {label}"));
             }
         }
-        if (std::fs::read(&points).unwrap_or_default(), std::fs::read(&tensors).unwrap_or_default()) != before_inputs {
+        if inputs.iter().map(|p| std::fs::read(p).unwrap_or_default()).collect::<Vec<_>>() != before_inputs {
             h.inputs_changed += 1;
             h.examples.push(format!("input changed: {label}"));
             std::fs::write(&points, &ptext).unwrap();
@@ -488,7 +496,12 @@ fn hostile(exe: &std::path::Path, dir: &std::path::Path, runs: usize, r: &mut Rn
                 h.examples.push(format!("past the bound {b}: {label}"));
             }
         }
-        // Start the next run from a clean folder.
+        // Start the next run from a clean folder with the inputs as they were.
+        std::fs::write(&points, &ptext).unwrap();
+        std::fs::write(&tensors, &ttext).unwrap();
+        let _ = std::fs::remove_file(&link);
+        #[cfg(unix)]
+        let _ = std::os::unix::fs::symlink(&points, &link);
         for (p, _) in files(&full) {
             let _ = std::fs::remove_file(p);
         }

@@ -94,9 +94,14 @@ pub struct DeriveArgs {
     /// and 1 % of the largest estimate, is reported as suspect.
     #[arg(long, value_name = "F", default_value_t = 10.0)]
     pub suspect_factor: f64,
-    /// Add one column per operator with every particle's estimated error (`err_<op>`).
-    #[arg(long)]
+    /// Estimate every particle's error whatever the size (by default up to 200 000 particles,
+    /// where the estimate costs about as much as the derivatives; beyond, it costs 3–4 times),
+    /// and add one column per operator with it (`err_<op>`).
+    #[arg(long, conflicts_with = "no_estimates")]
     pub estimates: bool,
+    /// Skip the error estimates and the suspects.
+    #[arg(long)]
+    pub no_estimates: bool,
     /// JSON report: timings, supports, condition, estimated errors, suspects, warnings.
     #[arg(long, value_name = "R.json")]
     pub report: Option<PathBuf>,

@@ -135,6 +135,9 @@ struct Suspects {
     first: Vec<Located>,
 }
 
+/// Particles up to which `derive` estimates errors by default.
+pub const ESTIMATE_LIMIT: usize = 200_000;
+
 #[derive(Serialize)]
 struct Report {
     n: usize,
@@ -148,6 +151,7 @@ struct Report {
     worst_condition: Located,
     widened: usize,
     lowered: usize,
+    estimates: &'static str,
     estimated_error: Vec<OpEstimate>,
     suspect: Suspects,
     warnings: Vec<String>,
@@ -241,7 +245,10 @@ where
         }
         d
     };
-    dcpse.quality = Quality::Moments;
+    let estimate = a.estimates || (!a.no_estimates && n <= ESTIMATE_LIMIT);
+    if estimate {
+        dcpse.quality = Quality::Moments;
+    }
     dcpse.fallback = match (a.widen, a.min_order) {
         (false, _) => dcpse.fallback,
         (true, None) => SupportFallback::Widen { factor: 1.25, max_rounds: 30 },
@@ -306,7 +313,7 @@ where
                 widths(&t.iter().map(|m| m.extent()).collect::<Vec<_>>(), "the tensors' longest axis", &mut warnings)?;
             }
             let set = ParticleSet::new(pts.positions.clone(), t).map_err(|e| input::describe(&e, &pts))?;
-            build(&dcpse, &set, &ops, &pts, &u)?
+            build(&dcpse, &set, &ops, &pts, &u, estimate)?
         }
         None => {
             let metrics: Vec<Iso> = match (radius_rule, a.spacing) {
@@ -323,7 +330,7 @@ where
                     .map_err(|e| e.to_string())?,
             };
             let set = ParticleSet::new(pts.positions.clone(), metrics).map_err(|e| input::describe(&e, &pts))?;
-            build(&dcpse, &set, &ops, &pts, &u)?
+            build(&dcpse, &set, &ops, &pts, &u, estimate)?
         }
     };
     let Built { stencils, columns, estimates, t_neighbors: t_nb, t_stencil: t_st, t_apply, t_estimate: t_est } = built;
@@ -433,6 +440,11 @@ where
             worst_condition: locate(worst_p, worst_c),
             widened: diag.widened.len(),
             lowered: diag.lowered.len(),
+            estimates: match (estimate, a.no_estimates) {
+                (true, _) => "computed",
+                (false, true) => "skipped (--no-estimates)",
+                (false, false) => "skipped above 200000 particles (--estimates computes them)",
+            },
             estimated_error: est_report,
             suspect: Suspects {
                 count: suspects.len(),
@@ -465,6 +477,7 @@ fn build<const D: usize, M: LocalMetric<D>>(
     ops: &[Operator<D>],
     pts: &Points<D>,
     u: &[f64],
+    estimate: bool,
 ) -> Result<Built, String>
 where
     Const<D>: SpaceDim<D>,
@@ -480,7 +493,7 @@ where
     let columns = stencils.apply_all(u).map_err(d)?;
     let t_apply = t.elapsed().as_secs_f64();
     let t = Instant::now();
-    let estimates = estimate::leading_term(set, &stencils, u, None).map_err(d)?;
+    let estimates = if estimate { estimate::leading_term(set, &stencils, u, None).map_err(d)? } else { Vec::new() };
     let t_estimate = t.elapsed().as_secs_f64();
     Ok(Built { stencils, columns, estimates, t_neighbors, t_stencil, t_apply, t_estimate })
 }

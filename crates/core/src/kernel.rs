@@ -14,6 +14,12 @@ use crate::space::Real;
 pub trait Window: Copy + Send + Sync + Debug + 'static {
     /// The window at squared reference distance `r2 = |z|²`.
     fn weight(&self, r2: Real) -> Real;
+    /// `√φ(r2)`, the row weight of the moment system (METHOD §4.2); override where it has a
+    /// cheaper form than a square root of [`Window::weight`].
+    #[inline(always)]
+    fn sqrt_weight(&self, r2: Real) -> Real {
+        self.weight(r2).sqrt()
+    }
 }
 
 /// The Gaussian window `exp(−|z|²)` of DC-PSE (METHOD Eq. 7).
@@ -24,6 +30,10 @@ impl Window for Gaussian {
     #[inline(always)]
     fn weight(&self, r2: Real) -> Real {
         (-r2).exp()
+    }
+    #[inline(always)]
+    fn sqrt_weight(&self, r2: Real) -> Real {
+        (-0.5 * r2).exp()
     }
 }
 

@@ -665,6 +665,7 @@ impl<W: Window> DcPse<W> {
         let offsets = list.offsets();
         let indices = list.indices();
         let rc = self.kernel.cutoff();
+        let rc2 = rc * rc;
         let window = *self.kernel.window();
 
         // Outputs are allocated once and split into one disjoint slice per chunk of particles,
@@ -757,8 +758,8 @@ impl<W: Window> DcPse<W> {
                 let mut mono = vec![0.0; m_max];
                 let mut tau = vec![0.0; m_max];
                 let mut rdiag = vec![0.0; m_max];
-                let mut rhs = vec![0.0; m_max];
-                let mut cbuf = vec![0.0; m_max];
+                let mut rhs: Vec<Real> = Vec::new();
+                let mut cbuf: Vec<Real> = Vec::new();
                 let mut work = vec![0.0; m_max];
                 let mut y: Vec<Real> = Vec::new();
                 let mut res_mono: Vec<Real> = Vec::new();
@@ -777,6 +778,7 @@ impl<W: Window> DcPse<W> {
                     // reaches its cut-off r_c on the support's edge.
                     let radius = sup.radius[p];
                     let g_hat = metrics[p].frame() / radius;
+                    let g_iso = g_hat[(0, 0)];
                     let xp = targets[p];
                     zs.clear();
                     wq.clear();
@@ -792,15 +794,19 @@ impl<W: Window> DcPse<W> {
                             let (a, b) = (gp.min(q as usize), gp.max(q as usize));
                             return fail(p, Error::DuplicateParticles { first: a, second: b });
                         }
-                        let z: Vector<D> = g_hat * Vector::<D>::from(dx);
-                        wq.push(window.weight(rc * rc * z.norm_squared()).sqrt());
-                        zs.push(z.into());
+                        let z: [Real; D] = if M::ISOTROPIC {
+                            std::array::from_fn(|k| dx[k] * g_iso)
+                        } else {
+                            (g_hat * Vector::<D>::from(dx)).into()
+                        };
+                        let z2: Real = z.iter().map(|v| v * v).sum();
+                        wq.push(window.sqrt_weight(rc2 * z2));
+                        zs.push(z);
                         if check {
                             dxs.push(std::array::from_fn(|k| -dx[k]));
                         }
                     }
                     let mut cond_p: Real = 0.0;
-                    y.resize(nq, 0.0);
                     for (basis, members, compiled, res_basis, _, _) in &groups {
                         let m = basis.len();
                         if nq < m {
@@ -841,16 +847,24 @@ impl<W: Window> DcPse<W> {
                                 res_mono[i * mr..(i + 1) * mr].copy_from_slice(&one[..mr]);
                             }
                         }
-                        for (&op_i, cop) in members.iter().zip(compiled) {
+                        // Every operator of the group from one pass over the reflectors.
+                        let nr = members.len();
+                        rhs.resize(m * nr, 0.0);
+                        cbuf.resize(m * nr, 0.0);
+                        y.resize(nq * nr, 0.0);
+                        for (r, cop) in compiled.iter().enumerate() {
                             if M::ISOTROPIC {
-                                cop.rhs_iso(g_hat[(0, 0)], &mut rhs[..m]);
+                                cop.rhs_iso(g_iso, &mut rhs[r * m..(r + 1) * m]);
                             } else {
-                                cop.rhs_tensor(&g_hat, &mut rhs[..m]);
+                                cop.rhs_tensor(&g_hat, &mut rhs[r * m..(r + 1) * m]);
                             }
-                            qr::min_norm_solve(&bmat, nq, m, &tau, &rdiag, &rhs[..m], &mut cbuf, &mut y);
+                        }
+                        qr::min_norm_solve_many(&bmat, nq, m, &tau, &rdiag, &rhs, nr, &mut cbuf, &mut y);
+                        for (r, (&op_i, cop)) in members.iter().zip(compiled).enumerate() {
+                            let yr = &y[r * nq..(r + 1) * nq];
                             let wout = &mut out.weights[op_i][r0 - base..r1 - base];
                             let mut sum = 0.0;
-                            for ((w, &wi), &yi) in wout.iter_mut().zip(&wq).zip(&y) {
+                            for ((w, &wi), &yi) in wout.iter_mut().zip(&wq).zip(yr) {
                                 *w = wi * yi;
                                 sum += *w;
                             }

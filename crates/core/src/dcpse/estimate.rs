@@ -4,8 +4,8 @@
 //! about `x_p` leaves the leading error term
 //! `E_p = Σ_{|α| = K} (1/α!) ∂^α u(x_p) · M_{p,α}`, `M_{p,α} = Σ_q K_pq (x_q − x_p)^α`,
 //! with the moments from the stencil's own weights ([`Quality::Moments`]). [`leading_term`]
-//! estimates the `K`-th derivatives of the field by DC-PSE of order 2 on the same particles
-//! (supports by count, default kernel) and returns `E_p` per operator and particle. Measured on
+//! estimates the `K`-th derivatives of the field by DC-PSE of order [`DERIVATIVE_ORDER`] on the
+//! same particles (supports by count, default kernel) and returns `E_p` per operator and particle. Measured on
 //! random point clouds with random tensors (the `estimate` section of the `supports` example):
 //! with the exact derivatives, `E_p` is the true error to within 2 % at the 10th–90th percentile
 //! of the particles; the estimated derivatives add their own `O(h²)` relative error.
@@ -22,10 +22,15 @@ use crate::neighbors::PeriodicBox;
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim};
 
+/// The order of the DC-PSE estimates of the `K`-th derivatives (METHOD §9: order 1 or 2
+/// suffices; order 1 costs a third of order 2, whose basis is one degree higher, and the
+/// estimates keep their median ratio to the true error within 10 % on the test clouds).
+pub const DERIVATIVE_ORDER: usize = 1;
+
 /// The leading error term `E_p` (signed, in the operator's units) of every stencil of `stencils`
 /// (built on `set` with [`Quality::Moments`]) for the field `u`, one vector per operator. The
-/// `K`-th derivatives are estimated by DC-PSE of order 2; a particle whose moments are not
-/// available (a fallback lowered its order) gets `NaN`.
+/// `K`-th derivatives are estimated by DC-PSE of order [`DERIVATIVE_ORDER`]; a particle whose
+/// moments are not available (a fallback lowered its order) gets `NaN`.
 pub fn leading_term<const D: usize, M: LocalMetric<D>>(
     set: &ParticleSet<D, M>,
     stencils: &StencilSet,
@@ -49,7 +54,7 @@ where
     for &k in &degrees {
         let alphas = of_degree::<D>(k);
         let ops: Vec<Operator<D>> = alphas.iter().map(|a| Operator::derivative(*a)).collect();
-        let mut d = DcPse::new(2)?;
+        let mut d = DcPse::new(DERIVATIVE_ORDER)?;
         d.quality = Quality::ConditionOnly;
         let st = d.stencils(set, &ops, periodic)?;
         derivs.push((k, alphas, st.apply_all(u)?));

@@ -36,31 +36,41 @@ pub(crate) fn factorize(a: &mut [f64], n: usize, m: usize, tau: &mut [f64], rdia
     }
 }
 
-/// The minimum-norm solution `y` (length `n`) of `Bᵀ y = b` from the factorization: solves
-/// `Rᵀ c = b` into `c` (length `m`), then `y = Q [c; 0]`.
-pub(crate) fn min_norm_solve(
+/// The minimum-norm solutions `y_r` (each of length `n`, stored one after another in `y`) of
+/// `Bᵀ y_r = b_r` for `nr` right-hand sides `b_r` (each of length `m`, one after another in `b`)
+/// from one factorization: the triangular solves, then one pass over the Householder reflectors
+/// for all right-hand sides together (the operators of one degree share it).
+pub(crate) fn min_norm_solve_many(
     a: &[f64],
     n: usize,
     m: usize,
     tau: &[f64],
     rdiag: &[f64],
     b: &[f64],
+    nr: usize,
     c: &mut [f64],
     y: &mut [f64],
 ) {
-    for k in 0..m {
-        let col = &a[k * n..k * n + k];
-        let s: f64 = col.iter().zip(c.iter()).map(|(r, ci)| r * ci).sum();
-        c[k] = (b[k] - s) / rdiag[k];
+    debug_assert!(b.len() >= m * nr && c.len() >= m * nr && y.len() >= n * nr);
+    for r in 0..nr {
+        let (br, cr) = (&b[r * m..(r + 1) * m], &mut c[r * m..(r + 1) * m]);
+        for k in 0..m {
+            let col = &a[k * n..k * n + k];
+            let s: f64 = col.iter().zip(cr.iter()).map(|(ri, ci)| ri * ci).sum();
+            cr[k] = (br[k] - s) / rdiag[k];
+        }
+        let yr = &mut y[r * n..(r + 1) * n];
+        yr[..m].copy_from_slice(cr);
+        yr[m..].fill(0.0);
     }
-    y[..m].copy_from_slice(&c[..m]);
-    y[m..n].fill(0.0);
     for j in (0..m).rev() {
         let v = &a[j * n + j..(j + 1) * n];
-        let yj = &mut y[j..n];
-        let s = tau[j] * v.iter().zip(yj.iter()).map(|(vi, yi)| vi * yi).sum::<f64>();
-        for (yi, vi) in yj.iter_mut().zip(v.iter()) {
-            *yi -= s * vi;
+        for r in 0..nr {
+            let yj = &mut y[r * n + j..(r + 1) * n];
+            let s = tau[j] * v.iter().zip(yj.iter()).map(|(vi, yi)| vi * yi).sum::<f64>();
+            for (yi, vi) in yj.iter_mut().zip(v.iter()) {
+                *yi -= s * vi;
+            }
         }
     }
 }

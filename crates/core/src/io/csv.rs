@@ -37,16 +37,91 @@ impl Table {
 }
 
 /// Parses CSV: a header line, then one row of numbers per line; blank lines are skipped. Every
-/// value must be a finite number; column names must be unique and not empty.
+/// value must be a finite number; column names must be unique and not empty. Large files without
+/// quotes are split at line ends and their parts parsed in parallel (the same result).
 pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
-    let err =
-        |line: usize, column: usize, reason: String| Error::Parse { file: file.to_string(), line, column, reason };
+    use rayon::prelude::*;
     let data = data.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(data);
+    let parts = rayon::current_num_threads().max(1) * 4;
+    if data.len() < (1 << 22) || parts == 1 || data.contains(&b'"') {
+        return parse_sequential(data, file, 0, None);
+    }
+    // The header: the first line with content.
+    let mut pos = 0;
+    let mut header_end = 0;
+    let mut lines_before = 0;
+    while pos < data.len() {
+        let end = data[pos..].iter().position(|&b| b == b'\n').map_or(data.len(), |i| pos + i + 1);
+        lines_before += 1;
+        if !data[pos..end].iter().all(|b| b.is_ascii_whitespace()) {
+            header_end = end;
+            break;
+        }
+        pos = end;
+    }
+    let head = parse_sequential(&data[..header_end], file, 0, None)?;
+    // Split the rest into parts at line ends.
+    let body = &data[header_end..];
+    let mut cuts = vec![0];
+    for i in 1..parts {
+        let guess = (body.len() * i / parts).max(*cuts.last().unwrap());
+        let cut = body[guess..].iter().position(|&b| b == b'\n').map_or(body.len(), |j| guess + j + 1);
+        cuts.push(cut);
+    }
+    cuts.push(body.len());
+    cuts.dedup();
+    let newlines: Vec<usize> =
+        cuts.windows(2).map(|w| body[w[0]..w[1]].iter().filter(|&&b| b == b'\n').count()).collect();
+    let mut first_line = vec![lines_before; newlines.len()];
+    for i in 1..newlines.len() {
+        first_line[i] = first_line[i - 1] + newlines[i - 1];
+    }
+    let tables: Vec<Result<Table>> = cuts
+        .windows(2)
+        .zip(&first_line)
+        .collect::<Vec<_>>()
+        .into_par_iter()
+        .map(|(w, &fl)| parse_sequential(&body[w[0]..w[1]], file, fl, Some(&head.header)))
+        .collect();
+    let mut out = Table {
+        header: head.header.clone(),
+        columns: vec![Vec::with_capacity(body.len() / 32); head.header.len()],
+        lines: Vec::new(),
+    };
+    for t in tables {
+        let t = t?;
+        for (c, v) in out.columns.iter_mut().zip(t.columns) {
+            c.extend(v);
+        }
+        out.lines.extend(t.lines);
+    }
+    Ok(out)
+}
+
+/// Parses `data` (lines after `line_offset` lines of the file); with `header`, every line is a
+/// data row of that header.
+fn parse_sequential(data: &[u8], file: &str, line_offset: usize, header: Option<&[String]>) -> Result<Table> {
+    let err = |line: usize, column: usize, reason: String| Error::Parse {
+        file: file.to_string(),
+        line: line + line_offset,
+        column,
+        reason,
+    };
     let mut rd = ::csv::ReaderBuilder::new().has_headers(false).flexible(true).trim(::csv::Trim::All).from_reader(data);
     let mut rec = ::csv::ByteRecord::new();
-    let mut header: Option<Vec<String>> = None;
-    let mut columns: Vec<Vec<Real>> = Vec::new();
+    let mut header: Option<Vec<String>> = header.map(|h| h.to_vec());
+    let mut columns: Vec<Vec<Real>> = vec![Vec::new(); header.as_ref().map_or(0, |h| h.len())];
     let mut lines = Vec::new();
+    // Lines counted from the bytes (monotone record offsets), blank lines included.
+    let (mut seen, mut line_at) = (0usize, 1usize);
+    let mut line_of = |byte: usize| {
+        let byte = byte.min(data.len());
+        if byte > seen {
+            line_at += data[seen..byte].iter().filter(|&&b| b == b'\n').count();
+            seen = byte;
+        }
+        line_at
+    };
     loop {
         let more = rd.read_byte_record(&mut rec).map_err(|e| {
             let line = e.position().map_or(1, |p| p.line() as usize);
@@ -55,7 +130,13 @@ pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
         if !more {
             break;
         }
-        let line = rec.position().map_or(1, |p| p.line() as usize);
+        // A record after blank lines starts (in the reader's positions) at the first of them: its
+        // line is that of its first content byte.
+        let mut b = rec.position().map_or(0, |p| p.byte() as usize);
+        while b < data.len() && (data[b] == b'\n' || data[b] == b'\r') {
+            b += 1;
+        }
+        let line = line_of(b);
         if rec.iter().all(|f| f.is_empty()) {
             continue;
         }
@@ -94,7 +175,7 @@ pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
                     }
                     columns[j].push(v);
                 }
-                lines.push(line);
+                lines.push(line + line_offset);
             }
         }
     }
@@ -120,7 +201,8 @@ fn push_number(out: &mut Vec<u8>, buf: &mut ryu::Buffer, exp: &mut String, v: Re
         let s = buf.format_finite(v);
         // ryu writes integers as `1.0`; drop the `.0` (a shorter, equally exact form).
         let s = s.strip_suffix(".0").unwrap_or(s);
-        if s.len() > 6 {
+        // Only zero padding (`0.0000123`, `12300000`) can be shorter with an exponent.
+        if s.len() > 6 && (s.contains("0000") || s.starts_with("0.00") || s.starts_with("-0.00")) {
             // `{:e}` is the shortest round-trip mantissa with an exponent: `1e10`, `1.5e-7`.
             exp.clear();
             let _ = write!(exp, "{v:e}");
@@ -161,25 +243,35 @@ pub fn write_to<W: Write + ?Sized>(w: &mut W, header: &[String], columns: &[Vec<
         crate::error::check_len(&format!("column `{h}`"), n, c.len())?;
     }
     let io = |e: std::io::Error| Error::Io(format!("write failed: {e}"));
-    let mut out = Vec::with_capacity(1 << 16);
-    out.extend_from_slice(header.join(",").as_bytes());
-    out.push(b'\n');
-    let mut buf = ryu::Buffer::new();
-    let mut exp = String::new();
-    for i in 0..n {
-        for (j, c) in columns.iter().enumerate() {
-            if j > 0 {
-                out.push(b',');
-            }
-            push_number(&mut out, &mut buf, &mut exp, c[i]);
-        }
-        out.push(b'\n');
-        if out.len() >= 1 << 16 {
-            w.write_all(&out).map_err(io)?;
-            out.clear();
+    w.write_all(header.join(",").as_bytes()).map_err(io)?;
+    w.write_all(b"\n").map_err(io)?;
+    // Rows formatted in parallel chunks, written in order.
+    use rayon::prelude::*;
+    const ROWS: usize = 16384;
+    let chunks: Vec<usize> = (0..n.div_ceil(ROWS)).collect();
+    for batch in chunks.chunks(64) {
+        let parts: Vec<Vec<u8>> = batch
+            .par_iter()
+            .map(|&c| {
+                let mut out = Vec::with_capacity(ROWS * columns.len() * 20);
+                let mut buf = ryu::Buffer::new();
+                let mut exp = String::new();
+                for i in c * ROWS..((c + 1) * ROWS).min(n) {
+                    for (j, col) in columns.iter().enumerate() {
+                        if j > 0 {
+                            out.push(b',');
+                        }
+                        push_number(&mut out, &mut buf, &mut exp, col[i]);
+                    }
+                    out.push(b'\n');
+                }
+                out
+            })
+            .collect();
+        for part in parts {
+            w.write_all(&part).map_err(io)?;
         }
     }
-    w.write_all(&out).map_err(io)?;
     w.flush().map_err(io)
 }
 

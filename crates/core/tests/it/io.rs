@@ -40,3 +40,42 @@ fn vtp_round_trip_is_exact() {
     let (_, off) = d.array("offsets").unwrap();
     assert_eq!(off.last().copied(), Some(pts.len() as f64));
 }
+
+/// A file large enough to be parsed in parallel parts reads exactly as one part would, and an
+/// error deep inside it names its line.
+#[test]
+fn large_csv_parses_in_parts_with_the_right_lines() {
+    use aniso_particles::io::csv;
+    let mut text = String::from("\n\nx,y,u\n");
+    let n = 200_000;
+    for i in 0..n {
+        if i % 1000 == 7 {
+            text += "\n";
+        }
+        text += &format!("{},{},{}\n", i as f64 * 1e-3, (i as f64).sqrt(), (i as f64 * 0.1).sin() * 1e-200);
+    }
+    assert!(text.len() > 1 << 22, "the test needs the parallel path");
+    let t = csv::parse(&text, "big").unwrap();
+    assert_eq!(t.rows(), n);
+    for i in [0, 1, 999, 123_456, n - 1] {
+        assert_eq!(t.columns[0][i], i as f64 * 1e-3);
+        assert_eq!(t.columns[2][i], (i as f64 * 0.1).sin() * 1e-200);
+    }
+    // Line of row i: 3 header lines, one data line per row, a blank line before rows 7, 1007, ….
+    let line = |i: usize| 4 + i + (i + 993) / 1000;
+    for i in [0, 6, 7, 8, 150_000, n - 1] {
+        assert_eq!(t.line_of(i), line(i), "row {i}");
+    }
+    // Written back and read again: the same numbers, bit for bit.
+    let mut out = Vec::new();
+    csv::write_to(&mut out, &t.header, &t.columns).unwrap();
+    let back = csv::parse(std::str::from_utf8(&out).unwrap(), "back").unwrap();
+    assert_eq!(back.columns, t.columns);
+    // A bad value near the end: its line.
+    let bad_row = n - 10;
+    let mut lines: Vec<&str> = text.lines().collect();
+    let bad_line = line(bad_row);
+    lines[bad_line - 1] = "1,2,oops";
+    let e = csv::parse(&(lines.join("\n") + "\n"), "big").unwrap_err().to_string();
+    assert!(e.contains(&format!("line {bad_line}, column 3")), "{e}");
+}
