@@ -109,6 +109,7 @@ fn main() {
         gradient: &grad,
         hessian: None,
         domain: None,
+        smoothing: None,
     };
     let metrics = GradientAligned::new(res, 5.0).expect("monitor").resolution(&sample).expect("tensors");
     let set = ParticleSet::new(start.positions().to_vec(), metrics.clone()).expect("set");

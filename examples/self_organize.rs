@@ -1,7 +1,8 @@
 //! Self-organized particles for the paper's 2D ridge (§5.3, Figs. 6–7; METHOD §7.3):
 //! `u = exp(−50 (x − 0.5)²)` on `[0, 1]²`, `Dmin = 0.001`, `r* = 2`, order-2 operators, `Dmax`
 //! swept over `[0.014, 0.25]`, isotropic against anisotropic (gradient-aligned monitor, cap 5),
-//! and the Hessian-metric monitor (beyond the paper) on the same cases; L-BFGS with Armijo
+//! and the Hessian-metric monitor (beyond the paper) on the same cases, and the error-target
+//! monitor (METHOD §9) asked for relative max errors ε ∈ {3e-2 … 3e-4}; L-BFGS with Armijo
 //! backtracking. Prints particle count, max and RMS gradient error and time for
 //! each, and the particle ratio at equal max error; writes a CSV, an error-against-N plot and the
 //! distributions with their ellipses (PNG and SVG).
@@ -16,7 +17,9 @@ mod support;
 
 use aniso_particles::io::plot::{Series, loglog, particles_2d};
 use aniso_particles::optim::{Backtracking, Lbfgs};
-use paper::experiments::{MonitorKind, RidgeRun, count_at_error, organize_ridge};
+use paper::experiments::{
+    MonitorKind, RidgeRun, count_at_error, organize_ridge, organize_to_tolerance, ridge, ridge_start,
+};
 
 fn run(dmax: f64, cap: MonitorKind) -> RidgeRun {
     organize_ridge(dmax, cap, Lbfgs::new(Backtracking::default()), 7).unwrap_or_else(|e| {
@@ -58,7 +61,8 @@ fn main() {
         "N ratio",
         "N ratio@err"
     );
-    let mut csv = String::from("dmax,method,n,max_error,rms_error,seconds,outer,steps,short,termination\n");
+    let mut csv =
+        String::from("dmax_or_tolerance,method,n,max_error,rms_error,seconds,outer,steps,short,termination,rounds\n");
     let mut ratios = Vec::new();
     for (i, a) in iso.iter().zip(&aniso) {
         let at_err = count_at_error(&iso_pts, a.max_error).map(|n| n / a.n as f64);
@@ -85,7 +89,7 @@ fn main() {
         );
         for (m, r) in [("iso", i), ("aniso", a)] {
             csv += &format!(
-                "{},{m},{},{},{},{},{},{},{},{:?}\n",
+                "{},{m},{},{},{},{},{},{},{},{:?},\n",
                 r.dmax, r.n, r.max_error, r.rms_error, r.seconds, r.outer, r.steps, r.short, r.termination
             );
         }
@@ -112,10 +116,28 @@ fn main() {
             vs_aniso
         );
         csv += &format!(
-            "{},hessian,{},{},{},{},{},{},{},{:?}\n",
+            "{},hessian,{},{},{},{},{},{},{},{:?},\n",
             h.dmax, h.n, h.max_error, h.rms_error, h.seconds, h.outer, h.steps, h.short, h.termination
         );
     }
+    // An accuracy asked for instead of a spacing: the error-target monitor in rounds.
+    let tols: &[f64] = if quick { &[3e-2, 1e-2] } else { &[3e-2, 1e-2, 3e-3, 1e-3, 3e-4] };
+    let mut tol_runs = Vec::new();
+    for &eps in tols {
+        let start = ridge_start().expect("start");
+        match organize_to_tolerance(&start, ridge, eps, 0.25, 5.0, Lbfgs::new(Backtracking::default()), 7) {
+            Ok(t) => {
+                eprintln!("ε {eps}: N {} ({:.1} s, {} rounds)", t.run.n, t.run.seconds, t.rounds.len());
+                tol_runs.push(t);
+            }
+            Err(e) => eprintln!("ε = {eps}: {e}"),
+        }
+    }
+    println!(
+        "
+Error-target monitor (cap 5, Dmax 0.25), asked for the relative max gradient error ε:"
+    );
+    csv += &support::tolerance_table(&tol_runs, &iso_pts, &aniso_pts);
     ratios.sort_by(|a, b| a.total_cmp(b));
     if let Some(m) = ratios.get(ratios.len() / 2) {
         println!(
@@ -134,6 +156,11 @@ fn main() {
         Series {
             label: "anisotropic".into(),
             points: aniso.iter().map(|r| (r.n as f64, r.max_error)).collect(),
+            reference: false,
+        },
+        Series {
+            label: "error target (ε sweep)".into(),
+            points: tol_runs.iter().map(|t| (t.run.n as f64, t.run.max_error)).collect(),
             reference: false,
         },
         Series {

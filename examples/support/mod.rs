@@ -36,3 +36,53 @@ pub fn time<T>(reps: usize, mut f: impl FnMut() -> T) -> (f64, T) {
     }
     (paper::experiments::median(&mut ts).unwrap_or(0.0), last.expect("at least one run"))
 }
+
+/// Prints the table of a tolerance sweep (ε, N, true max error, its ratio to ε, the last
+/// estimate, rounds, time, and the particles the isotropic and gradient-aligned Dmax sweeps
+/// would need for the same error) and returns its CSV rows (`tolerance,…`).
+pub fn tolerance_table(
+    runs: &[paper::experiments::ToleranceRun<2>],
+    iso: &[(f64, usize)],
+    aniso: &[(f64, usize)],
+) -> String {
+    use paper::experiments::count_at_error;
+    println!(
+        "{:>8} | {:>7} {:>9} {:>7} {:>9} {:>6} {:>7} | {:>13} {:>15}",
+        "ε", "N", "max err", "err/ε", "estimate", "rounds", "time s", "iso N@err / N", "aniso N@err / N"
+    );
+    let mut csv = String::new();
+    for t in runs {
+        let r = &t.run;
+        let est = t.rounds.last().map_or(f64::NAN, |x| x.estimate);
+        let vs = |pts: &[(f64, usize)]| {
+            count_at_error(pts, r.max_error).map_or("-".into(), |n| format!("{:.2}", n / r.n as f64))
+        };
+        println!(
+            "{:>8.1e} | {:>7} {:>9.3e} {:>7.2} {:>9.3e} {:>6} {:>7.2} | {:>13} {:>15}",
+            t.tolerance,
+            r.n,
+            r.max_error,
+            r.max_error / t.tolerance,
+            est,
+            t.rounds.len(),
+            r.seconds,
+            vs(iso),
+            vs(aniso)
+        );
+        let rounds: Vec<String> = t.rounds.iter().map(|x| format!("{}:{:.3e}", x.n, x.estimate)).collect();
+        csv += &format!(
+            "{},tolerance,{},{},{},{},{},{},{},{:?},{}\n",
+            t.tolerance,
+            r.n,
+            r.max_error,
+            r.rms_error,
+            r.seconds,
+            r.outer,
+            r.steps,
+            r.short,
+            r.termination,
+            rounds.join(" ")
+        );
+    }
+    csv
+}

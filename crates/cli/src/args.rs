@@ -144,7 +144,8 @@ pub enum MinimizerArg {
     allow_negative_numbers = true,
     after_help = "\
 The monitors see the field divided by its range (max − min), or by --field-scale: the particle
-count does not depend on the field's units. The run stops with an error, before it inserts
+count does not depend on the field's units. With --tolerance EPS the run meets an accuracy
+instead (the report lists every round: error constant, N, estimated max error). The run stops with an error, before it inserts
 anything, when the monitor's demand (the particles its target spacing asks for) exceeds
 --max-particles (default: 4 times the demand plus twice the start count).
 
@@ -178,10 +179,15 @@ pub struct OrganizeArgs {
     /// The monitor.
     #[arg(long, value_enum, default_value_t = MonitorArg::Aniso)]
     pub monitor: MonitorArg,
+    /// Ask for an accuracy instead: the relative max error EPS (against max |∇u|) of the order-2
+    /// DC-PSE gradient on the organized particles. Rounds of organize → estimate → re-target
+    /// (METHOD §9) with the error-target monitor; --dmin and --dmax stay as bounds.
+    #[arg(long, value_name = "EPS", conflicts_with_all = ["monitor", "c", "field_scale"])]
+    pub tolerance: Option<f64>,
     /// The minimizer.
     #[arg(long, value_enum, default_value_t = MinimizerArg::Lbfgs)]
     pub minimizer: MinimizerArg,
-    /// Largest ratio of longest to shortest axis (≥ 1; aniso and hessian monitors; default 5).
+    /// Largest ratio of longest to shortest axis (≥ 1; aniso, hessian and --tolerance; default 5).
     #[arg(long, value_name = "CAP")]
     pub max_anisotropy: Option<f64>,
     /// The Hessian monitor's accuracy constant (lengths c/√|λ|; default Dmax).

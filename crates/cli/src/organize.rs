@@ -1,11 +1,13 @@
 //! `organize`: self-organized particles for a field (Algorithm 1).
 
 use aniso_particles::io::{csv, vtk};
-use aniso_particles::monitor::{GradientAligned, HessianMetric, Isotropic, Monitor, Resolution};
+use aniso_particles::monitor::{ErrorTarget, GradientAligned, HessianMetric, Isotropic, Monitor, Resolution};
 use aniso_particles::neighbors::local_spacing;
 use aniso_particles::observe::Progress;
 use aniso_particles::optim::{Backtracking, Bfgs, Lbfgs, Minimizer, NonlinearCg, SteepestDescent, StrongWolfe};
-use aniso_particles::organize::{OrganizeOptions, Organized, ParticleLimit, SelfOrganizer};
+use aniso_particles::organize::{
+    OrganizeOptions, Organized, ParticleLimit, Round, SelfOrganizer, ToleranceOptions, organize_to_tolerance,
+};
 use aniso_particles::prelude::*;
 use nalgebra::Const;
 use serde::Serialize;
@@ -215,6 +217,42 @@ struct Report {
     descent_steps: usize,
     short: usize,
     termination: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    tolerance: Option<Tolerance>,
+}
+
+/// The rounds of a `--tolerance` run.
+#[derive(Serialize)]
+struct Tolerance {
+    tolerance: f64,
+    met: bool,
+    estimate_max: f64,
+    rounds: Vec<RoundReport>,
+}
+
+#[derive(Serialize)]
+struct RoundReport {
+    constant: f64,
+    n: usize,
+    estimate_max: f64,
+    estimate_p99: f64,
+    termination: String,
+    outer: usize,
+    seconds: f64,
+}
+
+impl From<&Round> for RoundReport {
+    fn from(r: &Round) -> Self {
+        RoundReport {
+            constant: r.constant,
+            n: r.n,
+            estimate_max: r.estimate,
+            estimate_p99: r.estimate_p99,
+            termination: format!("{:?}", r.termination),
+            outer: r.outer,
+            seconds: r.seconds,
+        }
+    }
 }
 
 impl<const D: usize> Job<'_, D>
@@ -289,6 +327,20 @@ where
                 }
             };
         }
+        if let Some(eps) = a.tolerance {
+            if !(eps > 0.0 && eps < 1.0) {
+                return Err(format!("--tolerance must be in (0, 1), got {eps}"));
+            }
+            let mon = ErrorTarget::new(res, eps, 2, 1.0, cap).map_err(s)?;
+            return match a.minimizer {
+                MinimizerArg::Sd => {
+                    self.run_tolerance(mon, SteepestDescent::new(Backtracking::default()), opts, &start, pts)
+                }
+                MinimizerArg::Cg => self.run_tolerance(mon, NonlinearCg::new(StrongWolfe::for_cg()), opts, &start, pts),
+                MinimizerArg::Bfgs => self.run_tolerance(mon, Bfgs::new(StrongWolfe::default()), opts, &start, pts),
+                MinimizerArg::Lbfgs => self.run_tolerance(mon, Lbfgs::new(Backtracking::default()), opts, &start, pts),
+            };
+        }
         match a.monitor {
             MonitorArg::Iso => with_minimizer!(Isotropic { resolution: res }),
             MonitorArg::Aniso => with_minimizer!(GradientAligned::new(res, cap).map_err(s)?),
@@ -303,7 +355,7 @@ where
     }
 
     fn run<Mon: Monitor<D>, Min: Minimizer, M0: LocalMetric<D>>(
-        mut self,
+        self,
         monitor: Mon,
         minimizer: Min,
         opts: OrganizeOptions<D>,
@@ -316,18 +368,109 @@ where
             Some(p) => input::describe(&e, p),
             None => e.to_string(),
         };
+        let too_many = |e: Error| match e {
+            Error::TooManyParticles { .. } if a.max_particles.is_none() => {
+                format!(
+                    "{} (the cap is what the memory budget holds, at about {} per particle; --max-memory, --max-particles)",
+                    s(e),
+                    show(BYTES_PER_PARTICLE)
+                )
+            }
+            other => s(other),
+        };
         let mut so = SelfOrganizer::new(monitor, minimizer, opts);
         let r: Organized<D, Mon::Metric> = if a.progress {
             so.run(start, &self.field, &mut Progress::default())
         } else {
             so.run(start, &self.field, &mut ())
         }
-        .map_err(|e| match e {
+        .map_err(too_many)?;
+        self.finish(r, start.len(), field_scale, pts, None)
+    }
+
+    /// Rounds of organize → estimate → re-target to the tolerance of `et` (METHOD §9).
+    fn run_tolerance<Min: Minimizer + Clone, M0: LocalMetric<D>>(
+        self,
+        et: ErrorTarget,
+        minimizer: Min,
+        opts: OrganizeOptions<D>,
+        start: &ParticleSet<D, M0>,
+        pts: Option<&Points<D>>,
+    ) -> Result<(), String> {
+        let a = self.args;
+        let s = |e: Error| match pts {
+            Some(p) => input::describe(&e, p),
+            None => e.to_string(),
+        };
+        let too_many = |e: Error| match e {
             Error::TooManyParticles { .. } if a.max_particles.is_none() => {
-                format!("{} (the cap is what the memory budget holds, at about {} per particle; --max-memory, --max-particles)", s(e), show(BYTES_PER_PARTICLE))
+                format!(
+                    "{} (the cap is what the memory budget holds, at about {} per particle; --max-memory, --max-particles)",
+                    s(e),
+                    show(BYTES_PER_PARTICLE)
+                )
             }
             other => s(other),
-        })?;
+        };
+        let mut tol = ToleranceOptions::new(2).map_err(s)?;
+        tol.estimator = paper::experiments::scoring_operator().map_err(s)?;
+        let exact = self.exact;
+        // A field known everywhere (a built-in case) is sampled anew on every round's
+        // particles; data are carried by interpolation.
+        let refresh = |set: &mut ParticleSet<D, Tensor<D>>| match exact {
+            Some(f) => set.set_field(&self.field, set.positions().iter().map(|x| f(x).0).collect()),
+            None => Ok(()),
+        };
+        let tr = if a.progress {
+            organize_to_tolerance(start, &self.field, et, minimizer, opts, &tol, refresh, &mut Progress::default())
+        } else {
+            organize_to_tolerance(start, &self.field, et, minimizer, opts, &tol, refresh, &mut ())
+        }
+        .map_err(too_many)?;
+        if a.progress {
+            for (i, r) in tr.rounds.iter().enumerate() {
+                eprintln!(
+                    "round {}: c = {:.3e}, N = {}, estimated max error {:.3e} (p99 {:.3e}), {:?}, {:.2} s",
+                    i + 1,
+                    r.constant,
+                    r.n,
+                    r.estimate,
+                    r.estimate_p99,
+                    r.termination,
+                    r.seconds
+                );
+            }
+        }
+        let est = tr.rounds.last().map_or(f64::NAN, |r| r.estimate);
+        let tolerance = Tolerance {
+            tolerance: et.tolerance,
+            met: tr.met,
+            estimate_max: est,
+            rounds: tr.rounds.iter().map(RoundReport::from).collect(),
+        };
+        if !tr.met {
+            eprintln!(
+                "aniso-particles: warning: the tolerance {:.3e} was not met in {} rounds (estimated max error {est:.3e})",
+                et.tolerance,
+                tr.rounds.len()
+            );
+        }
+        self.finish(tr.organized, start.len(), 1.0, pts, Some(tolerance))
+    }
+
+    fn finish<M: LocalMetric<D>>(
+        mut self,
+        r: Organized<D, M>,
+        start_len: usize,
+        field_scale: f64,
+        pts: Option<&Points<D>>,
+        tolerance: Option<Tolerance>,
+    ) -> Result<(), String> {
+        let a = self.args;
+        let s = |e: Error| match pts {
+            Some(p) => input::describe(&e, p),
+            None => e.to_string(),
+        };
         let errors = match self.exact {
             Some(f) => Some(paper::experiments::gradient_error(&r.set, f, 2, 2.0, self.periodic.as_ref()).map_err(s)?),
             None => None,
@@ -357,7 +500,7 @@ where
             let report = Report {
                 n: r.set.len(),
                 dim: D,
-                start: start.len(),
+                start: start_len,
                 demand: r.demand,
                 max_particles: r.max_particles,
                 field_scale,
@@ -377,6 +520,7 @@ where
                 descent_steps: r.descent_steps,
                 short: r.short,
                 termination: format!("{:?}", r.termination),
+                tolerance,
             };
             let json = serde_json::to_string_pretty(&report).map_err(|e| e.to_string())? + "\n";
             self.outputs.write_file(path, |w| w.write_all(json.as_bytes()).map_err(|e| e.to_string()))?;

@@ -774,3 +774,34 @@ fn burgers_run_and_report() {
         assert!(run.stderr.contains(needle) && !run.stderr.contains("panicked"), "{bad:?}: {}", run.stderr);
     }
 }
+
+/// `organize --tolerance`: the delivered max gradient error (the case knows its gradient) is
+/// within [0.5 ε, 1.5 ε], the report lists the rounds, and flags that the error target does not
+/// use are refused.
+#[test]
+fn organize_to_a_tolerance() {
+    let d = folder("tol");
+    let r = d.join("r.json");
+    let run = tool(&["organize", "--case", "ridge2d", "--tolerance", "0.01", "--dmax", "0.25", "--report", s(&r)]);
+    assert_eq!(run.code, 0, "{}", run.stderr);
+    let j = json(&r);
+    let e = j["max_error"].as_f64().unwrap();
+    assert!((0.005..=0.015).contains(&e), "delivered {e}");
+    let t = &j["tolerance"];
+    assert_eq!(t["met"], true, "{j}");
+    let rounds = t["rounds"].as_array().unwrap();
+    assert!(!rounds.is_empty() && rounds.len() <= 6);
+    assert_eq!(rounds.last().unwrap()["n"].as_u64().unwrap(), j["n"].as_u64().unwrap());
+    for bad in [
+        vec!["--tolerance", "0.01", "--monitor", "iso"],
+        vec!["--tolerance", "0.01", "--c", "0.1"],
+        vec!["--tolerance", "0"],
+        vec!["--tolerance", "1.5"],
+        vec!["--tolerance", "nan"],
+    ] {
+        let mut args = vec!["organize", "--case", "ridge2d", "--dmax", "0.25"];
+        args.extend(bad.iter());
+        let r = tool(&args);
+        assert_eq!(r.code, 2, "{bad:?} accepted: {}", r.stdout);
+    }
+}

@@ -628,3 +628,104 @@ where
     let t = sample::random_tensors::<D>(pts.len(), h, 4.0, 2)?;
     Ok((iso, ParticleSet::new(pts, t)?))
 }
+
+/// The estimator of the tolerance runs: the operator [`gradient_error`] scores (the paper's
+/// radius rule, `r_c = 2` in each particle's target metric, widened where the support is short),
+/// order 2.
+pub fn scoring_operator() -> Result<DcPse> {
+    let mut d = DcPse::with_kernel(2, Kernel::gaussian(2.0)?)?;
+    d.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 20 };
+    Ok(d)
+}
+
+/// A self-organization to a tolerance and its rounds.
+#[derive(Clone, Debug)]
+pub struct ToleranceRun<const D: usize> {
+    /// The tolerance asked for.
+    pub tolerance: Real,
+    /// The final distribution, scored like every other run (`dmax` holds the bound used).
+    pub run: OrganizedRun<D>,
+    /// Every round: constant, N, estimate.
+    pub rounds: Vec<aniso_particles::organize::Round>,
+    /// Whether the estimate met the tolerance.
+    pub met: bool,
+}
+
+/// Self-organizes `start` in the unit box to the relative max gradient error `tolerance`
+/// ([`ErrorTarget`](aniso_particles::monitor::ErrorTarget) monitor, `Dmin = 0.001`, `Dmax =
+/// dmax`, `r* = 2`, anisotropy cap `cap`, rounds of [`organize_to_tolerance`]
+/// (aniso_particles::organize::organize_to_tolerance) with [`scoring_operator`] as the
+/// estimator). Every round's particles are re-sampled from `exact`, the error is then measured by
+/// [`gradient_error`].
+pub fn organize_to_tolerance<const D: usize, Min: aniso_particles::optim::Minimizer + Clone>(
+    start: &ParticleSet<D, Iso>,
+    exact: impl Fn(&[Real; D]) -> (Real, [Real; D]) + Copy,
+    tolerance: Real,
+    dmax: Real,
+    cap: Real,
+    minimizer: Min,
+    seed: u64,
+) -> Result<ToleranceRun<D>>
+where
+    Const<D>: SpaceDim<D>,
+{
+    use aniso_particles::monitor::{ErrorTarget, Resolution};
+    use aniso_particles::observe::Event;
+    use aniso_particles::organize::{OrganizeOptions, ToleranceOptions};
+    let domain = aniso_particles::neighbors::PeriodicBox::new([0.0; D], [1.0; D], [false; D])?;
+    let mut opts = OrganizeOptions::new(domain);
+    opts.seed = seed;
+    let res = Resolution::new(0.001, dmax, 2.0)?;
+    let monitor = ErrorTarget::new(res, tolerance, 2, 1.0, cap)?;
+    let mut tol = ToleranceOptions::new(2)?;
+    tol.estimator = scoring_operator()?;
+    let t0 = Instant::now();
+    let mut energy_history = Vec::new();
+    let mut obs = |e: &Event| {
+        if let Event::Outer(o) = e {
+            energy_history.push((t0.elapsed().as_secs_f64(), o.energy));
+        }
+        std::ops::ControlFlow::Continue(())
+    };
+    let refresh = |set: &mut ParticleSet<D, aniso_particles::metric::Tensor<D>>| {
+        let u: Vec<Real> = set.positions().iter().map(|x| exact(x).0).collect();
+        set.set_field("u", u)
+    };
+    let r = aniso_particles::organize::organize_to_tolerance(
+        start, "u", monitor, minimizer, opts, &tol, refresh, &mut obs,
+    )?;
+    let seconds = t0.elapsed().as_secs_f64();
+    let o = &r.organized;
+    let (max_error, rms_error) = gradient_error(&o.set, exact, 2, 2.0, None)?;
+    Ok(ToleranceRun {
+        tolerance,
+        run: OrganizedRun {
+            dmax,
+            n: o.set.len(),
+            max_error,
+            rms_error,
+            seconds,
+            termination: o.termination,
+            outer: r.rounds.iter().map(|x| x.outer).sum(),
+            steps: o.descent_steps,
+            short: o.short,
+            positions: o.set.positions().to_vec(),
+            tensors: o.set.metrics().iter().map(|m| m.smoothing_tensor()).collect(),
+            values: o.set.field("u")?.to_vec(),
+            energy_history,
+        },
+        rounds: r.rounds,
+        met: r.met,
+    })
+}
+
+/// A circular front on `[0, 1]²`: `u = tanh((|x − c| − 0.3) / 0.06)`, `c = (0.5, 0.5)`, and its
+/// gradient: the second tolerance case, with axes that turn along the front.
+pub fn front(x: &[Real; 2]) -> (Real, [Real; 2]) {
+    let (a, b) = (x[0] - 0.5, x[1] - 0.5);
+    let r = (a * a + b * b).sqrt().max(1e-300);
+    let w = 0.06;
+    let u = ((r - 0.3) / w).tanh();
+    let du = (1.0 - u * u) / w;
+    (u, [du * a / r, du * b / r])
+}

@@ -13,12 +13,17 @@
 //! - [`HessianMetric`]: axes and lengths `c/√|λ_j|` from the eigen-decomposition of the DC-PSE
 //!   Hessian (metric-based adaptation; beyond the paper, its 4th stated limitation), with the same
 //!   cap, clamp and neighbourhood correction.
+//! - [`ErrorTarget`]: an accuracy instead of a spacing (METHOD §9): axes and lengths at which
+//!   the leading error term of an order-`r` gradient meets a tolerance.
 //! - [`FnMonitor`]: any closure.
 //!
 //! The neighbourhood of `p` used by the monitors is `{q : |D̃_p⁻¹(x_p − x_q)| ≤ r*}` with `p`'s
 //! provisional (pre-correction) tensor `D̃_p`, `p` itself included.
 
 use nalgebra::Const;
+
+mod error_target;
+pub use error_target::{ErrorTarget, lattice_constant};
 
 use crate::error::{Error, Result, check_len};
 use crate::metric::{Iso, LocalMetric, Tensor};
@@ -39,6 +44,9 @@ pub struct FieldSample<'a, const D: usize> {
     pub hessian: Option<&'a [Matrix<D>]>,
     /// The domain (periodic axes use the minimum image).
     pub domain: Option<&'a PeriodicBox<D>>,
+    /// The particles' smoothing tensors (their current kernels), when the caller has them: a
+    /// monitor that estimates derivatives of its own shapes their supports with them.
+    pub smoothing: Option<&'a [Matrix<D>]>,
 }
 
 /// Turns a field into a target resolution per particle.
@@ -135,6 +143,9 @@ fn check_sample<const D: usize>(s: &FieldSample<'_, D>) -> Result<()> {
     let n = s.positions.len();
     check_len("field values", n, s.values.len())?;
     check_len("gradient", n, s.gradient.len())?;
+    if let Some(t) = s.smoothing {
+        check_len("smoothing tensors", n, t.len())?;
+    }
     if let Some(h) = s.hessian {
         check_len("hessian", n, h.len())?;
     }

@@ -333,12 +333,14 @@ where
 
         // 2. Target resolution on the old set.
         let t = Instant::now();
+        let smoothing: Vec<Matrix<D>> = start.metrics().iter().map(|m| m.smoothing_tensor()).collect();
         let sample = FieldSample {
             positions: start.positions(),
             values: u,
             gradient: &gradient,
             hessian: hessian.as_deref(),
             domain: periodic,
+            smoothing: Some(&smoothing),
         };
         let d_old = self.monitor.resolution(&sample)?;
         check_len("monitor output", start.len(), d_old.len())?;

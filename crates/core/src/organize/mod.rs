@@ -4,6 +4,8 @@
 pub mod adapt;
 pub mod driver;
 pub mod potential;
+pub mod tolerance;
 
 pub use driver::{OrganizeOptions, OrganizeTermination, Organized, ParticleLimit, SelfOrganizer, Timings};
 pub use potential::{Morse, PairEnergy};
+pub use tolerance::{Round, ToleranceOptions, ToleranceRun, organize_to_tolerance};

@@ -54,3 +54,10 @@ pub fn rel_max_error(approx: &[f64], exact: &[f64], rows: &[usize]) -> f64 {
     let scale = rows.iter().map(|&i| exact[i].abs()).fold(0.0, f64::max).max(1e-300);
     rows.iter().map(|&i| (approx[i] - exact[i]).abs()).fold(0.0, f64::max) / scale
 }
+
+/// `n` uniform random points in `[0, 1]^D` (seeded).
+pub fn random_points<const D: usize>(n: usize, seed: u64) -> Vec<[f64; D]> {
+    use rand::Rng;
+    let mut r = rng(seed);
+    (0..n).map(|_| std::array::from_fn(|_| r.random::<f64>())).collect()
+}

@@ -300,7 +300,8 @@ fn gradient_sign_flip_gives_the_same_tensor() {
     let grad: Vec<[f64; 2]> = (0..50).map(|i| [3.0 + 0.1 * i as f64, -1.0 - 0.05 * i as f64]).collect();
     let flipped: Vec<[f64; 2]> = grad.iter().map(|g| [-g[0], -g[1]]).collect();
     let vals = vec![1.0; pts.len()];
-    let s = FieldSample { positions: &pts, values: &vals, gradient: &grad, hessian: None, domain: None };
+    let s =
+        FieldSample { positions: &pts, values: &vals, gradient: &grad, hessian: None, domain: None, smoothing: None };
     let m = GradientAligned::new(res, 10.0).unwrap();
     let a = m.resolution(&s).unwrap();
     let b = m.resolution(&FieldSample { gradient: &flipped, ..s }).unwrap();

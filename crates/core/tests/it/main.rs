@@ -5,6 +5,7 @@ mod bad_input;
 mod common;
 mod determinism;
 mod energy;
+mod error_target;
 mod exactness;
 mod hard_cases;
 mod io;

@@ -82,6 +82,7 @@ fn minimizers_lower_the_particle_energy_monotonically() {
         gradient: &grad,
         hessian: None,
         domain: None,
+        smoothing: None,
     };
     let metrics = GradientAligned::new(res, 5.0).unwrap().resolution(&sample).unwrap();
     let set = ParticleSet::new(start.positions().to_vec(), metrics.clone()).unwrap();
@@ -167,7 +168,8 @@ fn monitors_on_known_fields() {
     // ∇u ∥ e_z: the 3D fall-back completes the frame.
     let grad: Vec<[f64; 3]> = vec![[0.0, 0.0, 10.0]; pts.len()];
     let vals = vec![0.0; pts.len()];
-    let s = FieldSample { positions: &pts, values: &vals, gradient: &grad, hessian: None, domain: None };
+    let s =
+        FieldSample { positions: &pts, values: &vals, gradient: &grad, hessian: None, domain: None, smoothing: None };
     let t = GradientAligned::new(res, 5.0).unwrap().resolution(&s).unwrap();
     let h1 = res.spacing(10.0);
     for m in &t {
@@ -240,7 +242,8 @@ fn corrected_vicinity_lies_between_the_paper_rule_and_pointwise() {
     let grad: Vec<[f64; 2]> =
         pts.iter().map(|p| [200.0 * (p[0] - 0.5) * (-50.0 * (p[0] - 0.5).powi(2)).exp(), 0.0]).collect();
     let vals = vec![0.0; pts.len()];
-    let s = FieldSample { positions: &pts, values: &vals, gradient: &grad, hessian: None, domain: None };
+    let s =
+        FieldSample { positions: &pts, values: &vals, gradient: &grad, hessian: None, domain: None, smoothing: None };
     let mut res = Resolution::new(0.005, 0.2, 2.0).unwrap();
     let paper = Isotropic { resolution: res }.resolution(&s).unwrap();
     res.vicinity = Vicinity::Corrected;
@@ -255,4 +258,27 @@ fn corrected_vicinity_lies_between_the_paper_rule_and_pointwise() {
     // The anisotropic monitor accepts the rule too.
     let t = GradientAligned::new(res, 5.0).unwrap().resolution(&s).unwrap();
     assert_eq!(t.len(), pts.len());
+}
+
+/// METHOD §9: asked for a relative max gradient error ε, the rounds deliver a true error within
+/// [0.5 ε, 1.5 ε] (measured against the exact gradient), the last round's estimate tracks the
+/// true error within 25 %, and a tolerance 3.3× tighter costs more particles but, with the
+/// ridge's one-dimensional variation, fewer than the isotropic law `N ∝ ε^{−D/r}` (≈ 3.3×).
+#[test]
+fn error_target_meets_the_tolerance_on_the_ridge() {
+    let mut n = Vec::new();
+    for eps in [1e-2, 3e-3] {
+        let r = paper::experiments::organize_to_tolerance(&ridge_start().unwrap(), ridge, eps, 0.25, 5.0, lbfgs(), 7)
+            .unwrap();
+        let e = r.run.max_error;
+        assert!(r.met, "ε = {eps}: not met, rounds {:?}", r.rounds);
+        assert!(r.rounds.len() <= 6);
+        assert!(e >= 0.5 * eps && e <= 1.5 * eps, "ε = {eps}: true max error {e:.3e}");
+        let est = r.rounds.last().unwrap().estimate;
+        assert!((est / e - 1.0).abs() < 0.25, "ε = {eps}: estimate {est:.3e}, true {e:.3e}");
+        check_properties(&r.run, 0.02, &format!("tolerance {eps}"));
+        n.push(r.run.n as f64);
+    }
+    let growth = n[1] / n[0];
+    assert!(growth > 1.2 && growth < 10.0f64 / 3.0, "N grew {growth:.2}× for a 3.3× tighter tolerance");
 }
