@@ -144,6 +144,23 @@ Error-target monitor (cap 5, Dmax 0.25), asked for the relative max gradient err
             "\nanisotropic particles need {m:.2}× fewer particles than isotropic ones for the same max gradient error (median over the sweep; paper: about 3.8× at the coarse end)"
         );
     }
+    println!(
+        "\nDistribution quality in the metric (γ = covering radius / min separation; 0.5 is the limit, a hexagonal lattice 0.58):"
+    );
+    let mut runs: Vec<(String, &RidgeRun)> = Vec::new();
+    for (m, v) in [("iso", &iso), ("aniso", &aniso), ("hessian", &hess)] {
+        for r in v.iter() {
+            runs.push((format!("{m} Dmax {}", r.dmax), r));
+        }
+    }
+    for t in &tol_runs {
+        runs.push((format!("tolerance {:.0e}", t.tolerance), &t.run));
+    }
+    let quality = support::quality_table(&runs);
+    let qpath = dir.join("quality.csv");
+    let qcsv = String::from("run,n,mesh_ratio,median_mesh_ratio,packing,nn_min,nn_median,nn_max,nn_cv,churn_last\n")
+        + &quality;
+    std::fs::write(&qpath, qcsv).unwrap_or_else(|e| eprintln!("cannot write {}: {e}", qpath.display()));
     let path = dir.join("self_organize.csv");
     std::fs::write(&path, csv).unwrap_or_else(|e| eprintln!("cannot write {}: {e}", path.display()));
     println!("wrote {}", path.display());

@@ -7,7 +7,7 @@
 //! an error-against-N plot and the distribution at ε = 3e-3.
 //!
 //! ```text
-//! cargo run --release --example tolerance             # about 3 minutes
+//! cargo run --release --example tolerance             # about 6 minutes
 //! cargo run --release --example tolerance -- --quick  # seconds  [--out DIR]
 //! ```
 
@@ -71,6 +71,17 @@ fn main() {
     println!("\nError-target monitor (cap 5, Dmax 0.25):");
     let pts = |v: &[paper::experiments::OrganizedRun<2>]| v.iter().map(|r| (r.max_error, r.n)).collect::<Vec<_>>();
     csv += &support::tolerance_table(&runs, &pts(&iso), &pts(&aniso));
+    println!("\nDistribution quality in the metric (γ = covering radius / min separation):");
+    let mut qruns: Vec<(String, &paper::experiments::OrganizedRun<2>)> = Vec::new();
+    for (m, v) in [("iso", &iso), ("aniso", &aniso)] {
+        for r in v.iter() {
+            qruns.push((format!("{m} Dmax {}", r.dmax), r));
+        }
+    }
+    for t in &runs {
+        qruns.push((format!("tolerance {:.0e}", t.tolerance), &t.run));
+    }
+    let _ = support::quality_table(&qruns);
     let path = dir.join("tolerance.csv");
     std::fs::write(&path, csv).unwrap_or_else(|e| eprintln!("cannot write {}: {e}", path.display()));
     println!("wrote {}", path.display());

@@ -86,3 +86,41 @@ pub fn tolerance_table(
     }
     csv
 }
+
+/// Prints the quality of distributions in their metric (METHOD §10: mesh ratio, packing density,
+/// neighbour counts) and the churn of their last outer iteration; returns CSV rows
+/// (`label,n,mesh_ratio,median_mesh_ratio,packing,nn_min,nn_median,nn_max,nn_cv,churn_last`).
+pub fn quality_table(runs: &[(String, &paper::experiments::OrganizedRun<2>)]) -> String {
+    println!(
+        "{:>22} | {:>7} {:>7} {:>9} {:>8} {:>13} {:>6} {:>11}",
+        "run", "N", "γ", "γ median", "packing", "neighbours", "cv", "churn last"
+    );
+    let mut csv = String::new();
+    for (label, r) in runs {
+        let q = &r.quality;
+        let churn = r.churn.last().copied().unwrap_or(0);
+        println!(
+            "{:>22} | {:>7} {:>7.3} {:>9.3} {:>8.3} {:>13} {:>6.3} {:>11}",
+            label,
+            r.n,
+            q.mesh_ratio,
+            q.median_mesh_ratio,
+            q.packing_density,
+            format!("{}/{}/{}", q.neighbors_min, q.neighbors_median, q.neighbors_max),
+            q.neighbors_cv,
+            churn
+        );
+        csv += &format!(
+            "{label},{},{},{},{},{},{},{},{},{churn}\n",
+            r.n,
+            q.mesh_ratio,
+            q.median_mesh_ratio,
+            q.packing_density,
+            q.neighbors_min,
+            q.neighbors_median,
+            q.neighbors_max,
+            q.neighbors_cv
+        );
+    }
+    csv
+}

@@ -282,6 +282,10 @@ pub struct OrganizedRun<const D: usize> {
     pub values: Vec<Real>,
     /// Per outer iteration: seconds since the start and the energy.
     pub energy_history: Vec<(Real, Real)>,
+    /// Insertions + removals per outer iteration (of the last round, for tolerance runs).
+    pub churn: Vec<usize>,
+    /// The distribution's quality in its metric (METHOD §10).
+    pub quality: aniso_particles::organize::DistributionQuality,
 }
 
 /// A ridge run.
@@ -379,7 +383,11 @@ where
         Const<D>: SpaceDim<D>,
     {
         let (max_error, rms_error) = gradient_error(&r.set, exact, 2, 2.0, None)?;
+        let domain = aniso_particles::neighbors::PeriodicBox::new([0.0; D], [1.0; D], [false; D])?;
+        let quality = aniso_particles::organize::distribution_quality(&r.set, &domain, 2.0, 1)?;
         Ok(OrganizedRun {
+            churn: r.history.iter().map(|h| h.inserted + h.removed).collect(),
+            quality,
             dmax,
             n: r.set.len(),
             max_error,
@@ -697,9 +705,12 @@ where
     let seconds = t0.elapsed().as_secs_f64();
     let o = &r.organized;
     let (max_error, rms_error) = gradient_error(&o.set, exact, 2, 2.0, None)?;
+    let quality = aniso_particles::organize::distribution_quality(&o.set, &domain, 2.0, 1)?;
     Ok(ToleranceRun {
         tolerance,
         run: OrganizedRun {
+            churn: o.history.iter().map(|h| h.inserted + h.removed).collect(),
+            quality,
             dmax,
             n: o.set.len(),
             max_error,

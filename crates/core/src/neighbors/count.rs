@@ -366,7 +366,9 @@ where
                         s *= f.clamp(1.25, 4.0);
                     }
                 };
-                let r2 = (radius * radius).to_bits();
+                // The k-th itself is inside whatever the rounding of √ and of the square: the
+                // squared reach gets a few ulps of room (also with tie margin 0).
+                let r2 = (radius * radius * (1.0 + 4.0 * Real::EPSILON)).to_bits();
                 let start = idx.len();
                 match &cells {
                     Some((_, ids, _, _)) => {

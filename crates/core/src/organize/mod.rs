@@ -4,8 +4,10 @@
 pub mod adapt;
 pub mod driver;
 pub mod potential;
+pub mod quality;
 pub mod tolerance;
 
 pub use driver::{OrganizeOptions, OrganizeTermination, Organized, ParticleLimit, SelfOrganizer, Timings};
 pub use potential::{Morse, PairEnergy};
+pub use quality::{DistributionQuality, distribution_quality};
 pub use tolerance::{Round, ToleranceOptions, ToleranceRun, organize_to_tolerance};

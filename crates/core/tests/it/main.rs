@@ -12,3 +12,4 @@ mod io;
 mod neighbors;
 mod optim;
 mod properties;
+mod quality;
