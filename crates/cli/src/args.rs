@@ -125,6 +125,15 @@ pub enum MonitorArg {
     Hessian,
 }
 
+/// Where a self-organization starts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum StartArg {
+    /// The start particles, coarsened where denser than the target.
+    Coarsened,
+    /// A fill in the target metric.
+    Fill,
+}
+
 /// A minimizer.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum MinimizerArg {
@@ -205,6 +214,10 @@ pub struct OrganizeArgs {
     /// Most outer iterations.
     #[arg(long, value_name = "K")]
     pub max_outer: Option<usize>,
+    /// Where the new set starts: the start particles coarsened to the target (the paper's), or a
+    /// fill of the box at unit spacing in the target metric (METHOD §10).
+    #[arg(long, value_enum, default_value_t = StartArg::Coarsened)]
+    pub start: StartArg,
     /// Output CSV.
     #[arg(long, value_name = "O.csv")]
     pub out: Option<PathBuf>,

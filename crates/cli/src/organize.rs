@@ -6,13 +6,14 @@ use aniso_particles::neighbors::local_spacing;
 use aniso_particles::observe::Progress;
 use aniso_particles::optim::{Backtracking, Bfgs, Lbfgs, Minimizer, NonlinearCg, SteepestDescent, StrongWolfe};
 use aniso_particles::organize::{
-    OrganizeOptions, Organized, ParticleLimit, Round, SelfOrganizer, ToleranceOptions, organize_to_tolerance,
+    FillOptions, OrganizeOptions, Organized, ParticleLimit, Round, SelfOrganizer, StartRule, ToleranceOptions,
+    organize_to_tolerance,
 };
 use aniso_particles::prelude::*;
 use nalgebra::Const;
 use serde::Serialize;
 
-use crate::args::{Case, MinimizerArg, MonitorArg, OrganizeArgs};
+use crate::args::{Case, MinimizerArg, MonitorArg, OrganizeArgs, StartArg};
 use crate::budget::{Budget, show};
 use crate::input::{self, AXES, Points};
 use crate::output::Outputs;
@@ -283,6 +284,9 @@ where
         let pb = PeriodicBox::new(domain.0, domain.1, [a.periodic; D]).map_err(s)?;
         let mut opts = OrganizeOptions::new(pb);
         opts.seed = a.seed;
+        if a.start == StartArg::Fill {
+            opts.start = StartRule::Fill(FillOptions { seed: a.seed, ..FillOptions::default() });
+        }
         if let Some(k) = a.max_outer {
             if k == 0 {
                 return Err("--max-outer must be at least 1".into());

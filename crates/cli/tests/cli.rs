@@ -805,3 +805,21 @@ fn organize_to_a_tolerance() {
         assert_eq!(r.code, 2, "{bad:?} accepted: {}", r.stdout);
     }
 }
+
+/// `organize --start fill`: a fill in the target metric reaches the particle count of the
+/// coarsened start within 10 % (the same target, polished the same way) and the same error
+/// within 25 %.
+#[test]
+fn organize_from_a_fill() {
+    let d = folder("fill");
+    let mut out = Vec::new();
+    for start in ["coarsened", "fill"] {
+        let r = d.join(format!("{start}.json"));
+        let run = tool(&["organize", "--case", "ridge2d", "--dmax", "0.08", "--start", start, "--report", s(&r)]);
+        assert_eq!(run.code, 0, "{}", run.stderr);
+        let j = json(&r);
+        out.push((j["n"].as_f64().unwrap(), j["max_error"].as_f64().unwrap()));
+    }
+    assert!((out[1].0 / out[0].0 - 1.0).abs() < 0.1, "{out:?}");
+    assert!((out[1].1 / out[0].1 - 1.0).abs() < 0.25, "{out:?}");
+}

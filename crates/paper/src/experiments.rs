@@ -357,12 +357,30 @@ pub fn organize_field<const D: usize, Min: aniso_particles::optim::Minimizer>(
 where
     Const<D>: SpaceDim<D>,
 {
+    organize_field_from(aniso_particles::organize::StartRule::Coarsened, start, exact, dmax, monitor, minimizer, seed)
+}
+
+/// [`organize_field`] with the new set started by `rule` (the coarsened old set, or a fill in
+/// the target metric).
+pub fn organize_field_from<const D: usize, Min: aniso_particles::optim::Minimizer>(
+    rule: aniso_particles::organize::StartRule,
+    start: &ParticleSet<D, Iso>,
+    exact: impl Fn(&[Real; D]) -> (Real, [Real; D]) + Copy,
+    dmax: Real,
+    monitor: MonitorKind,
+    minimizer: Min,
+    seed: u64,
+) -> Result<OrganizedRun<D>>
+where
+    Const<D>: SpaceDim<D>,
+{
     use aniso_particles::monitor::{GradientAligned, HessianMetric, Isotropic, Resolution};
     use aniso_particles::observe::Event;
     use aniso_particles::organize::{OrganizeOptions, SelfOrganizer};
     let domain = aniso_particles::neighbors::PeriodicBox::new([0.0; D], [1.0; D], [false; D])?;
     let mut opts = OrganizeOptions::new(domain);
     opts.seed = seed;
+    opts.start = rule;
     let res = Resolution::new(0.001, dmax, 2.0)?;
     let t0 = Instant::now();
     let mut energy_history = Vec::new();

@@ -78,6 +78,20 @@ pub struct OrganizeOptions<const D: usize> {
     pub skin: Real,
     /// Largest move of a particle per step, as a fraction of its shortest axis.
     pub max_move: Real,
+    /// Where the new set starts.
+    pub start: StartRule,
+}
+
+/// Where the new set of a self-organization starts (METHOD §6.5, §10).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub enum StartRule {
+    /// The old set, coarsened where it is denser than the target (the paper's: it then grows by
+    /// insertion, one outer iteration at a time).
+    #[default]
+    Coarsened,
+    /// A fill of the box at about unit spacing in the target metric ([`metric_fill`](super::fill::metric_fill)),
+    /// so that the outer iterations only polish.
+    Fill(super::fill::FillOptions),
 }
 
 impl<const D: usize> OrganizeOptions<D> {
@@ -99,6 +113,7 @@ impl<const D: usize> OrganizeOptions<D> {
             seed: 1,
             skin: 0.3,
             max_move: 0.3,
+            start: StartRule::Coarsened,
         }
     }
 }
@@ -368,14 +383,21 @@ where
         // 3. The new set starts as the old one, coarsened where it is denser than the target
         // (no pair closer than 0.9 target spacings), so that the final count does not depend on
         // how dense the start set was (METHOD §6.5).
+        // (Or a fill of the box in the target metric, METHOD §10.)
         let t = Instant::now();
-        let mut pos: Vec<[Real; D]> = old_pos.to_vec();
-        let mut met: Vec<Mon::Metric> = d_old.clone();
-        for round in 0..20u64 {
-            if remove_close(&mut pos, &mut met, o.r_star, 0.9, periodic, o.seed, u64::MAX - round)? == 0 {
-                break;
+        let (mut pos, mut met): (Vec<[Real; D]>, Vec<Mon::Metric>) = match o.start {
+            StartRule::Coarsened => {
+                let mut pos = old_pos.to_vec();
+                let mut met = d_old.clone();
+                for round in 0..20u64 {
+                    if remove_close(&mut pos, &mut met, o.r_star, 0.9, periodic, o.seed, u64::MAX - round)? == 0 {
+                        break;
+                    }
+                }
+                (pos, met)
             }
-        }
+            StartRule::Fill(f) => super::fill::metric_fill(domain, old_pos, &d_old, &f, max_particles)?,
+        };
         timings.adapt += t.elapsed().as_secs_f64();
         let morse = Morse::new(o.r_star)?;
         let mut history: Vec<OuterInfo> = Vec::new();

@@ -3,11 +3,13 @@
 
 pub mod adapt;
 pub mod driver;
+pub mod fill;
 pub mod potential;
 pub mod quality;
 pub mod tolerance;
 
-pub use driver::{OrganizeOptions, OrganizeTermination, Organized, ParticleLimit, SelfOrganizer, Timings};
+pub use driver::{OrganizeOptions, OrganizeTermination, Organized, ParticleLimit, SelfOrganizer, StartRule, Timings};
+pub use fill::{FillOptions, metric_fill};
 pub use potential::{Morse, PairEnergy};
 pub use quality::{DistributionQuality, distribution_quality};
 pub use tolerance::{Round, ToleranceOptions, ToleranceRun, organize_to_tolerance};

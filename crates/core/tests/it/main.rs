@@ -7,6 +7,7 @@ mod determinism;
 mod energy;
 mod error_target;
 mod exactness;
+mod fill;
 mod hard_cases;
 mod io;
 mod neighbors;

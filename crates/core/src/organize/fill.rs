@@ -1,0 +1,231 @@
+//! A fill in the metric (METHOD §10): particles placed at about unit spacing in a target tensor
+//! field at once, so that self-organization only polishes.
+//!
+//! An advancing front after Slak & Kosec's variable-density node generation, with distances
+//! measured in the metric: a particle `p` taken from the front (first in, first out) proposes
+//! candidates `x_p + T_p u_i` on the unit sphere of its own metric (`n` directions, evenly spaced
+//! with a seeded random phase in 2D, a Fibonacci sphere under a seeded random rotation in 3D); a
+//! candidate `c` inside the box is accepted when every accepted `q` has
+//! `min(|T(c)⁻¹(c − x_q)|, |T_q⁻¹(c − x_q)|) ≥ ζ` (both metrics), and joins the front. The target
+//! `T(x)` at a candidate is the Gaussian-weighted mean of the metrics `T⁻ᵀT⁻¹` of the nearest
+//! particles of the set the targets were computed on (SPD by construction). Accepted particles
+//! sit in a kd-tree rebuilt every [`REBUILD`] insertions plus a list of the most recent ones; the
+//! neighbours tested are those within `ζ · 2 · extent(c)` (the targets of a monitor vary
+//! smoothly: a neighbour's ellipse is assumed at most twice as far-reaching as the candidate's).
+//! Deterministic for a seed, whatever the thread count (the front is sequential).
+
+use nalgebra::Const;
+
+use crate::error::{Error, Result};
+use crate::metric::LocalMetric;
+use crate::neighbors::{KdTree, NeighborSearch, PeriodicBox};
+use crate::space::{Matrix, Real, SpaceDim, Vector};
+
+/// Insertions between rebuilds of the fill's kd-tree.
+pub const REBUILD: usize = 512;
+
+/// Parameters of [`metric_fill`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FillOptions {
+    /// The acceptance distance `ζ` in the metric (candidates sit at distance 1 from their parent).
+    pub zeta: Real,
+    /// Candidates per front particle (`None`: 12 in 2D, 40 in 3D).
+    pub candidates: Option<usize>,
+    /// Seed of the directions.
+    pub seed: u64,
+}
+
+impl Default for FillOptions {
+    fn default() -> Self {
+        FillOptions { zeta: 0.85, candidates: None, seed: 1 }
+    }
+}
+
+/// The target metric at any point: the Gaussian-weighted mean (in the metric of the nearest
+/// source) of the metrics of the `k` nearest sources.
+struct MetricField<'a, const D: usize, M> {
+    tree: KdTree<D>,
+    sources: &'a [[Real; D]],
+    metrics: &'a [M],
+    periodic: Option<&'a PeriodicBox<D>>,
+}
+
+impl<const D: usize, M: LocalMetric<D>> MetricField<'_, D, M>
+where
+    Const<D>: SpaceDim<D>,
+{
+    fn at(&self, x: &[Real; D]) -> Result<M> {
+        let near = self.tree.nearest(x, if D == 2 { 8 } else { 16 });
+        let Some(&(_, first)) = near.first() else {
+            return Err(Error::param("targets", "no particle to take the metric from"));
+        };
+        let reference = self.metrics[first as usize];
+        let mut acc = Matrix::<D>::zeros();
+        let mut wsum = 0.0;
+        for (_, q) in near {
+            let q = q as usize;
+            let mut dx: [Real; D] = std::array::from_fn(|k| x[k] - self.sources[q][k]);
+            if let Some(b) = self.periodic {
+                dx = b.min_image(dx);
+            }
+            let w = (-reference.to_reference(&Vector::<D>::from(dx)).norm_squared()).exp();
+            acc += self.metrics[q].metric() * w;
+            wsum += w;
+        }
+        if wsum > 0.0 { M::from_metric(&(acc / wsum)) } else { Ok(reference) }
+    }
+}
+
+/// Unit directions of the candidates.
+fn directions<const D: usize>(n: usize, rng: &mut crate::sample::SeededRng) -> Vec<Vector<D>>
+where
+    Const<D>: SpaceDim<D>,
+{
+    use rand::Rng;
+    if D == 2 {
+        let phase: Real = rng.random::<Real>() * std::f64::consts::TAU;
+        (0..n)
+            .map(|i| {
+                let a = phase + std::f64::consts::TAU * i as Real / n as Real;
+                Vector::<D>::from_fn(|k, _| if k == 0 { a.cos() } else { a.sin() })
+            })
+            .collect()
+    } else {
+        let rot = crate::sample::random_rotation::<D>(rng);
+        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+        (0..n)
+            .map(|i| {
+                let z = 1.0 - 2.0 * (i as Real + 0.5) / n as Real;
+                let r = (1.0 - z * z).sqrt();
+                let a = golden * i as Real;
+                let v = Vector::<D>::from_fn(|k, _| match k {
+                    0 => r * a.cos(),
+                    1 => r * a.sin(),
+                    _ => z,
+                });
+                rot * v
+            })
+            .collect()
+    }
+}
+
+/// Fills `domain` with particles at about unit spacing in the target metric given at `sources`
+/// by `metrics` (see the module docs), starting from the source nearest the box centre; at most
+/// `max_particles` (more is [`Error::TooManyParticles`]).
+pub fn metric_fill<const D: usize, M: LocalMetric<D>>(
+    domain: &PeriodicBox<D>,
+    sources: &[[Real; D]],
+    metrics: &[M],
+    options: &FillOptions,
+    max_particles: usize,
+) -> Result<(Vec<[Real; D]>, Vec<M>)>
+where
+    Const<D>: SpaceDim<D>,
+{
+    crate::error::check_len("target metrics (one per source)", sources.len(), metrics.len())?;
+    if sources.is_empty() {
+        return Err(Error::param("sources", "no particle to take the metric from"));
+    }
+    if !(options.zeta > 0.0 && options.zeta < 1.0) {
+        return Err(Error::param("zeta", format!("must be in (0, 1), got {}", options.zeta)));
+    }
+    let n_dir = options.candidates.unwrap_or(if D == 2 { 12 } else { 40 });
+    if n_dir < D + 1 {
+        return Err(Error::param("candidates", format!("need at least {} directions, got {n_dir}", D + 1)));
+    }
+    let periodic_axes = domain.periodic();
+    let periodic = periodic_axes.iter().any(|&p| p).then_some(domain);
+    let field = MetricField { tree: KdTree::build(sources)?, sources, metrics, periodic };
+    let (lo, hi) = (domain.lo(), domain.hi());
+    let len: [Real; D] = std::array::from_fn(|k| hi[k] - lo[k]);
+    let centre: [Real; D] = std::array::from_fn(|k| 0.5 * (lo[k] + hi[k]));
+    let seed_pos = {
+        let near = field.tree.nearest(&centre, 1);
+        sources[near[0].1 as usize]
+    };
+    let mut rng = crate::sample::rng(options.seed);
+    let mut pos: Vec<[Real; D]> = vec![seed_pos];
+    let mut met: Vec<M> = vec![field.at(&seed_pos)?];
+    let mut tree = KdTree::build(&pos)?;
+    let mut indexed = pos.len();
+    let zeta2 = options.zeta * options.zeta;
+    let inside = |x: &mut [Real; D]| -> bool {
+        for k in 0..D {
+            if periodic_axes[k] {
+                x[k] = lo[k] + (x[k] - lo[k]).rem_euclid(len[k]);
+            } else if x[k] < lo[k] || x[k] > hi[k] {
+                return false;
+            }
+        }
+        true
+    };
+    let mut front = 0usize;
+    let mut near: Vec<u32> = Vec::new();
+    while front < pos.len() {
+        let p = front;
+        front += 1;
+        let (xp, tp) = (pos[p], met[p].smoothing_tensor());
+        for u in directions::<D>(n_dir, &mut rng) {
+            let step = tp * u;
+            let mut c: [Real; D] = std::array::from_fn(|k| xp[k] + step[k]);
+            if !inside(&mut c) {
+                continue;
+            }
+            let mc = field.at(&c)?;
+            let reach = 2.0 * options.zeta * mc.extent();
+            // Neighbours within reach: the indexed ones (with periodic images of c near faces)
+            // and the recent ones.
+            near.clear();
+            let mut images: Vec<[Real; D]> = vec![c];
+            for k in 0..D {
+                if periodic_axes[k] {
+                    let mut extra = Vec::new();
+                    for im in &images {
+                        if im[k] - lo[k] < reach {
+                            let mut s = *im;
+                            s[k] += len[k];
+                            extra.push(s);
+                        }
+                        if hi[k] - im[k] < reach {
+                            let mut s = *im;
+                            s[k] -= len[k];
+                            extra.push(s);
+                        }
+                    }
+                    images.extend(extra);
+                }
+            }
+            for im in &images {
+                tree.for_each_within(im, reach * reach, |q, _| near.push(q));
+            }
+            near.extend((indexed..pos.len()).map(|q| q as u32));
+            let ok = near.iter().all(|&q| {
+                let q = q as usize;
+                let mut dx: [Real; D] = std::array::from_fn(|k| c[k] - pos[q][k]);
+                if let Some(b) = periodic {
+                    dx = b.min_image(dx);
+                }
+                let v = Vector::<D>::from(dx);
+                mc.to_reference(&v).norm_squared() >= zeta2 && met[q].to_reference(&v).norm_squared() >= zeta2
+            });
+            if !ok {
+                continue;
+            }
+            if pos.len() >= max_particles {
+                return Err(Error::TooManyParticles {
+                    what: "the metric fill".into(),
+                    requested: pos.len() + 1,
+                    limit: max_particles,
+                    why: "the bound of the run".into(),
+                });
+            }
+            pos.push(c);
+            met.push(mc);
+            if pos.len() - indexed >= REBUILD {
+                tree = KdTree::build(&pos)?;
+                indexed = pos.len();
+            }
+        }
+    }
+    Ok((pos, met))
+}
