@@ -17,8 +17,10 @@ mod support;
 
 use aniso_particles::io::plot::{Series, loglog, particles_2d};
 use aniso_particles::optim::{Backtracking, Lbfgs};
+use aniso_particles::organize::{FillOptions, StartRule};
 use paper::experiments::{
-    MonitorKind, RidgeRun, count_at_error, organize_ridge, organize_to_tolerance, ridge, ridge_start,
+    MonitorKind, RidgeRun, count_at_error, organize_field_from, organize_ridge, organize_to_tolerance, ridge,
+    ridge_start,
 };
 
 fn run(dmax: f64, cap: MonitorKind) -> RidgeRun {
@@ -143,6 +145,44 @@ Error-target monitor (cap 5, Dmax 0.25), asked for the relative max gradient err
         println!(
             "\nanisotropic particles need {m:.2}× fewer particles than isotropic ones for the same max gradient error (median over the sweep; paper: about 3.8× at the coarse end)"
         );
+    }
+    // The start: the coarsened lattice against a fill in the target metric (METHOD §10).
+    println!("\nStart from the coarsened lattice or from a fill in the target metric:");
+    println!("{:>22} | {:>7} {:>9} {:>7} {:>6} {:>16} {:>7}", "run", "N", "max err", "time s", "outer", "stop", "γ");
+    let fill_cases: &[(f64, MonitorKind)] = if quick {
+        &[(0.08, MonitorKind::Aniso(5.0))]
+    } else {
+        &[
+            (0.08, MonitorKind::Iso),
+            (0.08, MonitorKind::Aniso(5.0)),
+            (0.025, MonitorKind::Aniso(5.0)),
+            (0.014, MonitorKind::Iso),
+        ]
+    };
+    for &(d, m) in fill_cases {
+        for (name, rule) in [("lattice", StartRule::Coarsened), ("fill", StartRule::Fill(FillOptions::default()))] {
+            match organize_field_from(
+                rule,
+                &ridge_start().expect("start"),
+                ridge,
+                d,
+                m,
+                Lbfgs::new(Backtracking::default()),
+                7,
+            ) {
+                Ok(r) => println!(
+                    "{:>22} | {:>7} {:>9.3e} {:>7.2} {:>6} {:>16} {:>7.3}",
+                    format!("{} {d} {name}", if m == MonitorKind::Iso { "iso" } else { "aniso" }),
+                    r.n,
+                    r.max_error,
+                    r.seconds,
+                    r.outer,
+                    format!("{:?}", r.termination),
+                    r.quality.mesh_ratio
+                ),
+                Err(e) => eprintln!("Dmax {d} {name}: {e}"),
+            }
+        }
     }
     println!(
         "\nDistribution quality in the metric (γ = covering radius / min separation; 0.5 is the limit, a hexagonal lattice 0.58):"
