@@ -267,6 +267,10 @@ pub struct BurgersArgs {
     /// The monitor.
     #[arg(long, value_enum, default_value_t = MonitorArg::Aniso)]
     pub monitor: MonitorArg,
+    /// Organize to the relative max gradient error EPS instead (the error-target monitor, at the
+    /// start and at every re-organization; METHOD §9); --dmin and --dmax stay as bounds.
+    #[arg(long, value_name = "EPS", conflicts_with_all = ["monitor", "c"])]
+    pub tolerance: Option<f64>,
     /// End time (default 0.126/Re).
     #[arg(long)]
     pub t_end: Option<f64>,

@@ -67,6 +67,7 @@ pub fn run(a: &BurgersArgs, budget: &Budget) -> Result<(), String> {
         MonitorArg::Hessian => MonitorKind::Hessian { c: a.c.unwrap_or(a.dmax), cap },
     };
     let mut case = BurgersCase::paper(monitor);
+    case.tolerance = a.tolerance;
     if !(a.re >= 0.0 && a.re.is_finite()) {
         return Err(format!("--re must be a non-negative number, got {}", a.re));
     }

@@ -804,6 +804,12 @@ fn organize_to_a_tolerance() {
         let r = tool(&args);
         assert_eq!(r.code, 2, "{bad:?} accepted: {}", r.stdout);
     }
+    for bad in [vec!["--tolerance", "0.01", "--monitor", "iso"], vec!["--tolerance", "-1"]] {
+        let mut args = vec!["burgers", "--reference-n", "16", "--t-end", "1e-5"];
+        args.extend(bad.iter());
+        let r = tool(&args);
+        assert_eq!(r.code, 2, "burgers {bad:?} accepted: {}", r.stdout);
+    }
 }
 
 /// `organize --start fill`: a fill in the target metric reaches the particle count of the

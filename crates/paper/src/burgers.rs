@@ -69,6 +69,10 @@ pub struct BurgersCase {
     pub seed: u64,
     /// The particle bound of every self-organization (the library's default).
     pub max_particles: aniso_particles::organize::ParticleLimit,
+    /// Organize to this relative max gradient error instead (the error-target monitor, METHOD
+    /// §9, with the anisotropy cap of `monitor`, 5 for the isotropic one), at the start and at
+    /// every re-organization; `None` (the default): the monitor's own resolution.
+    pub tolerance: Option<Real>,
 }
 
 impl BurgersCase {
@@ -89,6 +93,7 @@ impl BurgersCase {
             interpolation_order: 4,
             seed: 1,
             max_particles: aniso_particles::organize::ParticleLimit::default(),
+            tolerance: None,
         }
     }
 
@@ -124,6 +129,11 @@ impl BurgersCase {
                 format!("the reference grid size must be a power of two of at least 8, got {}", self.reference_n),
             ));
         }
+        if let Some(e) = self.tolerance
+            && !(e > 0.0 && e < 1.0)
+        {
+            return Err(Error::param("tolerance", format!("must be in (0, 1), got {e}")));
+        }
         Ok(())
     }
 
@@ -137,8 +147,11 @@ impl BurgersCase {
         SpectralBurgers::new(self.reference_n, self.re)?.solve(u0, self.t_end)
     }
 
-    /// A short label (`iso`, `aniso`, `hessian`).
+    /// A short label (`iso`, `aniso`, `hessian`, `tolerance`).
     pub fn label(&self) -> &'static str {
+        if self.tolerance.is_some() {
+            return "tolerance";
+        }
         match self.monitor {
             MonitorKind::Iso => "iso",
             MonitorKind::Aniso(_) => "aniso",
@@ -220,6 +233,13 @@ pub fn run<Obs: Observer>(
         ));
     }
     case.validate()?;
+    if let Some(eps) = case.tolerance {
+        let cap = match case.monitor {
+            MonitorKind::Iso => 5.0,
+            MonitorKind::Aniso(c) | MonitorKind::Hessian { cap: c, .. } => c,
+        };
+        return run_tolerance(case, eps, cap, reference, output, observer);
+    }
     let mut res = Resolution::new(case.dmin, case.dmax, R_STAR)?;
     res.vicinity = case.vicinity;
     match case.monitor {
@@ -244,8 +264,7 @@ where
     let t_total = Instant::now();
     let mut timings = BurgersTimings::default();
     let domain = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2])?;
-    let label = case.label();
-    let mut files = Vec::new();
+    let files = Vec::new();
     for d in [&output.vtk_dir, &output.png_dir].into_iter().flatten() {
         std::fs::create_dir_all(d).map_err(|e| Error::Io(format!("cannot create {}: {e}", d.display())))?;
     }
@@ -268,6 +287,74 @@ where
     later.max_outer = case.reorganize_outer;
     later.min_steps = later.min_steps.min(case.reorganize_outer * later.steps_per_outer / 2);
     let reorganizer = SelfOrganizer::new(monitor, Lbfgs::new(Backtracking::default()), later);
+    evolve_and_score(case, set, reorganizer, reference, output, observer, timings, t_total, files)
+}
+
+/// The run to a tolerance: the error-target monitor organizes the start to `eps` (rounds of
+/// organize → estimate → re-target, u₀ sampled exactly on every round's particles) and every
+/// re-organization holds it (at most two rounds each, from the constant the last one ended with).
+fn run_tolerance<Obs: Observer>(
+    case: &BurgersCase,
+    eps: Real,
+    cap: Real,
+    reference: &SpectralSolution,
+    output: &BurgersOutput,
+    observer: &mut Obs,
+) -> Result<BurgersRun> {
+    use aniso_particles::monitor::ErrorTarget;
+    use aniso_particles::organize::{ToleranceOptions, ToleranceOrganizer};
+    let t_total = Instant::now();
+    let mut timings = BurgersTimings::default();
+    let domain = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2])?;
+    let files = Vec::new();
+    for d in [&output.vtk_dir, &output.png_dir].into_iter().flatten() {
+        std::fs::create_dir_all(d).map_err(|e| Error::Io(format!("cannot create {}: {e}", d.display())))?;
+    }
+    let t = Instant::now();
+    let start = lattice_start::<2>(case.start_n, |x| u0(x[0], x[1]))?;
+    let mut res = Resolution::new(case.dmin, case.dmax, R_STAR)?;
+    res.vicinity = case.vicinity;
+    let monitor = ErrorTarget::new(res, eps, 2, 1.0, cap)?;
+    let mut opts = OrganizeOptions::new(domain);
+    opts.seed = case.seed;
+    opts.max_particles = case.max_particles;
+    opts.interpolation_order = case.interpolation_order;
+    let tol = ToleranceOptions::new(2)?;
+    let mut organizer = ToleranceOrganizer::new(monitor, Lbfgs::new(Backtracking::default()), opts, tol);
+    let exact = |set: &mut ParticleSet<2, aniso_particles::metric::Tensor<2>>| {
+        let u: Vec<Real> = set.positions().iter().map(|p| u0(p[0], p[1])).collect();
+        set.set_field("u", u)
+    };
+    let set = organizer.organize(&start, "u", exact)?.organized.set;
+    timings.initial_organize = t.elapsed().as_secs_f64();
+    let mut later = opts;
+    later.max_outer = case.reorganize_outer;
+    later.min_steps = later.min_steps.min(case.reorganize_outer * later.steps_per_outer / 2);
+    organizer.options = later;
+    organizer.tolerance.max_rounds = 2;
+    evolve_and_score(case, set, organizer, reference, output, observer, timings, t_total, files)
+}
+
+/// Time stepping from the organized `set` with `reorganizer`, then the score against the
+/// reference and the output files.
+#[allow(clippy::too_many_arguments)]
+fn evolve_and_score<
+    M: aniso_particles::metric::LocalMetric<2>,
+    R: aniso_particles::evolve::Reorganizer<2, M>,
+    Obs: Observer,
+>(
+    case: &BurgersCase,
+    set: ParticleSet<2, M>,
+    reorganizer: R,
+    reference: &SpectralSolution,
+    output: &BurgersOutput,
+    observer: &mut Obs,
+    mut timings: BurgersTimings,
+    t_total: Instant,
+    mut files: Vec<PathBuf>,
+) -> Result<BurgersRun> {
+    let domain = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2])?;
+    let label = case.label();
     let mut evolve = EvolveOptions::new(domain);
     evolve.scheme = case.scheme;
     evolve.reorganize_every = Some(case.reorganize_every);

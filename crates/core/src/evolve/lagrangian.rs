@@ -35,12 +35,12 @@ use nalgebra::Const;
 
 use super::rk::{RungeKutta, Scheme};
 use crate::error::{Error, Result, check_len};
-use crate::metric::LocalMetric;
+use crate::metric::{LocalMetric, Tensor};
 use crate::monitor::Monitor;
 use crate::neighbors::PeriodicBox;
 use crate::observe::{Event, Observer, StepInfo, StepLimit};
 use crate::optim::Minimizer;
-use crate::organize::SelfOrganizer;
+use crate::organize::{SelfOrganizer, ToleranceOrganizer};
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim};
 
@@ -109,6 +109,15 @@ where
 {
     fn reorganize(&mut self, set: &ParticleSet<D, Mon::Metric>, field: &str) -> Result<ParticleSet<D, Mon::Metric>> {
         Ok(self.run(set, field, &mut ())?.set)
+    }
+}
+
+impl<const D: usize, Min: Minimizer + Clone> Reorganizer<D, Tensor<D>> for ToleranceOrganizer<D, Min>
+where
+    Const<D>: SpaceDim<D>,
+{
+    fn reorganize(&mut self, set: &ParticleSet<D, Tensor<D>>, field: &str) -> Result<ParticleSet<D, Tensor<D>>> {
+        Ok(self.organize(set, field, |_| Ok(()))?.organized.set)
     }
 }
 

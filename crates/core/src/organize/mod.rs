@@ -12,4 +12,4 @@ pub use driver::{OrganizeOptions, OrganizeTermination, Organized, ParticleLimit,
 pub use fill::{FillOptions, metric_fill};
 pub use potential::{Morse, PairEnergy};
 pub use quality::{DistributionQuality, distribution_quality};
-pub use tolerance::{Round, ToleranceOptions, ToleranceRun, organize_to_tolerance};
+pub use tolerance::{Round, ToleranceOptions, ToleranceOrganizer, ToleranceRun, organize_to_tolerance};

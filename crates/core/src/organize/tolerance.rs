@@ -194,3 +194,61 @@ where
         previous = Some(organized.set);
     }
 }
+
+/// Re-organization to a tolerance during a time-dependent run: every call runs
+/// [`organize_to_tolerance`] from the current particles, starting from the error constant the
+/// previous call ended with (so that later calls need fewer rounds). Implements
+/// [`Reorganizer`](crate::evolve::Reorganizer).
+#[derive(Clone, Debug)]
+pub struct ToleranceOrganizer<const D: usize, Min> {
+    /// The monitor (its tolerance, bounds and cap).
+    pub monitor: ErrorTarget,
+    /// The minimizer.
+    pub minimizer: Min,
+    /// The self-organization parameters of every round.
+    pub options: OrganizeOptions<D>,
+    /// The rounds' parameters (`constant` is updated after every call).
+    pub tolerance: ToleranceOptions,
+    /// Every call's rounds, in order.
+    pub history: Vec<Vec<Round>>,
+}
+
+impl<const D: usize, Min: Minimizer + Clone> ToleranceOrganizer<D, Min>
+where
+    Const<D>: SpaceDim<D>,
+{
+    /// A re-organizer to the tolerance of `monitor`.
+    pub fn new(monitor: ErrorTarget, minimizer: Min, options: OrganizeOptions<D>, tolerance: ToleranceOptions) -> Self {
+        ToleranceOrganizer { monitor, minimizer, options, tolerance, history: Vec::new() }
+    }
+
+    /// Organizes `set` (field `field`) to the tolerance; `refresh` as in [`organize_to_tolerance`].
+    pub fn organize<M0: LocalMetric<D>>(
+        &mut self,
+        set: &ParticleSet<D, M0>,
+        field: &str,
+        refresh: impl FnMut(&mut ParticleSet<D, Tensor<D>>) -> Result<()>,
+    ) -> Result<ToleranceRun<D>> {
+        let r = organize_to_tolerance(
+            set,
+            field,
+            self.monitor,
+            self.minimizer.clone(),
+            self.options,
+            &self.tolerance,
+            refresh,
+            &mut (),
+        )?;
+        if let Some(last) = r.rounds.last() {
+            let ratio = last.estimate / self.monitor.tolerance;
+            // The next call starts where this one would have gone next.
+            self.tolerance.constant = Some(if ratio.is_finite() && ratio > 0.0 {
+                last.constant * ratio / self.tolerance.target
+            } else {
+                last.constant
+            });
+        }
+        self.history.push(r.rounds.clone());
+        Ok(r)
+    }
+}

@@ -194,3 +194,30 @@ fn burgers_files_and_accuracy() {
     assert_eq!(svg.matches("<circle").count(), r.n, "one mark per particle");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Burgers to a tolerance (the error-target monitor at the start and at every re-organization):
+/// a tolerance three times tighter takes more particles and gives a smaller error of `u`, and
+/// the re-organizations keep the particle count near the start's (the tolerance is held, not
+/// re-derived from scratch).
+#[test]
+fn burgers_to_a_tolerance() {
+    let mut runs = Vec::new();
+    for eps in [1e-1, 3e-2] {
+        let mut case = BurgersCase::paper(MonitorKind::Aniso(5.0));
+        case.t_end = 0.05 / case.re;
+        case.reference_n = 64;
+        case.tolerance = Some(eps);
+        case.reorganize_every = 2;
+        let reference = case.reference().unwrap();
+        let out = BurgersOutput { vtk_dir: None, vtk_every: 0, png_dir: None };
+        let r = burgers::run(&case, &reference, &out, &mut ()).unwrap();
+        assert_eq!(r.label, "tolerance");
+        assert!(r.reorganizations >= 1);
+        let n0 = r.n_history[0].1 as f64;
+        assert!(r.n_history.iter().all(|&(_, n)| (n as f64 / n0 - 1.0).abs() < 0.5), "ε = {eps}: {:?}", r.n_history);
+        runs.push(r);
+    }
+    assert!(runs[1].n > runs[0].n, "N {} then {}", runs[0].n, runs[1].n);
+    assert!(runs[1].max_error < runs[0].max_error, "errors {:.2e} then {:.2e}", runs[0].max_error, runs[1].max_error);
+    assert!(BurgersCase { tolerance: Some(1.5), ..BurgersCase::paper(MonitorKind::Iso) }.validate().is_err());
+}
