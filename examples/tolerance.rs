@@ -71,6 +71,36 @@ fn main() {
     println!("\nError-target monitor (cap 5, Dmax 0.25):");
     let pts = |v: &[paper::experiments::OrganizedRun<2>]| v.iter().map(|r| (r.max_error, r.n)).collect::<Vec<_>>();
     csv += &support::tolerance_table(&runs, &pts(&iso), &pts(&aniso));
+    // Which estimator predicts the true error better (METHOD §9), on the organized sets.
+    println!("\nError estimators against the true per-particle gradient error (estimate / error):");
+    println!("{:>16} | {:>28} | {:>28}", "set", "leading term p10/median/p90 max", "a posteriori p10/median/p90 max");
+    for t in &runs {
+        let set = aniso_particles::particles::ParticleSet::new(
+            t.run.positions.clone(),
+            t.run
+                .tensors
+                .iter()
+                .map(|m| aniso_particles::metric::Tensor::from_matrix(*m))
+                .collect::<Result<Vec<_>, _>>()
+                .expect("tensors"),
+        )
+        .expect("set");
+        match paper::experiments::compare_estimators(&set, front) {
+            Ok((l, p)) => println!(
+                "{:>16} | {:>6.2} {:>6.2} {:>6.2} {:>7.2} | {:>6.2} {:>6.2} {:>6.2} {:>7.2}",
+                format!("front ε {:.0e}", t.tolerance),
+                l.p10,
+                l.median,
+                l.p90,
+                l.max_ratio,
+                p.p10,
+                p.median,
+                p.p90,
+                p.max_ratio
+            ),
+            Err(e) => eprintln!("estimators: {e}"),
+        }
+    }
     println!("\nDistribution quality in the metric (γ = covering radius / min separation):");
     let mut qruns: Vec<(String, &paper::experiments::OrganizedRun<2>)> = Vec::new();
     for (m, v) in [("iso", &iso), ("aniso", &aniso)] {

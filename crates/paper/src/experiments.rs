@@ -758,3 +758,66 @@ pub fn front(x: &[Real; 2]) -> (Real, [Real; 2]) {
     let du = (1.0 - u * u) / w;
     (u, [du * a / r, du * b / r])
 }
+
+/// How well an error estimator predicts the true per-particle gradient error: quantiles of
+/// `estimate / error` over the particles whose error exceeds 1e-3 of the largest, and the ratio
+/// of the largest estimate to the largest error.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EstimatorStats {
+    /// 10th percentile of `estimate / error`.
+    pub p10: Real,
+    /// Median of `estimate / error`.
+    pub median: Real,
+    /// 90th percentile of `estimate / error`.
+    pub p90: Real,
+    /// `max estimate / max error`.
+    pub max_ratio: Real,
+}
+
+fn estimator_stats(est: &[Real], err: &[Real]) -> EstimatorStats {
+    let emax = err.iter().cloned().fold(0.0, Real::max);
+    let mut r: Vec<Real> = est.iter().zip(err).filter(|(_, e)| **e > 1e-3 * emax).map(|(a, e)| a / e).collect();
+    r.sort_by(Real::total_cmp);
+    let q = |f: Real| r.get(((r.len() as Real - 1.0) * f).round() as usize).copied().unwrap_or(Real::NAN);
+    EstimatorStats {
+        p10: q(0.1),
+        median: q(0.5),
+        p90: q(0.9),
+        max_ratio: est.iter().cloned().fold(0.0, Real::max) / emax,
+    }
+}
+
+/// METHOD §9's two estimators of the order-2 gradient error of [`scoring_operator`] on `set`,
+/// against the exact gradient: the leading term (residual moments × DC-PSE third derivatives) and
+/// the a-posteriori difference to the order-3 gradient on the same (radius) supports. Returns
+/// `(leading term, a posteriori)`.
+pub fn compare_estimators<const D: usize, M: LocalMetric<D>>(
+    set: &ParticleSet<D, M>,
+    exact: impl Fn(&[Real; D]) -> (Real, [Real; D]),
+) -> Result<(EstimatorStats, EstimatorStats)>
+where
+    Const<D>: SpaceDim<D>,
+{
+    use aniso_particles::dcpse::Quality;
+    let u: Vec<Real> = set.positions().iter().map(|x| exact(x).0).collect();
+    let mut d2 = scoring_operator()?;
+    d2.quality = Quality::Moments;
+    let st2 = d2.stencils(set, &Operator::<D>::gradient(), None)?;
+    let g2 = st2.apply_all(&u)?;
+    let lead = aniso_particles::dcpse::estimate::leading_term(set, &st2, &u, None)?;
+    let mut d3 = scoring_operator()?;
+    d3.order = 3;
+    let g3 = d3.stencils(set, &Operator::<D>::gradient(), None)?.apply_all(&u)?;
+    let n = set.len();
+    let norm = |f: &dyn Fn(usize) -> Real| -> Real { (0..D).map(|k| f(k).powi(2)).sum::<Real>().sqrt() };
+    let mut err = Vec::with_capacity(n);
+    let mut est_lead = Vec::with_capacity(n);
+    let mut est_post = Vec::with_capacity(n);
+    for p in 0..n {
+        let g = exact(&set.positions()[p]).1;
+        err.push(norm(&|k| g2[k][p] - g[k]));
+        est_lead.push(norm(&|k| lead[k][p]));
+        est_post.push(norm(&|k| g2[k][p] - g3[k][p]));
+    }
+    Ok((estimator_stats(&est_lead, &err), estimator_stats(&est_post, &err)))
+}
