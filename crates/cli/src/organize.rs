@@ -256,6 +256,32 @@ impl From<&Round> for RoundReport {
     }
 }
 
+/// An error with its place in the input file, when the particles came from one.
+fn located<const D: usize>(e: Error, pts: Option<&Points<D>>) -> String
+where
+    Const<D>: SpaceDim<D>,
+{
+    match pts {
+        Some(p) => input::describe(&e, p),
+        None => e.to_string(),
+    }
+}
+
+/// The error of a run, with the flags that move a particle bound the user did not set.
+fn run_error<const D: usize>(e: Error, a: &OrganizeArgs, pts: Option<&Points<D>>) -> String
+where
+    Const<D>: SpaceDim<D>,
+{
+    match e {
+        Error::TooManyParticles { .. } if a.max_particles.is_none() => format!(
+            "{} (the cap is what the memory budget holds, at about {} per particle; --max-memory, --max-particles)",
+            located(e, pts),
+            show(BYTES_PER_PARTICLE)
+        ),
+        other => located(other, pts),
+    }
+}
+
 impl<const D: usize> Job<'_, D>
 where
     Const<D>: SpaceDim<D>,
@@ -368,20 +394,7 @@ where
         pts: Option<&Points<D>>,
     ) -> Result<(), String> {
         let a = self.args;
-        let s = |e: Error| match pts {
-            Some(p) => input::describe(&e, p),
-            None => e.to_string(),
-        };
-        let too_many = |e: Error| match e {
-            Error::TooManyParticles { .. } if a.max_particles.is_none() => {
-                format!(
-                    "{} (the cap is what the memory budget holds, at about {} per particle; --max-memory, --max-particles)",
-                    s(e),
-                    show(BYTES_PER_PARTICLE)
-                )
-            }
-            other => s(other),
-        };
+        let too_many = |e: Error| run_error(e, a, pts);
         let mut so = SelfOrganizer::new(monitor, minimizer, opts);
         let r: Organized<D, Mon::Metric> = if a.progress {
             so.run(start, &self.field, &mut Progress::default())
@@ -402,20 +415,8 @@ where
         pts: Option<&Points<D>>,
     ) -> Result<(), String> {
         let a = self.args;
-        let s = |e: Error| match pts {
-            Some(p) => input::describe(&e, p),
-            None => e.to_string(),
-        };
-        let too_many = |e: Error| match e {
-            Error::TooManyParticles { .. } if a.max_particles.is_none() => {
-                format!(
-                    "{} (the cap is what the memory budget holds, at about {} per particle; --max-memory, --max-particles)",
-                    s(e),
-                    show(BYTES_PER_PARTICLE)
-                )
-            }
-            other => s(other),
-        };
+        let s = |e: Error| located(e, pts);
+        let too_many = |e: Error| run_error(e, a, pts);
         let mut tol = ToleranceOptions::new(2).map_err(s)?;
         tol.estimator = paper::experiments::scoring_operator().map_err(s)?;
         let exact = self.exact;

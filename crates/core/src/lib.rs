@@ -60,4 +60,6 @@ pub mod prelude {
     pub use crate::particles::ParticleSet;
     pub use crate::sample;
     pub use crate::space::{Matrix, Real, SpaceDim, Vector};
+    /// nalgebra's dimension type, for dimension-generic user code (`where Const<D>: SpaceDim<D>`).
+    pub use nalgebra::Const;
 }

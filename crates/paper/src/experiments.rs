@@ -343,6 +343,41 @@ pub fn organize_ridge<Min: aniso_particles::optim::Minimizer>(
     organize_field(&ridge_start()?, ridge, dmax, monitor, minimizer, seed)
 }
 
+/// An organized set scored against `exact` (gradient error, quality in the metric) as an
+/// [`OrganizedRun`]; `outer` counts the outer iterations of every round that led to it.
+fn scored_run<const D: usize, M: LocalMetric<D>>(
+    dmax: Real,
+    r: &aniso_particles::organize::Organized<D, M>,
+    seconds: Real,
+    exact: impl Fn(&[Real; D]) -> (Real, [Real; D]),
+    energy_history: Vec<(Real, Real)>,
+    outer: usize,
+) -> Result<OrganizedRun<D>>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let (max_error, rms_error) = gradient_error(&r.set, exact, 2, 2.0, None)?;
+    let domain = aniso_particles::neighbors::PeriodicBox::new([0.0; D], [1.0; D], [false; D])?;
+    let quality = aniso_particles::organize::distribution_quality(&r.set, &domain, 2.0, 1)?;
+    Ok(OrganizedRun {
+        churn: r.history.iter().map(|h| h.inserted + h.removed).collect(),
+        quality,
+        dmax,
+        n: r.set.len(),
+        max_error,
+        rms_error,
+        seconds,
+        termination: r.termination,
+        outer,
+        steps: r.descent_steps,
+        short: r.short,
+        positions: r.set.positions().to_vec(),
+        tensors: r.set.metrics().iter().map(|m| m.smoothing_tensor()).collect(),
+        values: r.set.field("u")?.to_vec(),
+        energy_history,
+    })
+}
+
 /// Self-organizes `start` (field `u`, exact values and gradient `exact`) in the unit box at
 /// `dmax` (`Dmin = 0.001`, `r* = 2`, order 2) with the given monitor, and measures the DC-PSE
 /// gradient error of the result.
@@ -390,53 +425,22 @@ where
         }
         std::ops::ControlFlow::Continue(())
     };
-    fn finish<const D: usize, M: LocalMetric<D>>(
-        dmax: Real,
-        r: aniso_particles::organize::Organized<D, M>,
-        seconds: Real,
-        exact: impl Fn(&[Real; D]) -> (Real, [Real; D]),
-        energy_history: Vec<(Real, Real)>,
-    ) -> Result<OrganizedRun<D>>
-    where
-        Const<D>: SpaceDim<D>,
-    {
-        let (max_error, rms_error) = gradient_error(&r.set, exact, 2, 2.0, None)?;
-        let domain = aniso_particles::neighbors::PeriodicBox::new([0.0; D], [1.0; D], [false; D])?;
-        let quality = aniso_particles::organize::distribution_quality(&r.set, &domain, 2.0, 1)?;
-        Ok(OrganizedRun {
-            churn: r.history.iter().map(|h| h.inserted + h.removed).collect(),
-            quality,
-            dmax,
-            n: r.set.len(),
-            max_error,
-            rms_error,
-            seconds,
-            termination: r.termination,
-            outer: r.history.len(),
-            steps: r.descent_steps,
-            short: r.short,
-            positions: r.set.positions().to_vec(),
-            tensors: r.set.metrics().iter().map(|m| m.smoothing_tensor()).collect(),
-            values: r.set.field("u")?.to_vec(),
-            energy_history,
-        })
-    }
     match monitor {
         MonitorKind::Iso => {
             let r = SelfOrganizer::new(Isotropic { resolution: res }, minimizer, opts).run(start, "u", &mut obs)?;
             let t = t0.elapsed().as_secs_f64();
-            finish(dmax, r, t, exact, energy_history)
+            scored_run(dmax, &r, t, exact, energy_history, r.history.len())
         }
         MonitorKind::Aniso(cap) => {
             let r = SelfOrganizer::new(GradientAligned::new(res, cap)?, minimizer, opts).run(start, "u", &mut obs)?;
             let t = t0.elapsed().as_secs_f64();
-            finish(dmax, r, t, exact, energy_history)
+            scored_run(dmax, &r, t, exact, energy_history, r.history.len())
         }
         MonitorKind::Hessian { c, cap } => {
             let mon = HessianMetric::new(res, c, cap)?;
             let r = SelfOrganizer::new(mon, minimizer, opts).run(start, "u", &mut obs)?;
             let t = t0.elapsed().as_secs_f64();
-            finish(dmax, r, t, exact, energy_history)
+            scored_run(dmax, &r, t, exact, energy_history, r.history.len())
         }
     }
 }
@@ -721,28 +725,10 @@ where
         start, "u", monitor, minimizer, opts, &tol, refresh, &mut obs,
     )?;
     let seconds = t0.elapsed().as_secs_f64();
-    let o = &r.organized;
-    let (max_error, rms_error) = gradient_error(&o.set, exact, 2, 2.0, None)?;
-    let quality = aniso_particles::organize::distribution_quality(&o.set, &domain, 2.0, 1)?;
+    let outer = r.rounds.iter().map(|x| x.outer).sum();
     Ok(ToleranceRun {
         tolerance,
-        run: OrganizedRun {
-            churn: o.history.iter().map(|h| h.inserted + h.removed).collect(),
-            quality,
-            dmax,
-            n: o.set.len(),
-            max_error,
-            rms_error,
-            seconds,
-            termination: o.termination,
-            outer: r.rounds.iter().map(|x| x.outer).sum(),
-            steps: o.descent_steps,
-            short: o.short,
-            positions: o.set.positions().to_vec(),
-            tensors: o.set.metrics().iter().map(|m| m.smoothing_tensor()).collect(),
-            values: o.set.field("u")?.to_vec(),
-            energy_history,
-        },
+        run: scored_run(dmax, &r.organized, seconds, exact, energy_history, outer)?,
         rounds: r.rounds,
         met: r.met,
     })

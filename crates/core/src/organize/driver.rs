@@ -458,7 +458,10 @@ where
             let mut x = flat(&pos);
             let opts =
                 MinimizeOptions { max_iterations: o.steps_per_outer, gradient_tolerance: 1e-12, value_tolerance: 0.0 };
-            let rep = self.minimizer.minimize(&mut energy, &mut x, &opts, &mut ())?;
+            // The minimizer's iterations reach the observer too (Progress::inner_every); a stop
+            // asked for there stops the whole run after this iteration is recorded.
+            let rep = self.minimizer.minimize(&mut energy, &mut x, &opts, observer)?;
+            let stop_inner = rep.termination == crate::optim::Termination::Stopped;
             steps += rep.iterations;
             pos = unflat(&x);
             timings.minimize += t.elapsed().as_secs_f64();
@@ -474,7 +477,7 @@ where
                 short: short_now,
             };
             history.push(info);
-            if observer.observe(&Event::Outer(info)).is_break() {
+            if stop_inner || observer.observe(&Event::Outer(info)).is_break() {
                 termination = OrganizeTermination::Stopped;
                 break;
             }

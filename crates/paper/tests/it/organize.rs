@@ -282,3 +282,37 @@ fn error_target_meets_the_tolerance_on_the_ridge() {
     let growth = n[1] / n[0];
     assert!(growth > 1.2 && growth < 10.0f64 / 3.0, "N grew {growth:.2}× for a 3.3× tighter tolerance");
 }
+
+/// The minimizer's iterations inside self-organization reach the user's observer (one event per
+/// descent step), and a stop asked for on one of them stops the run.
+#[test]
+fn observer_sees_the_inner_iterations_and_can_stop_them() {
+    let res = Resolution::new(0.001, 0.14, 2.0).unwrap();
+    let domain = PeriodicBox::new([0.0; 2], [1.0; 2], [false; 2]).unwrap();
+    let mut inner = 0usize;
+    let mut count = |e: &Event| {
+        if let Event::Iteration(_) = e {
+            inner += 1;
+        }
+        ControlFlow::Continue(())
+    };
+    let r = SelfOrganizer::new(GradientAligned::new(res, 5.0).unwrap(), lbfgs(), OrganizeOptions::new(domain))
+        .run(&ridge_start().unwrap(), "u", &mut count)
+        .unwrap();
+    assert_eq!(inner, r.descent_steps, "{inner} iteration events for {} descent steps", r.descent_steps);
+    let mut seen = 0usize;
+    let mut stop = |e: &Event| {
+        if let Event::Iteration(_) = e {
+            seen += 1;
+            if seen == 7 {
+                return ControlFlow::Break(());
+            }
+        }
+        ControlFlow::Continue(())
+    };
+    let s = SelfOrganizer::new(GradientAligned::new(res, 5.0).unwrap(), lbfgs(), OrganizeOptions::new(domain))
+        .run(&ridge_start().unwrap(), "u", &mut stop)
+        .unwrap();
+    assert_eq!(s.termination, OrganizeTermination::Stopped);
+    assert_eq!(s.history.len(), 2, "stopped in the second outer iteration (5 steps each)");
+}
