@@ -800,7 +800,23 @@ impl<W: Window> DcPse<W> {
                             (g_hat * Vector::<D>::from(dx)).into()
                         };
                         let z2: Real = z.iter().map(|v| v * v).sum();
-                        wq.push(window.sqrt_weight(rc2 * z2));
+                        let w = window.sqrt_weight(rc2 * z2);
+                        // A user's window that goes negative (or NaN) inside the cut-off cannot
+                        // weight a least-squares row: say so, instead of a rank deficiency.
+                        if !(w >= 0.0 && w.is_finite()) {
+                            return fail(
+                                p,
+                                Error::param(
+                                    "window",
+                                    format!(
+                                        "particle {}: √φ = {w} at squared reference distance {:.6e} of neighbour {q}; a window must be finite and non-negative up to the cut-off",
+                                        global(p),
+                                        rc2 * z2
+                                    ),
+                                ),
+                            );
+                        }
+                        wq.push(w);
                         zs.push(z);
                         if check {
                             dxs.push(std::array::from_fn(|k| -dx[k]));

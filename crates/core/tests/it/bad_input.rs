@@ -130,3 +130,26 @@ fn bad_parameters() {
     assert!(Operator::<2>::linear(vec![(f64::INFINITY, MultiIndex([1, 0]))]).is_err());
     assert!(dcpse().stencils(&grid_set(5), &[], None).is_err());
 }
+
+/// A user's window that is negative inside the cut-off gets a typed error naming the window and
+/// the particle, not a rank deficiency from the square root of a negative weight.
+#[test]
+fn a_negative_window_is_named() {
+    #[derive(Clone, Copy, Debug)]
+    struct Tent;
+    impl Window for Tent {
+        fn weight(&self, r2: f64) -> f64 {
+            1.0 - r2 / 2.0 // negative beyond |z| = √2, inside the cut-off 2
+        }
+    }
+    let (pts, h) = sample::distorted_grid::<2>(12, 0.0, 1.0, 0.2, 3).unwrap();
+    let set = ParticleSet::with_uniform_metric(pts, Iso::new(h).unwrap()).unwrap();
+    let d = DcPse::with_kernel(2, Kernel::new(Tent, 2.0).unwrap()).unwrap();
+    match d.stencils(&set, &Operator::gradient(), None) {
+        Err(Error::InvalidParameter { name, reason }) => {
+            assert_eq!(name, "window");
+            assert!(reason.contains("particle"), "{reason}");
+        }
+        other => panic!("expected a window error, got {other:?}"),
+    }
+}
