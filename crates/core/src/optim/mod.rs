@@ -17,7 +17,7 @@ mod steepest_descent;
 pub use bfgs::Bfgs;
 pub use lbfgs::Lbfgs;
 pub use line_search::{Backtracking, LineSearch, LineSearchResult, StrongWolfe};
-pub use nonlinear_cg::NonlinearCg;
+pub use nonlinear_cg::{BetaRule, DaiYuan, FletcherReeves, HestenesStiefelPlus, NonlinearCg, PolakRibierePlus};
 pub use steepest_descent::SteepestDescent;
 
 use crate::error::{Error, Result};

@@ -163,3 +163,22 @@ fn observer_stops_and_bad_start() {
             .is_err()
     );
 }
+
+/// Every β rule of nonlinear CG minimizes an ill-conditioned quadratic (condition 10³) with a
+/// strong-Wolfe search, monotonically, and reports its own name.
+#[test]
+fn every_cg_beta_rule_converges() {
+    fn check<B: BetaRule>(rule: B) {
+        let n = 50;
+        let mut x: Vec<f64> = (0..n).map(|i| (i as f64 * 0.37).sin() + 0.5).collect();
+        let mut cg = NonlinearCg::with_rule(StrongWolfe::for_cg(), rule);
+        let name = cg.name();
+        let (r, v) = run(&mut cg, &mut Quadratic::new(n, 1e3), &mut x, 5000);
+        assert!(x.iter().all(|v| v.abs() < 1e-6), "{name}: {r:?}");
+        assert_monotone(&v, name);
+    }
+    check(PolakRibierePlus);
+    check(FletcherReeves);
+    check(HestenesStiefelPlus);
+    check(DaiYuan);
+}
