@@ -101,35 +101,52 @@ pub trait Minimizer {
     fn name(&self) -> &'static str;
 }
 
-pub(crate) fn dot(a: &[Real], b: &[Real]) -> Real {
+/// `aᵀb`.
+pub fn dot(a: &[Real], b: &[Real]) -> Real {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
-pub(crate) fn norm(a: &[Real]) -> Real {
+/// `|a|₂`.
+pub fn norm(a: &[Real]) -> Real {
     dot(a, a).sqrt()
 }
 
-/// The loop every minimizer shares: `direction` fills `d` from the state (and may use the
-/// previous step), the line search finds the step, `update` sees `(s, y)` after each step.
-pub(crate) struct Driver<'a, O, Obs> {
+/// The loop every minimizer shares, public so that a user's minimizer is a direction rule and a
+/// first-step guess, not a copy of the loop: [`Driver::run`] checks the start, asks the rule for
+/// a direction (falling back to steepest descent where it is not a descent direction), caps the
+/// step by [`Objective::max_step`], lets the line search (which calls [`Objective::project`])
+/// find the step, reports every iteration to the observer ([`Event::Iteration`](crate::observe::Event))
+/// and stops on the tolerances of [`MinimizeOptions`] or when the observer asks. Honouring
+/// `max_step` and `project` is the contract of every [`Minimizer`]; the driver keeps it.
+pub struct Driver<'a, O, Obs> {
+    /// The objective.
     pub objective: &'a mut O,
+    /// Sees every iteration.
     pub observer: &'a mut Obs,
+    /// Tolerances and the iteration cap.
     pub options: &'a MinimizeOptions,
 }
 
-/// State handed to a direction rule.
-pub(crate) struct State<'a> {
+/// What a direction rule sees at iteration `iteration` (from 1).
+pub struct State<'a> {
+    /// The gradient at the current point.
     pub g: &'a [Real],
+    /// The gradient at the previous point (zeros at iteration 1).
     pub g_prev: &'a [Real],
+    /// The previous direction (zeros at iteration 1).
     pub d_prev: &'a [Real],
+    /// The previous step `x − x₋` (zeros at iteration 1).
     pub s: &'a [Real],
+    /// The previous gradient change `g − g₋` (zeros at iteration 1).
     pub y: &'a [Real],
+    /// The iteration, from 1.
     pub iteration: usize,
 }
 
 impl<O: Objective, Obs: Observer> Driver<'_, O, Obs> {
-    /// Runs the loop with a direction rule (`dir(state, d)`, returns whether it is a restart)
-    /// and a line search. `alpha_guess(iteration, last_alpha, gᵀd)` gives the first trial step.
+    /// Runs the loop from `x` (updated in place) with a direction rule `dir(state, d)` (fills
+    /// `d`) and a line search; `alpha_guess(iteration, last_alpha, gᵀd, previous gᵀd)` gives the
+    /// first trial step (capped by `max_step`).
     pub fn run<L: LineSearch>(
         &mut self,
         x: &mut [Real],

@@ -182,3 +182,65 @@ fn every_cg_beta_rule_converges() {
     check(HestenesStiefelPlus);
     check(DaiYuan);
 }
+
+/// A user's minimizer written against the public driver: a diagonally scaled steepest descent
+/// (the direction rule only), which inherits the start checks, the steepest-descent fallback,
+/// the line search and the observer's events.
+#[test]
+fn a_user_minimizer_on_the_public_driver() {
+    struct Scaled<L> {
+        line: L,
+        scale: Vec<f64>,
+    }
+    impl<L: LineSearch> Minimizer for Scaled<L> {
+        fn minimize<O: Objective, Obs: aniso_particles::observe::Observer>(
+            &mut self,
+            objective: &mut O,
+            x: &mut [f64],
+            options: &MinimizeOptions,
+            observer: &mut Obs,
+        ) -> aniso_particles::Result<MinimizeReport> {
+            let scale = self.scale.clone();
+            Driver { objective, observer, options }.run(
+                x,
+                &mut self.line,
+                |st: &State<'_>, d: &mut [f64]| {
+                    for ((di, gi), si) in d.iter_mut().zip(st.g).zip(&scale) {
+                        *di = -gi * si;
+                    }
+                },
+                // Newton-like scaling: the unit step is the natural first trial.
+                |_, _, _, _| 1.0,
+            )
+        }
+        fn reset(&mut self) {}
+        fn name(&self) -> &'static str {
+            "scaled SD"
+        }
+    }
+    // On a diagonal quadratic, scaling by the inverse diagonal is Newton's method: a handful of
+    // iterations, against thousands for plain steepest descent at condition 10⁴.
+    let n = 20;
+    let diag: Vec<f64> = (0..n).map(|i| 10f64.powf(4.0 * i as f64 / (n - 1) as f64)).collect();
+    struct Diagonal(Vec<f64>);
+    impl Objective for Diagonal {
+        fn dim(&self) -> usize {
+            self.0.len()
+        }
+        fn value_and_gradient(&mut self, x: &[f64], g: &mut [f64]) -> f64 {
+            let mut f = 0.0;
+            for i in 0..x.len() {
+                g[i] = self.0[i] * x[i];
+                f += 0.5 * self.0[i] * x[i] * x[i];
+            }
+            f
+        }
+    }
+    let mut m = Scaled { line: Backtracking::default(), scale: diag.iter().map(|d| 1.0 / d).collect() };
+    let mut x = vec![1.0; n];
+    let (r, v) = run(&mut m, &mut Diagonal(diag), &mut x, 100);
+    assert!(x.iter().all(|v| v.abs() < 1e-8), "{r:?}");
+    assert!(r.iterations <= 5, "{} iterations", r.iterations);
+    assert_monotone(&v, "scaled SD");
+    assert!(dot(&[1.0, 2.0], &[3.0, 4.0]) == 11.0 && norm(&[3.0, 4.0]) == 5.0);
+}
