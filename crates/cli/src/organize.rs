@@ -419,6 +419,8 @@ where
         let too_many = |e: Error| run_error(e, a, pts);
         let mut tol = ToleranceOptions::new(2).map_err(s)?;
         tol.estimator = paper::experiments::scoring_operator().map_err(s)?;
+        // Data (no exact field): every round from the data, not from interpolated particles.
+        tol.rounds_from_start = self.exact.is_none();
         let exact = self.exact;
         // A field known everywhere (a built-in case) is sampled anew on every round's
         // particles; data are carried by interpolation.

@@ -8,7 +8,10 @@
 //! [`ToleranceOptions::accept`] the run stops; otherwise the monitor's error constant is scaled by
 //! `estimate / (target · ε)` — the error of the model depends on the constant as `c ℓ^r`, so the
 //! lengths follow by `(target ε / estimate)^{1/r}` — and the next round polishes from the current
-//! particles. The constant starts at [`lattice_constant`] of the estimator.
+//! particles. The constant starts at [`lattice_constant`] of the estimator; one round changes it
+//! by at most [`MAX_UPDATE`], and the rounds stop (not met) when a round with more particles
+//! does not lower the estimate (a field known only at its data points resolves no finer than
+//! they do).
 
 use nalgebra::Const;
 
@@ -22,6 +25,9 @@ use crate::observe::Observer;
 use crate::optim::Minimizer;
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim};
+
+/// The largest factor by which one round changes the error constant.
+pub const MAX_UPDATE: Real = 4.0;
 
 /// Parameters of the rounds.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -37,6 +43,13 @@ pub struct ToleranceOptions {
     pub target: Real,
     /// Start from this constant instead of the estimator's [`lattice_constant`].
     pub constant: Option<Real>,
+    /// Every round organizes the start set again (with the re-targeted constant) instead of the
+    /// previous round's particles. For a field known only at the start's points: carried by
+    /// interpolation from round to round, its interpolation error would enter the next round's
+    /// derivatives and estimates (measured on 3 000 random points of a front: 9 700 particles
+    /// after round 1, 130 000 and growing in round 2). Chained rounds (`false`, the default) are
+    /// faster when `refresh` samples the field anew.
+    pub rounds_from_start: bool,
 }
 
 impl ToleranceOptions {
@@ -49,6 +62,7 @@ impl ToleranceOptions {
             accept: (0.6, 1.0),
             target: 0.8,
             constant: None,
+            rounds_from_start: false,
         })
     }
 }
@@ -157,6 +171,7 @@ where
     let periodic = options.domain.periodic().iter().any(|&p| p).then_some(&options.domain);
     let mut rounds = Vec::new();
     let mut previous: Option<ParticleSet<D, Tensor<D>>> = None;
+    let mut last: Option<(Organized<D, Tensor<D>>, Vec<Real>, Real)> = None;
     loop {
         let t = std::time::Instant::now();
         let mut organizer = SelfOrganizer::new(monitor, minimizer.clone(), options);
@@ -181,7 +196,22 @@ where
         });
         let ratio = estimate / eps;
         let stopped = organized.termination == OrganizeTermination::Stopped;
-        if (ratio >= tol.accept.0 && ratio <= tol.accept.1) || rounds.len() >= tol.max_rounds || stopped {
+        // Stagnation: more particles and no smaller estimate (a field given as data resolves no
+        // finer than its own points; interpolated onto finer particles it keeps its error).
+        let stagnant = rounds.len() >= 2 && {
+            let (a, b) = (&rounds[rounds.len() - 2], &rounds[rounds.len() - 1]);
+            b.n as Real > 1.2 * a.n as Real && b.estimate > 0.9 * a.estimate
+        };
+        if stagnant && let Some((best, best_estimates, best_ratio)) = last.take() {
+            // The round before had fewer particles and no larger estimate: it is the result.
+            return Ok(ToleranceRun {
+                organized: best,
+                rounds,
+                met: best_ratio <= tol.accept.1,
+                estimates: best_estimates,
+            });
+        }
+        if (ratio >= tol.accept.0 && ratio <= tol.accept.1) || rounds.len() >= tol.max_rounds || stopped || stagnant {
             return Ok(ToleranceRun { organized, rounds, met: ratio <= tol.accept.1, estimates });
         }
         if !ratio.is_finite() {
@@ -190,8 +220,12 @@ where
                 "a particle's error cannot be estimated (its order was lowered); widen its supports instead",
             ));
         }
-        monitor.constant *= ratio / tol.target;
-        previous = Some(organized.set);
+        // At most 4× per round either way: N follows the constant as its D/r-th power.
+        monitor.constant *= (ratio / tol.target).clamp(1.0 / MAX_UPDATE, MAX_UPDATE);
+        if !tol.rounds_from_start {
+            previous = Some(organized.set.clone());
+        }
+        last = Some((organized, estimates, ratio));
     }
 }
 
