@@ -147,6 +147,23 @@ impl BurgersCase {
         SpectralBurgers::new(self.reference_n, self.re)?.solve(u0, self.t_end)
     }
 
+    /// The options of the first self-organization in `domain`.
+    fn organize_options(&self, domain: PeriodicBox<2>) -> OrganizeOptions<2> {
+        let mut opts = OrganizeOptions::new(domain);
+        opts.seed = self.seed;
+        opts.max_particles = self.max_particles;
+        opts.interpolation_order = self.interpolation_order;
+        opts
+    }
+
+    /// Later self-organizations start from an organized set: fewer outer iterations.
+    fn later_options(&self, first: OrganizeOptions<2>) -> OrganizeOptions<2> {
+        let mut later = first;
+        later.max_outer = self.reorganize_outer;
+        later.min_steps = later.min_steps.min(self.reorganize_outer * later.steps_per_outer / 2);
+        later
+    }
+
     /// A short label (`iso`, `aniso`, `hessian`, `tolerance`).
     pub fn label(&self) -> &'static str {
         if self.tolerance.is_some() {
@@ -157,6 +174,16 @@ impl BurgersCase {
             MonitorKind::Aniso(_) => "aniso",
             MonitorKind::Hessian { .. } => "hessian",
         }
+    }
+}
+
+impl BurgersOutput {
+    /// Creates the output folders.
+    fn create_dirs(&self) -> Result<()> {
+        for d in [&self.vtk_dir, &self.png_dir].into_iter().flatten() {
+            std::fs::create_dir_all(d).map_err(|e| Error::Io(format!("cannot create {}: {e}", d.display())))?;
+        }
+        Ok(())
     }
 }
 
@@ -264,30 +291,21 @@ where
     let t_total = Instant::now();
     let mut timings = BurgersTimings::default();
     let domain = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2])?;
-    let files = Vec::new();
-    for d in [&output.vtk_dir, &output.png_dir].into_iter().flatten() {
-        std::fs::create_dir_all(d).map_err(|e| Error::Io(format!("cannot create {}: {e}", d.display())))?;
-    }
+    output.create_dirs()?;
 
     // Self-organize to u₀, then sample u₀ exactly on the new particles.
     let t = Instant::now();
     let start = lattice_start::<2>(case.start_n, |x| u0(x[0], x[1]))?;
-    let mut opts = OrganizeOptions::new(domain);
-    opts.seed = case.seed;
-    opts.max_particles = case.max_particles;
-    opts.interpolation_order = case.interpolation_order;
+    let opts = case.organize_options(domain);
     let mut organizer = SelfOrganizer::new(monitor.clone(), Lbfgs::new(Backtracking::default()), opts);
     let mut set = organizer.run(&start, "u", &mut ())?.set;
     let exact: Vec<Real> = set.positions().iter().map(|p| u0(p[0], p[1])).collect();
     set.set_field("u", exact)?;
     timings.initial_organize = t.elapsed().as_secs_f64();
 
-    // Later self-organizations start from an organized set: fewer outer iterations.
-    let mut later = opts;
-    later.max_outer = case.reorganize_outer;
-    later.min_steps = later.min_steps.min(case.reorganize_outer * later.steps_per_outer / 2);
+    let later = case.later_options(opts);
     let reorganizer = SelfOrganizer::new(monitor, Lbfgs::new(Backtracking::default()), later);
-    evolve_and_score(case, set, reorganizer, reference, output, observer, timings, t_total, files)
+    evolve_and_score(case, set, reorganizer, reference, output, observer, timings, t_total)
 }
 
 /// The run to a tolerance: the error-target monitor organizes the start to `eps` (rounds of
@@ -306,19 +324,13 @@ fn run_tolerance<Obs: Observer>(
     let t_total = Instant::now();
     let mut timings = BurgersTimings::default();
     let domain = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2])?;
-    let files = Vec::new();
-    for d in [&output.vtk_dir, &output.png_dir].into_iter().flatten() {
-        std::fs::create_dir_all(d).map_err(|e| Error::Io(format!("cannot create {}: {e}", d.display())))?;
-    }
+    output.create_dirs()?;
     let t = Instant::now();
     let start = lattice_start::<2>(case.start_n, |x| u0(x[0], x[1]))?;
     let mut res = Resolution::new(case.dmin, case.dmax, R_STAR)?;
     res.vicinity = case.vicinity;
     let monitor = ErrorTarget::new(res, eps, 2, 1.0, cap)?;
-    let mut opts = OrganizeOptions::new(domain);
-    opts.seed = case.seed;
-    opts.max_particles = case.max_particles;
-    opts.interpolation_order = case.interpolation_order;
+    let opts = case.organize_options(domain);
     let tol = ToleranceOptions::new(2)?;
     let mut organizer = ToleranceOrganizer::new(monitor, Lbfgs::new(Backtracking::default()), opts, tol);
     let exact = |set: &mut ParticleSet<2, aniso_particles::metric::Tensor<2>>| {
@@ -327,12 +339,10 @@ fn run_tolerance<Obs: Observer>(
     };
     let set = organizer.organize(&start, "u", exact)?.organized.set;
     timings.initial_organize = t.elapsed().as_secs_f64();
-    let mut later = opts;
-    later.max_outer = case.reorganize_outer;
-    later.min_steps = later.min_steps.min(case.reorganize_outer * later.steps_per_outer / 2);
+    let later = case.later_options(opts);
     organizer.options = later;
     organizer.tolerance.max_rounds = 2;
-    evolve_and_score(case, set, organizer, reference, output, observer, timings, t_total, files)
+    evolve_and_score(case, set, organizer, reference, output, observer, timings, t_total)
 }
 
 /// Time stepping from the organized `set` with `reorganizer`, then the score against the
@@ -351,8 +361,8 @@ fn evolve_and_score<
     observer: &mut Obs,
     mut timings: BurgersTimings,
     t_total: Instant,
-    mut files: Vec<PathBuf>,
 ) -> Result<BurgersRun> {
+    let mut files = Vec::new();
     let domain = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2])?;
     let label = case.label();
     let mut evolve = EvolveOptions::new(domain);
