@@ -25,39 +25,42 @@ use crate::space::{Matrix, Real, SpaceDim, Vector};
 /// Targets per parallel chunk (fixed, so the lists do not depend on the thread count).
 const CHUNK: usize = 256;
 
-/// The `k`-th smallest distance of `buf` (squared distances as bits): a max-heap of the `k`
-/// smallest keys, built by one pass (about `n + (n − k) log k` comparisons; a general selection
-/// on slices of a few dozen entries spends most of its time in set-up and unpredictable branches:
-/// measured 6× the instructions on supports of 14).
+/// The `k`-th smallest distance of `buf` (squared distances as bits). With few more candidates
+/// than `k` (a good first guess) the `k`-th smallest is the `t`-th largest, `t = n − k + 1`,
+/// kept by a branch-free insertion network of `T ≥ t` slots (a compare-exchange per slot and
+/// candidate: the branchy insertion mispredicted on most candidates, measured 20 % of a 2D search);
+/// else a max-heap of the `k` smallest keys (about `n + (n − k) log k` comparisons).
 fn kth_distance(buf: &[(u64, u32)], k: usize, heap: &mut Vec<u64>) -> Real {
     debug_assert!(k >= 1 && buf.len() >= k);
-    // Few more candidates than k (a good first guess): the k-th smallest is the t-th largest,
-    // t = n − k + 1, kept in a small sorted array.
     let t = buf.len() - k + 1;
-    if t <= 8 {
-        let mut top = [0u64; 8];
-        let mut len = 0;
-        for e in buf {
-            let v = e.0;
-            if len < t {
-                let mut i = len;
-                while i > 0 && top[i - 1] < v {
-                    top[i] = top[i - 1];
-                    i -= 1;
-                }
-                top[i] = v;
-                len += 1;
-            } else if v > top[t - 1] {
-                let mut i = t - 1;
-                while i > 0 && top[i - 1] < v {
-                    top[i] = top[i - 1];
-                    i -= 1;
-                }
-                top[i] = v;
-            }
+    let bits = match t {
+        0..=4 => top_t::<4>(buf, t),
+        5..=8 => top_t::<8>(buf, t),
+        9..=16 => top_t::<16>(buf, t),
+        _ => kth_by_heap(buf, k, heap),
+    };
+    Real::from_bits(bits).sqrt()
+}
+
+/// The `t`-th largest key of `buf` (`1 ≤ t ≤ min(T, buf.len())`): the `T` largest in descending order,
+/// each candidate passed down the slots by `max`/`min` (no data-dependent branch). Keys are
+/// non-negative floats' bits, so the zero padding is never above a real key.
+#[inline]
+fn top_t<const T: usize>(buf: &[(u64, u32)], t: usize) -> u64 {
+    let mut top = [0u64; T];
+    for e in buf {
+        let mut v = e.0;
+        for slot in top.iter_mut() {
+            let a = *slot;
+            *slot = a.max(v);
+            v = a.min(v);
         }
-        return Real::from_bits(top[t - 1]).sqrt();
     }
+    top[t - 1]
+}
+
+/// The `k`-th smallest key of `buf` by a max-heap of the `k` smallest.
+fn kth_by_heap(buf: &[(u64, u32)], k: usize, heap: &mut Vec<u64>) -> u64 {
     heap.clear();
     heap.extend(buf[..k].iter().map(|e| e.0));
     // Heapify (max at the root).
@@ -70,7 +73,7 @@ fn kth_distance(buf: &[(u64, u32)], k: usize, heap: &mut Vec<u64>) -> Real {
             sift_down(heap, 0);
         }
     }
-    Real::from_bits(heap[0]).sqrt()
+    heap[0]
 }
 
 #[inline]
@@ -102,6 +105,12 @@ fn scan_iso<const D: usize>(
     me: u32,
     buf: &mut Vec<(u64, u32)>,
 ) {
+    // Branch-free filter: every candidate is written, the length advances only for the kept
+    // ones (a kept/dropped branch per candidate mispredicts about half the time).
+    let len0 = buf.len();
+    buf.resize(len0 + pts.len(), (0, 0));
+    let out = &mut buf[len0..];
+    let mut n = 0;
     for (off, xq) in pts.iter().enumerate() {
         let pos = base + off as u32;
         let mut d2 = 0.0;
@@ -110,10 +119,10 @@ fn scan_iso<const D: usize>(
             d2 += d * d;
         }
         let d2 = d2 * inv_h2;
-        if d2 <= s2 && pos != me {
-            buf.push((d2.to_bits(), pos));
-        }
+        out[n] = (d2.to_bits(), pos);
+        n += usize::from(d2 <= s2 && pos != me);
     }
+    buf.truncate(len0 + n);
 }
 
 /// As [`scan_iso`] with the metric `|G dx|²`.
@@ -127,14 +136,18 @@ fn scan_tensor<const D: usize>(
     me: u32,
     buf: &mut Vec<(u64, u32)>,
 ) {
+    let len0 = buf.len();
+    buf.resize(len0 + pts.len(), (0, 0));
+    let out = &mut buf[len0..];
+    let mut n = 0;
     for (off, xq) in pts.iter().enumerate() {
         let pos = base + off as u32;
         let dx = Vector::<D>::from_fn(|j, _| center[j] - xq[j]);
         let d2 = (g * dx).norm_squared();
-        if d2 <= s2 && pos != me {
-            buf.push((d2.to_bits(), pos));
-        }
+        out[n] = (d2.to_bits(), pos);
+        n += usize::from(d2 <= s2 && pos != me);
     }
+    buf.truncate(len0 + n);
 }
 
 /// A count-based support rule: at least `k` neighbours, near-ties within a relative `tie`.
@@ -257,6 +270,8 @@ where
             let mut runs: Vec<(u32, u32)> = Vec::with_capacity(64);
             let mut heap: Vec<u64> = Vec::with_capacity(k);
             let mut last: Option<Real> = None;
+            // The periodic images of a target (at most 3^D), reused across queries.
+            let mut centers = [[0.0; D]; 27];
             for p in range {
                 let xp = targets[p];
                 let mp = &metrics[p];
@@ -294,7 +309,6 @@ where
                     let s2 = s * s;
                     buf.clear();
                     // The periodic images of the target whose box reaches into the box.
-                    let mut centers = [[0.0; D]; 27];
                     let mut nc = 0;
                     match periodic {
                         None => {
@@ -369,23 +383,26 @@ where
                 // The k-th itself is inside whatever the rounding of √ and of the square: the
                 // squared reach gets a few ulps of room (also with tie margin 0).
                 let r2 = (radius * radius * (1.0 + 4.0 * Real::EPSILON)).to_bits();
+                // Branch-free as the scan: every entry written, the kept ones counted.
                 let start = idx.len();
+                idx.resize(start + buf.len(), 0);
+                let row = &mut idx[start..];
+                let mut kept = 0;
                 match &cells {
                     Some((_, ids, _, _)) => {
                         for e in &buf {
-                            if e.0 <= r2 {
-                                idx.push(ids[e.1 as usize]);
-                            }
+                            row[kept] = ids[e.1 as usize];
+                            kept += usize::from(e.0 <= r2);
                         }
                     }
                     None => {
                         for e in &buf {
-                            if e.0 <= r2 {
-                                idx.push(e.1);
-                            }
+                            row[kept] = e.1;
+                            kept += usize::from(e.0 <= r2);
                         }
                     }
                 }
+                idx.truncate(start + kept);
                 idx[start..].sort_unstable();
                 counts.push(idx.len() - start);
                 radii.push(radius);
@@ -407,4 +424,38 @@ where
         radius.extend_from_slice(&radii);
     }
     Ok(CountedList { list: NeighborList { offsets, indices, n_sources: sources.len() }, radius })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::kth_distance;
+
+    /// Every path of the selection (networks of 4, 8 and 16 slots, the heap) against a sort, on
+    /// keys with many ties (drawn from a few values) and on distinct keys.
+    #[test]
+    fn kth_distance_matches_a_sort() {
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let mut heap = Vec::new();
+        for n in 1..60usize {
+            for k in 1..=n {
+                for ties in [true, false] {
+                    let buf: Vec<(u64, u32)> = (0..n)
+                        .map(|i| {
+                            let d2 = if ties { (next() % 5) as f64 * 0.25 } else { (next() % 1_000_000) as f64 * 1e-3 };
+                            (d2.to_bits(), i as u32)
+                        })
+                        .collect();
+                    let mut keys: Vec<f64> = buf.iter().map(|e| f64::from_bits(e.0)).collect();
+                    keys.sort_by(f64::total_cmp);
+                    assert_eq!(kth_distance(&buf, k, &mut heap), keys[k - 1].sqrt(), "n {n} k {k} ties {ties}");
+                }
+            }
+        }
+    }
 }
