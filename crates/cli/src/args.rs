@@ -49,6 +49,11 @@ particle row by row (other columns are ignored, so the output of `organize` read
 all D² entries (T's columns are the ellipse's semi-axes, or T is symmetric positive definite) or
 the upper triangle t00,t01,t11 (3D: t00,t01,t02,t11,t12,t22) of a symmetric T.
 
+Metric: --metric reads the mesh world's metric M = T⁻ᵀT⁻¹ (eigenvalues 1/h²): a GMF .sol
+(SolAtVertices, symmetric tensor in lower-triangular order) with one metric per particle, or with
+a .mesh of the same name beside it whose vertices carry the metric (interpolated onto the
+particles); or a .vtp whose points carry a `metric` array (9 components, or 6 as XX,YY,ZZ,XY,YZ,XZ).
+
 Output: x, y[, z] and one column per operator, named as given (d[2,1] becomes d_2_1)."
 )]
 pub struct DeriveArgs {
@@ -71,6 +76,9 @@ pub struct DeriveArgs {
     /// Smoothing tensors per particle (see below).
     #[arg(long, value_name = "T.csv")]
     pub tensors: Option<PathBuf>,
+    /// The particles' tensors from a mesh-world metric field instead (see below).
+    #[arg(long, value_name = "M.sol|M.vtp", conflicts_with_all = ["tensors", "spacing"])]
+    pub metric: Option<PathBuf>,
     /// Neighbours per support (the count rule; default 2m + 4).
     #[arg(long, value_name = "K", conflicts_with = "cutoff")]
     pub support: Option<usize>,
@@ -172,6 +180,10 @@ pub struct OrganizeArgs {
     /// The field the particles adapt to (a column of --points).
     #[arg(long)]
     pub field: Option<String>,
+    /// The start particles' tensors from a metric field (.sol, with or without a .mesh beside it,
+    /// or .vtp; as `derive --metric`) instead of t00,... columns or the local spacing.
+    #[arg(long, value_name = "M.sol|M.vtp", requires = "points")]
+    pub metric: Option<PathBuf>,
     /// The domain lo,hi per axis (default: the points' bounding box). It may not reach beyond the
     /// data (the field would be extrapolated there).
     #[arg(long = "box", value_name = "LO,HI,...", allow_hyphen_values = true)]

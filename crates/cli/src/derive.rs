@@ -15,73 +15,6 @@ use crate::budget::Budget;
 use crate::input::{self, AXES, Points};
 use crate::output::Outputs;
 
-/// Splits an operator list on commas outside brackets and parses every entry.
-pub fn parse_ops<const D: usize>(spec: &str) -> Result<Vec<Operator<D>>, String>
-where
-    Const<D>: SpaceDim<D>,
-{
-    let mut parts = Vec::new();
-    let (mut depth, mut cur) = (0i32, String::new());
-    for ch in spec.chars() {
-        match ch {
-            '[' => depth += 1,
-            ']' => depth -= 1,
-            ',' if depth == 0 => {
-                parts.push(std::mem::take(&mut cur));
-                continue;
-            }
-            _ => {}
-        }
-        cur.push(ch);
-    }
-    parts.push(cur);
-    let axis = |c: char| "xyz".find(c).filter(|&a| a < D);
-    let mut ops: Vec<Operator<D>> = Vec::new();
-    for p in parts.iter().map(|p| p.trim()) {
-        let shown: String = p.escape_default().collect();
-        let bad = || {
-            format!(
-                "unknown operator `{shown}` for {D}D data (use dx dy dz dxx dyy dzz dxy dxz dyz lap grad hess d[..])"
-            )
-        };
-        if p == "grad" {
-            ops.extend(Operator::<D>::gradient());
-        } else if p == "hess" {
-            ops.extend(Operator::<D>::hessian());
-        } else if p == "lap" {
-            ops.push(Operator::laplacian());
-        } else if let Some(inner) = p.strip_prefix("d[").and_then(|s| s.strip_suffix(']')) {
-            let v: Vec<u8> =
-                inner.split(',').map(|s| s.trim().parse::<u8>()).collect::<Result<_, _>>().map_err(|_| bad())?;
-            if v.len() != D || v.iter().map(|&b| b as usize).sum::<usize>() > 10 {
-                return Err(format!("`{shown}` needs {D} entries with a total order of at most 10"));
-            }
-            // A comma-free column name for the output CSV: d[2,1] → d_2_1.
-            let name = format!("d_{}", v.iter().map(|b| b.to_string()).collect::<Vec<_>>().join("_"));
-            ops.push(Operator::derivative(MultiIndex(std::array::from_fn(|k| v[k]))).named(&name));
-        } else if let Some(ax) = p.strip_prefix('d') {
-            let chars: Vec<char> = ax.chars().collect();
-            match chars.as_slice() {
-                [a] => ops.push(Operator::partial(axis(*a).ok_or_else(bad)?, 1).map_err(|e| e.to_string())?),
-                [a, b] => {
-                    let (i, j) = (axis(*a).ok_or_else(bad)?, axis(*b).ok_or_else(bad)?);
-                    ops.push(Operator::second(i, j).map_err(|e| e.to_string())?);
-                }
-                _ => return Err(bad()),
-            }
-        } else {
-            return Err(bad());
-        }
-    }
-    // One column per operator: the same one twice (`dx,grad`) is refused, not renamed.
-    for (i, op) in ops.iter().enumerate() {
-        if let Some(prev) = ops[..i].iter().find(|o| o.terms() == op.terms()) {
-            return Err(format!("operator `{}` requested twice (as `{}` and `{}`)", op.name(), prev.name(), op.name()));
-        }
-    }
-    Ok(ops)
-}
-
 #[derive(Serialize)]
 struct Timings {
     read: f64,
@@ -175,6 +108,9 @@ pub fn run(a: &DeriveArgs, budget: &Budget) -> Result<(), String> {
     if let Some(t) = &a.tensors {
         out.input("--tensors", t)?;
     }
+    if let Some(m) = &a.metric {
+        out.input("--metric", m)?;
+    }
     out.output("--out", &a.out)?;
     if let Some(r) = &a.report {
         out.output("--report", r)?;
@@ -220,7 +156,7 @@ where
     if AXES[..D].contains(&a.field.as_str()) {
         return Err(format!("--field {} is a coordinate column", a.field));
     }
-    let ops = parse_ops::<D>(&a.op)?;
+    let ops = Operator::<D>::parse_list(&a.op).map_err(|e| e.to_string())?;
     let order = a.order as usize;
     let m = ops
         .iter()
@@ -268,12 +204,16 @@ where
 
     // Metrics: the tensors' shape, or a circle; the radius rule also needs their size.
     let t = Instant::now();
-    let tensors = match &a.tensors {
-        Some(path) => {
+    let tensors = match (&a.tensors, &a.metric) {
+        (Some(path), _) => {
             let tt = if path == &a.points { None } else { Some(input::read_table(path, budget)?) };
             Some(input::read_tensors::<D>(path, tt.as_ref().unwrap_or(&pts.table), n)?)
         }
-        None => None,
+        (None, Some(path)) => Some(
+            aniso_particles::io::gmf::read_metric_for::<D>(path, &pts.positions)
+                .map_err(|e| input::describe(&e, &pts))?,
+        ),
+        (None, None) => None,
     };
     t_read += t.elapsed().as_secs_f64();
     // The data's median spacing, for the warnings of the radius rule.

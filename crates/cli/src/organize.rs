@@ -53,6 +53,9 @@ pub fn run(a: &OrganizeArgs, budget: &Budget) -> Result<(), String> {
     if let Some(p) = &a.points {
         outputs.input("--points", p)?;
     }
+    if let Some(m) = &a.metric {
+        outputs.input("--metric", m)?;
+    }
     for (label, path) in [("--out", &a.out), ("--vtk", &a.vtk), ("--report", &a.report)] {
         if let Some(p) = path {
             outputs.output(label, p)?;
@@ -173,9 +176,19 @@ where
         .filter(|(name, _)| !AXES[..D].contains(&name.as_str()) && !input::is_tensor_column(name, D))
         .collect();
     let has_tensors = input::tensor_layout(path, &pts.table, D)?.is_some();
+    if has_tensors && a.metric.is_some() {
+        return Err(format!(
+            "{} has tensor columns (t00, ...) and --metric is given: one source of tensors, please",
+            path.display()
+        ));
+    }
     let job = Job { args: a, outputs, field, exact: None, periodic, budget_particles };
-    if has_tensors {
-        let t = input::read_tensors::<D>(path, &pts.table, n)?;
+    if has_tensors || a.metric.is_some() {
+        let t = match &a.metric {
+            Some(m) => aniso_particles::io::gmf::read_metric_for::<D>(m, &pts.positions)
+                .map_err(|e| input::describe(&e, &pts))?,
+            None => input::read_tensors::<D>(path, &pts.table, n)?,
+        };
         let mut start = ParticleSet::new(pts.positions.clone(), t).map_err(|e| input::describe(&e, &pts))?;
         for (name, col) in &fields {
             start.add_field(name, col.to_vec()).map_err(|e| e.to_string())?;

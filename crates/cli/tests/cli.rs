@@ -180,6 +180,51 @@ fn derive_3d_with_full_and_symmetric_tensors() {
             assert!((a.columns[c][i] - b.columns[c][i]).abs() < 1e-9, "full and symmetric tensors differ at row {i}");
         }
     }
+    // The same ellipses as the mesh world's metric M = T⁻ᵀT⁻¹: a .sol alone (one per particle),
+    // and a .sol with the vertices in a .mesh beside it, give the same derivatives.
+    let metrics: Vec<_> = tensors.iter().map(|t| t.metric()).collect();
+    let sol = d.join("m.sol");
+    aniso_particles::io::gmf::write_sol(&sol, &metrics).unwrap();
+    let om = d.join("om.csv");
+    let r =
+        tool(&["derive", "--points", s(&p), "--field", "u", "--op", "lap,dz", "--metric", s(&sol), "--out", s(&om)]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let with = d.join("w.sol");
+    aniso_particles::io::gmf::write_sol(&with, &metrics).unwrap();
+    aniso_particles::io::gmf::write_mesh_vertices(&d.join("w.mesh"), &pts).unwrap();
+    let ow = d.join("ow.csv");
+    let r =
+        tool(&["derive", "--points", s(&p), "--field", "u", "--op", "lap,dz", "--metric", s(&with), "--out", s(&ow)]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    for o in [&om, &ow] {
+        let m = csv::read(o).unwrap();
+        for i in 0..pts.len() {
+            for c in 3..5 {
+                assert!((a.columns[c][i] - m.columns[c][i]).abs() < 1e-9, "--metric and --tensors differ at row {i}");
+            }
+        }
+    }
+    // --metric and --tensors together are refused.
+    let r = tool(&[
+        "derive",
+        "--points",
+        s(&p),
+        "--field",
+        "u",
+        "--op",
+        "dx",
+        "--metric",
+        s(&sol),
+        "--tensors",
+        s(&t9),
+        "--out",
+        s(&om),
+    ]);
+    assert_eq!(r.code, 2, "{}", r.stderr);
+    // A .sol for fewer particles names both counts.
+    aniso_particles::io::gmf::write_sol(&sol, &metrics[1..]).unwrap();
+    let r = tool(&["derive", "--points", s(&p), "--field", "u", "--op", "dx", "--metric", s(&sol), "--out", s(&om)]);
+    assert!(r.code != 0 && r.stderr.contains(&format!("expected {}", pts.len())), "{}", r.stderr);
 }
 
 /// Issue 9 at the tool: ordinary data, no options but the required ones, every operator.
@@ -230,7 +275,15 @@ fn organize_ridge_and_its_output_reads_back() {
         tool(&["organize", "--case", "ridge2d", "--dmax", "0.14", "--out", s(&o), "--report", s(&r), "--vtk", s(&v)]);
     assert_eq!(run.code, 0, "{}", run.stderr);
     let (n, arrays) = aniso_particles::io::vtk::read_vtp_summary(&v).unwrap();
-    assert_eq!(arrays, vec![("u".to_string(), 1), ("smoothing_tensor".to_string(), 9), ("neighbors".to_string(), 1)]);
+    assert_eq!(
+        arrays,
+        vec![
+            ("u".to_string(), 1),
+            ("smoothing_tensor".to_string(), 9),
+            ("metric".to_string(), 9),
+            ("neighbors".to_string(), 1)
+        ]
+    );
     let j = json(&r);
     for k in [
         "n",

@@ -149,6 +149,19 @@ impl Error {
     pub fn metric(particle: Option<usize>, reason: impl Into<String>) -> Self {
         Error::InvalidMetric { particle, reason: reason.into() }
     }
+    /// The particle the error names, if it names one (for bindings that attach it to their own
+    /// exception type; a duplicate pair gives its first particle).
+    pub fn particle(&self) -> Option<usize> {
+        match self {
+            Error::NonFinite { index, .. } | Error::OutOfRange { index, .. } => Some(*index),
+            Error::InvalidMetric { particle, .. } => *particle,
+            Error::TooFewNeighbors { particle, .. }
+            | Error::RankDeficient { particle, .. }
+            | Error::StepCollapsed { particle, .. } => Some(*particle),
+            Error::DuplicateParticles { first, .. } => Some(*first),
+            _ => None,
+        }
+    }
     /// The same error with a local particle index `i` replaced by `map[i]` (for errors raised on
     /// a subset of a set's particles).
     pub(crate) fn renumber(self, map: &[usize]) -> Self {

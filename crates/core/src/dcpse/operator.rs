@@ -27,6 +27,81 @@ impl<const D: usize> Operator<D> {
     pub fn derivative(beta: MultiIndex<D>) -> Self {
         Operator { terms: vec![(1.0, beta)], name: beta.to_string() }
     }
+    /// Parses a comma-separated operator list, as the command line and the Python binding take
+    /// it: `dx dy dz` (first partials), `dxx dyy dxy …` (second), `lap`, `grad` (all first
+    /// partials), `hess` (the `D(D+1)/2` second partials) and `d[a,b(,c)]` for any multi-index
+    /// (total order at most 10; named `d_a_b`). Commas inside brackets belong to the index. The
+    /// same operator twice (`dx,grad`) is refused, so that every result has one name.
+    pub fn parse_list(spec: &str) -> Result<Vec<Self>> {
+        let mut parts = Vec::new();
+        let (mut depth, mut cur) = (0i32, String::new());
+        for ch in spec.chars() {
+            match ch {
+                '[' => depth += 1,
+                ']' => depth -= 1,
+                ',' if depth == 0 => {
+                    parts.push(std::mem::take(&mut cur));
+                    continue;
+                }
+                _ => {}
+            }
+            cur.push(ch);
+        }
+        parts.push(cur);
+        let axis = |c: char| "xyz".find(c).filter(|&a| a < D);
+        let mut ops: Vec<Self> = Vec::new();
+        for p in parts.iter().map(|p| p.trim()) {
+            let shown: String = p.escape_default().collect();
+            let bad = || {
+                Error::param(
+                    "op",
+                    format!(
+                        "unknown operator `{shown}` for {D}D data (use dx dy dz dxx dyy dzz dxy dxz dyz lap grad hess d[..])"
+                    ),
+                )
+            };
+            if p == "grad" {
+                ops.extend(Self::gradient());
+            } else if p == "hess" {
+                ops.extend(Self::hessian());
+            } else if p == "lap" {
+                ops.push(Self::laplacian());
+            } else if let Some(inner) = p.strip_prefix("d[").and_then(|s| s.strip_suffix(']')) {
+                let v: Vec<u8> = inner
+                    .split(',')
+                    .map(|s| s.trim().parse::<u8>())
+                    .collect::<std::result::Result<_, _>>()
+                    .map_err(|_| bad())?;
+                if v.len() != D || v.iter().map(|&b| b as usize).sum::<usize>() > 10 {
+                    return Err(Error::param(
+                        "op",
+                        format!("`{shown}` needs {D} entries with a total order of at most 10"),
+                    ));
+                }
+                // A comma-free name (a CSV column, a dict key): d[2,1] → d_2_1.
+                let name = format!("d_{}", v.iter().map(|b| b.to_string()).collect::<Vec<_>>().join("_"));
+                ops.push(Self::derivative(MultiIndex(std::array::from_fn(|k| v[k]))).named(&name));
+            } else if let Some(ax) = p.strip_prefix('d') {
+                let chars: Vec<char> = ax.chars().collect();
+                match chars.as_slice() {
+                    [a] => ops.push(Self::partial(axis(*a).ok_or_else(bad)?, 1)?),
+                    [a, b] => ops.push(Self::second(axis(*a).ok_or_else(bad)?, axis(*b).ok_or_else(bad)?)?),
+                    _ => return Err(bad()),
+                }
+            } else {
+                return Err(bad());
+            }
+        }
+        for (i, op) in ops.iter().enumerate() {
+            if let Some(prev) = ops[..i].iter().find(|o| o.terms() == op.terms()) {
+                return Err(Error::param(
+                    "op",
+                    format!("operator `{}` requested twice (as `{}` and `{}`)", op.name(), prev.name(), op.name()),
+                ));
+            }
+        }
+        Ok(ops)
+    }
     /// `∂^k / ∂x_axis^k`.
     pub fn partial(axis: usize, order: u8) -> Result<Self> {
         let mut op = Self::derivative(MultiIndex::axis(axis, order)?);

@@ -94,6 +94,22 @@ where
         })
     });
     data_array(&mut s, "Float64", Some("smoothing_tensor"), 9, &f64_bytes(tensors), ind);
+    // The mesh world's metric M = T⁻ᵀT⁻¹ (eigenvalues 1/h²), 2D padded with 1/min² on the third axis.
+    let metrics = set.metrics().iter().flat_map(|m| {
+        let g = m.metric();
+        let min = m.min_axis();
+        (0..9).map(move |k| {
+            let (i, j) = (k / 3, k % 3);
+            if i < D && j < D {
+                g[(i, j)]
+            } else if i == j {
+                1.0 / (min * min)
+            } else {
+                0.0
+            }
+        })
+    });
+    data_array(&mut s, "Float64", Some("metric"), 9, &f64_bytes(metrics), ind);
     if let Some(l) = neighbors {
         data_array(&mut s, "Int64", Some("neighbors"), 1, &i64_bytes(l.support_sizes().map(|c| c as i64)), ind);
     }

@@ -79,3 +79,131 @@ fn large_csv_parses_in_parts_with_the_right_lines() {
     let e = csv::parse(&(lines.join("\n") + "\n"), "big").unwrap_err().to_string();
     assert!(e.contains(&format!("line {bad_line}, column 3")), "{e}");
 }
+
+mod gmf {
+    use aniso_particles::io::gmf::{mesh_vertices_string, metric_at, parse_mesh_vertices, parse_sol, sol_string};
+    use aniso_particles::prelude::*;
+
+    /// The largest entry of `a − b` relative to the largest entry of `b`.
+    fn rel<const D: usize>(a: &nalgebra::SMatrix<f64, D, D>, b: &nalgebra::SMatrix<f64, D, D>) -> f64 {
+        (a - b).amax() / b.amax()
+    }
+
+    fn round_trip<const D: usize>()
+    where
+        nalgebra::Const<D>: SpaceDim<D>,
+    {
+        // Random rotated tensors over 3 decades of size and anisotropy up to 30.
+        let (pts, h) = sample::distorted_grid::<D>(5, 0.0, 1.0, 0.3, 11).unwrap();
+        let t = sample::random_tensors::<D>(pts.len(), h, 30.0, 12).unwrap();
+        let metrics: Vec<_> = t.iter().enumerate().map(|(i, m)| m.metric() * 10f64.powi((i % 4) as i32 - 2)).collect();
+        let text = sol_string(&metrics);
+        let back = parse_sol::<D>(&text, "m.sol").unwrap();
+        assert_eq!(back.len(), metrics.len());
+        for (a, b) in back.iter().zip(&metrics) {
+            // The file holds the symmetric part in shortest round-trip decimals.
+            assert!(rel(a, &(0.5 * (b + b.transpose()))) == 0.0);
+        }
+        // .sol → particles' tensors → .sol: the metric survives the eigen-decomposition.
+        for m in &back {
+            let tensor = Tensor::<D>::from_metric(*m).unwrap();
+            assert!(rel(&tensor.metric(), m) < 1e-12, "{}", rel(&tensor.metric(), m));
+        }
+        let verts = parse_mesh_vertices::<D>(&mesh_vertices_string(&pts), "v.mesh").unwrap();
+        assert_eq!(verts, pts);
+    }
+
+    #[test]
+    fn sol_round_trips_in_2d_and_3d() {
+        round_trip::<2>();
+        round_trip::<3>();
+    }
+
+    #[test]
+    fn sol_with_several_fields_comments_and_fortran_exponents() {
+        // A scalar field before the tensor field; a comment; the keyword in another case.
+        let text = "MeshVersionFormatted 2\nDimension\n2\n# a comment\nsolatvertices\n2\n2 1 3\n\
+                    7.0 4.0D+00 1.0 9.0\n8.0 1.0 0.0 1.0\nEnd\n";
+        let m = parse_sol::<2>(text, "s.sol").unwrap();
+        assert_eq!(m[0][(0, 0)], 4.0);
+        assert_eq!((m[0][(1, 0)], m[0][(0, 1)], m[0][(1, 1)]), (1.0, 1.0, 9.0));
+        assert_eq!(m[1], nalgebra::Matrix2::identity());
+    }
+
+    #[test]
+    fn bad_sol_files_name_the_vertex_or_the_line() {
+        let head = "MeshVersionFormatted 2\nDimension 2\nSolAtVertices\n2\n1 3\n";
+        // Not positive definite: vertex 1 (0-based) named.
+        let e = parse_sol::<2>(&format!("{head}1 0 1\n1 2 1\nEnd\n"), "s.sol").unwrap_err();
+        assert_eq!(e.particle(), Some(1), "{e}");
+        // Not a number: the line named.
+        let e = parse_sol::<2>(&format!("{head}1 0 1\n1 x 1\nEnd\n"), "s.sol").unwrap_err();
+        assert!(matches!(e, Error::Parse { line: 7, .. }), "{e}");
+        // Truncated, wrong dimension, no tensor field.
+        assert!(parse_sol::<2>(&format!("{head}1 0 1\n"), "s.sol").is_err());
+        assert!(parse_sol::<3>(&format!("{head}1 0 1\n1 0 1\n"), "s.sol").is_err());
+        let e = parse_sol::<2>("Dimension 2\nSolAtVertices\n1\n1 1\n3.0\n", "s.sol").unwrap_err();
+        assert!(e.to_string().contains("type 3"), "{e}");
+    }
+
+    #[test]
+    fn metric_at_is_exact_on_sources_and_spd_between() {
+        let src: Vec<[f64; 2]> = (0..6).flat_map(|i| (0..6).map(move |j| [i as f64 * 0.2, j as f64 * 0.2])).collect();
+        let t = sample::random_tensors::<2>(src.len(), 0.1, 8.0, 5).unwrap();
+        let m: Vec<_> = t.iter().map(|x| x.metric()).collect();
+        let on = metric_at(&src, &src, &m).unwrap();
+        for (a, b) in on.iter().zip(&m) {
+            assert!(rel(&a.metric(), b) < 1e-12);
+        }
+        let between: Vec<[f64; 2]> = (0..25).map(|i| [0.1 + 0.04 * i as f64, 0.93 - 0.035 * i as f64]).collect();
+        let mid = metric_at(&between, &src, &m).unwrap();
+        // Between sources: within the range of the sources' sizes (a mean of SPD matrices).
+        let (lo, hi) = m.iter().fold((f64::INFINITY, 0.0f64), |b, x| {
+            let e = x.symmetric_eigenvalues();
+            (b.0.min(e.min()), b.1.max(e.max()))
+        });
+        for x in &mid {
+            let e = x.metric().symmetric_eigenvalues();
+            assert!(e.min() >= lo * (1.0 - 1e-12) && e.max() <= hi * (1.0 + 1e-12));
+        }
+        assert!(metric_at(&between, &src, &m[..3]).is_err());
+    }
+
+    /// Metric files of both worlds onto particles: a `.sol` alone (one per particle), a `.sol`
+    /// with a `.mesh` beside it (interpolated), and this library's own `.vtp` (its `metric`).
+    #[test]
+    fn metric_files_load_onto_particles() {
+        use aniso_particles::io::gmf::{read_metric_for, write_mesh_vertices, write_sol};
+        use aniso_particles::io::vtk::write_vtp;
+        let dir = std::env::temp_dir().join(format!("aniso-gmf-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (pts, h) = sample::distorted_grid::<3>(4, 0.0, 1.0, 0.3, 21).unwrap();
+        let t = sample::random_tensors::<3>(pts.len(), h, 6.0, 22).unwrap();
+        let m: Vec<_> = t.iter().map(|x| x.metric()).collect();
+        let check = |got: &[Tensor<3>]| {
+            assert_eq!(got.len(), m.len());
+            for (a, b) in got.iter().zip(&m) {
+                assert!(rel(&a.metric(), b) < 1e-12, "{}", rel(&a.metric(), b));
+            }
+        };
+        let alone = dir.join("alone.sol");
+        write_sol(&alone, &m).unwrap();
+        check(&read_metric_for::<3>(&alone, &pts).unwrap());
+        // One particle too many: a length error, not a silent truncation.
+        let mut more = pts.clone();
+        more.push([0.5; 3]);
+        assert!(matches!(read_metric_for::<3>(&alone, &more), Err(Error::LengthMismatch { .. })));
+        let with = dir.join("with.sol");
+        write_sol(&with, &m).unwrap();
+        write_mesh_vertices(&dir.join("with.mesh"), &pts).unwrap();
+        check(&read_metric_for::<3>(&with, &pts).unwrap());
+        // The extra particle between vertices gets an SPD metric.
+        assert_eq!(read_metric_for::<3>(&with, &more).unwrap().len(), more.len());
+        let set = ParticleSet::new(pts.clone(), t.clone()).unwrap();
+        let vtp = dir.join("set.vtp");
+        write_vtp(&vtp, &set, None).unwrap();
+        check(&read_metric_for::<3>(&vtp, &pts).unwrap());
+        assert!(read_metric_for::<3>(&dir.join("x.solb"), &pts).is_err());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
