@@ -95,35 +95,6 @@ where
     }
 }
 
-/// A tensor from the `D²` entries of `T` row by row: orthogonal columns are the semi-axes; else a
-/// symmetric positive definite `T` gives them as its eigenvectors times its eigenvalues.
-pub fn tensor_from_entries<const D: usize>(t: Matrix<D>) -> aniso_particles::Result<Tensor<D>>
-where
-    Const<D>: SpaceDim<D>,
-{
-    match Tensor::from_matrix(t) {
-        Ok(m) => Ok(m),
-        Err(first) => {
-            let scale = t.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
-            let asym = (t - t.transpose()).iter().fold(0.0_f64, |a, v| a.max(v.abs()));
-            if scale > 0.0 && asym <= 1e-10 * scale {
-                let (vals, vecs) = <Const<D> as SpaceDim<D>>::symmetric_eigen(&(0.5 * (t + t.transpose())));
-                if vals[D - 1] <= 0.0 {
-                    return Err(Error::metric(
-                        None,
-                        format!("the symmetric tensor is not positive definite (eigenvalue {:.3e})", vals[D - 1]),
-                    ));
-                }
-                let dirs: [Vector<D>; D] = std::array::from_fn(|j| vecs.column(j).into_owned());
-                let lengths: [f64; D] = std::array::from_fn(|j| vals[j]);
-                Tensor::from_axes(dirs, lengths)
-            } else {
-                Err(first)
-            }
-        }
-    }
-}
-
 /// Whether a table holds tensors: `None` without tensor columns, `Some(symmetric)` with a complete
 /// set (every entry, or the upper triangle), an error with only some of them.
 pub fn tensor_layout(path: &Path, table: &Table, d: usize) -> Result<Option<bool>, String> {
@@ -177,7 +148,7 @@ where
     (0..n)
         .map(|p| {
             let t = Matrix::<D>::from_fn(|i, j| cols[i][j][p]);
-            tensor_from_entries(t).map_err(|e| {
+            Tensor::from_entries(t).map_err(|e| {
                 format!(
                     "{}, line {}: the tensor of particle {p}: {}",
                     path.display(),

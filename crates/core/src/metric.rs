@@ -173,6 +173,34 @@ where
         Self::from_matrix(t)
     }
 
+    /// From the `D²` entries of a smoothing tensor as users write them: orthogonal columns are
+    /// the semi-axes ([`Tensor::from_matrix`]); else a symmetric positive definite `T` (the form
+    /// `R L Rᵀ` of the same ellipse, and `M^{-1/2}` of its metric) gives them as its eigenvectors
+    /// times its eigenvalues.
+    pub fn from_entries(t: Matrix<D>) -> Result<Self> {
+        match Self::from_matrix(t) {
+            Ok(m) => Ok(m),
+            Err(first) => {
+                let scale = t.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+                let asym = (t - t.transpose()).iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+                if scale > 0.0 && asym <= 1e-10 * scale {
+                    let (vals, vecs) = <Const<D> as SpaceDim<D>>::symmetric_eigen(&(0.5 * (t + t.transpose())));
+                    if vals[D - 1] <= 0.0 {
+                        return Err(Error::metric(
+                            None,
+                            format!("the symmetric tensor is not positive definite (eigenvalue {:.3e})", vals[D - 1]),
+                        ));
+                    }
+                    let dirs: [Vector<D>; D] = std::array::from_fn(|j| vecs.column(j).into_owned());
+                    let lengths: [Real; D] = std::array::from_fn(|j| vals[j]);
+                    Self::from_axes(dirs, lengths)
+                } else {
+                    Err(first)
+                }
+            }
+        }
+    }
+
     /// From the smoothing tensor itself: the columns of `t` are the semi-axes. They must be finite,
     /// non-zero and mutually orthogonal (relative tolerance [`ORTHOGONALITY_TOLERANCE`]), with an
     /// anisotropy ratio of at most [`MAX_ANISOTROPY`].

@@ -160,7 +160,9 @@ fn attr(tag: &str, key: &str) -> Option<String> {
     Some(unescape(&tag[start..end]))
 }
 
-/// Reads a `.vtp` file written by [`write_vtp`] (inline binary `Float64` and `Int64` arrays).
+/// Reads a `.vtp` file: this library's own ([`write_vtp`]) and VTK's with inline arrays, ascii or
+/// uncompressed binary (`UInt32` or `UInt64` block headers; `Float32/64`, `Int32/64`, `UInt32/64`).
+/// Appended data and compressed blocks fail with a typed error that says so.
 pub fn read_vtp(path: &Path) -> Result<VtpData> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::Io(format!("cannot read {}: {e}", path.display())))?;
     let file = path.display().to_string();
@@ -173,6 +175,13 @@ pub fn read_vtp(path: &Path) -> Result<VtpData> {
     let points: usize = attr(&text[piece..tag_end], "NumberOfPoints")
         .and_then(|v| v.parse().ok())
         .ok_or_else(|| bad(piece, "no NumberOfPoints"))?;
+    // The binary block header: UInt64 (this library's files) or UInt32 (VTK's older default).
+    let root = text.find("<VTKFile").map(|i| &text[i..i + text[i..].find('>').unwrap_or(0)]).unwrap_or("");
+    let header = if attr(root, "header_type").as_deref() == Some("UInt32") { 4 } else { 8 };
+    let compressed = attr(root, "compressor").is_some();
+    if attr(root, "byte_order").as_deref() == Some("BigEndian") {
+        return Err(bad(0, "big-endian files are not read"));
+    }
     let mut arrays = Vec::new();
     let mut at = 0;
     while let Some(i) = text[at..].find("<DataArray ") {
@@ -183,27 +192,49 @@ pub fn read_vtp(path: &Path) -> Result<VtpData> {
         let name = attr(tag, "Name").unwrap_or_default();
         let comps: usize = attr(tag, "NumberOfComponents").and_then(|v| v.parse().ok()).unwrap_or(1);
         let ty = attr(tag, "type").unwrap_or_default();
-        if attr(tag, "format").as_deref() != Some("binary") {
-            return Err(bad(start, "only inline binary arrays are read"));
-        }
-        let bytes = B64.decode(text[close + 1..end].trim()).map_err(|e| bad(start, &format!("bad base64: {e}")))?;
-        if bytes.len() < 8 {
-            return Err(bad(start, "array shorter than its header"));
-        }
-        let len = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
-        if len != bytes.len() - 8 || !len.is_multiple_of(8) {
-            return Err(bad(start, "array length does not match its header"));
-        }
-        let values: Vec<f64> = bytes[8..]
-            .chunks_exact(8)
-            .map(|c| {
-                let b: [u8; 8] = c.try_into().expect("8 bytes");
-                match ty.as_str() {
-                    "Int64" => i64::from_le_bytes(b) as f64,
-                    _ => f64::from_le_bytes(b),
+        // The values end at the first nested tag (VTK adds <InformationKey> elements after them).
+        let body = &text[close + 1..end];
+        let body = &body[..body.find('<').unwrap_or(body.len())];
+        let values: Vec<f64> = match attr(tag, "format").as_deref() {
+            // ASCII arrays (VTK writers in ascii mode, hand-made files).
+            Some("ascii") => body
+                .split_whitespace()
+                .map(|t| t.parse::<f64>().map_err(|_| bad(start, &format!("`{t}` is not a number"))))
+                .collect::<Result<_>>()?,
+            Some("binary") => {
+                if compressed {
+                    return Err(bad(start, "compressed arrays are not read (write without a compressor)"));
                 }
-            })
-            .collect();
+                let bytes = B64.decode(body.trim()).map_err(|e| bad(start, &format!("bad base64: {e}")))?;
+                if bytes.len() < header {
+                    return Err(bad(start, "array shorter than its header"));
+                }
+                let len = if header == 8 {
+                    u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize
+                } else {
+                    u32::from_le_bytes(bytes[..4].try_into().expect("4 bytes")) as usize
+                };
+                let width = match ty.as_str() {
+                    "Float32" | "Int32" | "UInt32" => 4,
+                    _ => 8,
+                };
+                if len != bytes.len() - header || !len.is_multiple_of(width) {
+                    return Err(bad(start, "array length does not match its header"));
+                }
+                bytes[header..]
+                    .chunks_exact(width)
+                    .map(|c| match (ty.as_str(), width) {
+                        ("Int64", _) => i64::from_le_bytes(c.try_into().expect("8 bytes")) as f64,
+                        ("UInt64", _) => u64::from_le_bytes(c.try_into().expect("8 bytes")) as f64,
+                        ("Float32", _) => f32::from_le_bytes(c.try_into().expect("4 bytes")) as f64,
+                        ("Int32", _) => i32::from_le_bytes(c.try_into().expect("4 bytes")) as f64,
+                        ("UInt32", _) => u32::from_le_bytes(c.try_into().expect("4 bytes")) as f64,
+                        _ => f64::from_le_bytes(c.try_into().expect("8 bytes")),
+                    })
+                    .collect()
+            }
+            _ => return Err(bad(start, "only inline ascii and binary arrays are read (not appended data)")),
+        };
         arrays.push((name, comps, values));
         at = end;
     }
