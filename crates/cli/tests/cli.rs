@@ -882,3 +882,43 @@ fn organize_from_a_fill() {
     assert!((out[1].0 / out[0].0 - 1.0).abs() < 0.1, "{out:?}");
     assert!((out[1].1 / out[0].1 - 1.0).abs() < 0.25, "{out:?}");
 }
+
+/// `organize --metric`: the start tensors from a mesh-world metric file; one source of tensors.
+#[test]
+fn organize_takes_its_start_tensors_from_a_metric_file() {
+    let d = folder("ometric");
+    let p = d.join("p.csv");
+    let pts = points_2d(&p);
+    let h = 1.0 / 25.0;
+    let metrics: Vec<_> =
+        sample::random_tensors::<2>(pts.len(), h, 3.0, 8).unwrap().iter().map(|t| t.metric()).collect();
+    let sol = d.join("m.sol");
+    aniso_particles::io::gmf::write_sol(&sol, &metrics).unwrap();
+    let out = d.join("o.csv");
+    let r = tool(&[
+        "organize",
+        "--points",
+        s(&p),
+        "--field",
+        "u",
+        "--dmax",
+        "0.2",
+        "--metric",
+        s(&sol),
+        "--max-outer",
+        "2",
+        "--out",
+        s(&out),
+    ]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    assert!(csv::read(&out).unwrap().rows() > 0);
+    // The output carries t00,... columns: with --metric as well, the tool refuses to choose.
+    let r = tool(&["organize", "--points", s(&out), "--field", "u", "--dmax", "0.2", "--metric", s(&sol)]);
+    assert_eq!(r.code, 2);
+    assert!(r.stderr.contains("one source of tensors"), "{}", r.stderr);
+    // A metric file for other particles (no .mesh beside it) is a length error naming both counts.
+    aniso_particles::io::gmf::write_sol(&sol, &metrics[..10]).unwrap();
+    let r = tool(&["organize", "--points", s(&p), "--field", "u", "--dmax", "0.2", "--metric", s(&sol)]);
+    assert_eq!(r.code, 2);
+    assert!(r.stderr.contains(&format!("expected {}", pts.len())), "{}", r.stderr);
+}
