@@ -126,6 +126,19 @@ fn optional<'a>(a: &'a Option<PyReadonlyArray3<'_, f64>>, what: &str) -> PyResul
     a.as_ref().map(|t| slice(t, what)).transpose()
 }
 
+/// What [`build`] takes from a call: the dimension, the points' entries, and the tensors
+/// (`false`) or metrics (`true`) if given.
+type Inputs<'a> = (usize, &'a [f64], Option<(&'a [f64], bool)>);
+
+fn inputs<'a>(
+    points: &'a PyReadonlyArray2<'_, f64>,
+    tensors: &'a Option<PyReadonlyArray3<'_, f64>>,
+    metric: &'a Option<PyReadonlyArray3<'_, f64>>,
+) -> PyResult<Inputs<'a>> {
+    let t = optional(tensors, "tensors")?.map(|t| (t, false)).or(optional(metric, "metric")?.map(|m| (m, true)));
+    Ok((dim_of(points)?, slice(points, "points")?, t))
+}
+
 /// Names and columns of derived values.
 type Columns<'py> = (Vec<String>, Vec<Bound<'py, PyArray1<f64>>>);
 
@@ -143,9 +156,8 @@ fn derive<'py>(
     metric: Option<PyReadonlyArray3<'py, f64>>,
     support: Option<usize>,
 ) -> PyResult<Columns<'py>> {
-    let d = dim_of(&points)?;
-    let (p, u) = (slice(&points, "points")?, slice(&values, "values")?);
-    let t = optional(&tensors, "tensors")?.map(|t| (t, false)).or(optional(&metric, "metric")?.map(|m| (m, true)));
+    let (d, p, t) = inputs(&points, &tensors, &metric)?;
+    let u = slice(&values, "values")?;
     let n = points.shape()[0];
     let out: Res<(Vec<String>, Vec<Vec<f64>>)> = py.detach(|| {
         if u.len() != n {
@@ -174,9 +186,7 @@ fn stencils<'py>(
     metric: Option<PyReadonlyArray3<'py, f64>>,
     support: Option<usize>,
 ) -> PyResult<Vec<Csr<'py>>> {
-    let d = dim_of(&points)?;
-    let p = slice(&points, "points")?;
-    let t = optional(&tensors, "tensors")?.map(|t| (t, false)).or(optional(&metric, "metric")?.map(|m| (m, true)));
+    let (d, p, t) = inputs(&points, &tensors, &metric)?;
     type Raw = (String, Vec<i64>, Vec<i64>, Vec<f64>);
     let out: Res<Vec<Raw>> = py.detach(|| {
         let st = if d == 2 { build::<2>(p, ops, order, t, support)? } else { build::<3>(p, ops, order, t, support)? };

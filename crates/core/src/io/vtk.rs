@@ -18,7 +18,7 @@ use crate::error::{Error, Result};
 use crate::metric::LocalMetric;
 use crate::neighbors::NeighborList;
 use crate::particles::ParticleSet;
-use crate::space::SpaceDim;
+use crate::space::{Matrix, Real, SpaceDim};
 
 /// Escapes a string for an XML attribute value.
 fn xml_attr(s: &str) -> String {
@@ -79,36 +79,23 @@ where
     for name in set.field_names() {
         data_array(&mut s, "Float64", Some(name), 1, &f64_bytes(set.field(name)?.iter().copied()), ind);
     }
-    let tensors = set.metrics().iter().flat_map(|m| {
-        let t = m.smoothing_tensor();
-        let min = m.min_axis();
+    // A D × D tensor as VTK's 3 × 3, a 2D one padded with `third` on the third axis.
+    fn padded<const D: usize>(t: Matrix<D>, third: Real) -> impl Iterator<Item = Real> {
         (0..9).map(move |k| {
             let (i, j) = (k / 3, k % 3);
             if i < D && j < D {
                 t[(i, j)]
             } else if i == j {
-                min
+                third
             } else {
                 0.0
             }
         })
-    });
+    }
+    let tensors = set.metrics().iter().flat_map(|m| padded(m.smoothing_tensor(), m.min_axis()));
     data_array(&mut s, "Float64", Some("smoothing_tensor"), 9, &f64_bytes(tensors), ind);
     // The mesh world's metric M = T⁻ᵀT⁻¹ (eigenvalues 1/h²), 2D padded with 1/min² on the third axis.
-    let metrics = set.metrics().iter().flat_map(|m| {
-        let g = m.metric();
-        let min = m.min_axis();
-        (0..9).map(move |k| {
-            let (i, j) = (k / 3, k % 3);
-            if i < D && j < D {
-                g[(i, j)]
-            } else if i == j {
-                1.0 / (min * min)
-            } else {
-                0.0
-            }
-        })
-    });
+    let metrics = set.metrics().iter().flat_map(|m| padded(m.metric(), 1.0 / (m.min_axis() * m.min_axis())));
     data_array(&mut s, "Float64", Some("metric"), 9, &f64_bytes(metrics), ind);
     if let Some(l) = neighbors {
         data_array(&mut s, "Int64", Some("neighbors"), 1, &i64_bytes(l.support_sizes().map(|c| c as i64)), ind);
