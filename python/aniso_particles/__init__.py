@@ -97,6 +97,11 @@ def derive(
     (columns the kernel's semi-axes), or ``metric``: (n, d, d) metrics M = T⁻ᵀT⁻¹ or the path of a
     ``.sol``/``.vtp`` metric file. ``support``: neighbours per stencil (default 2m + 4 for a basis
     of m monomials, measured in each particle's metric). Returns ``{name: (n,) array}``.
+
+    Operators asked for together share one support per particle, sized for the largest basis
+    among them: ``dx`` asked with ``lap`` uses more neighbours than ``dx`` alone, and the two
+    results differ within the method's error. :func:`stencils` with the same ``ops`` gives the
+    same numbers as a matrix.
     """
     p = _points(points)
     u = _f64(values, "values", 1)
