@@ -47,30 +47,34 @@ impl<'a> Tokens<'a> {
         Error::Parse { file: self.file.clone(), line, column: 1, reason: reason.into() }
     }
 
-    fn next(&mut self, what: &str) -> Result<&'a str> {
-        let t = self.items.get(self.at).map(|t| t.0).ok_or_else(|| self.error(format!("file ends before {what}")))?;
+    // `what` names the entry in messages; it is built only when one is (not once per number).
+    fn next(&mut self, what: &impl Fn() -> String) -> Result<&'a str> {
+        let t =
+            self.items.get(self.at).map(|t| t.0).ok_or_else(|| self.error(format!("file ends before {}", what())))?;
         self.at += 1;
         Ok(t)
     }
 
-    fn int(&mut self, what: &str) -> Result<usize> {
-        let t = self.next(what)?;
+    fn int(&mut self, what: impl Fn() -> String) -> Result<usize> {
+        let t = self.next(&what)?;
         t.parse::<usize>().map_err(|_| {
             self.at -= 1;
-            self.error(format!("{what}: expected a non-negative integer, got `{t}`"))
+            self.error(format!("{}: expected a non-negative integer, got `{t}`", what()))
         })
     }
 
-    fn real(&mut self, what: &str) -> Result<Real> {
-        let t = self.next(what)?;
-        // Fortran-style exponents (`1.0D+00`) appear in older files.
-        let v = t.replace(['D', 'd'], "e").parse::<Real>().map_err(|_| {
+    fn real(&mut self, what: impl Fn() -> String) -> Result<Real> {
+        let t = self.next(&what)?;
+        // Fortran-style exponents (`1.0D+00`) appear in older files; plain numbers parse as they are.
+        let parsed =
+            if t.contains(['D', 'd']) { t.replace(['D', 'd'], "e").parse::<Real>() } else { t.parse::<Real>() };
+        let v = parsed.map_err(|_| {
             self.at -= 1;
-            self.error(format!("{what}: expected a number, got `{t}`"))
+            self.error(format!("{}: expected a number, got `{t}`", what()))
         })?;
         if !v.is_finite() {
             self.at -= 1;
-            return Err(self.error(format!("{what}: {v} is not finite")));
+            return Err(self.error(format!("{}: {v} is not finite", what())));
         }
         Ok(v)
     }
@@ -92,7 +96,7 @@ impl<'a> Tokens<'a> {
         if !self.seek("Dimension") {
             return Err(self.error("no `Dimension` keyword"));
         }
-        let d = self.int("the dimension")?;
+        let d = self.int(|| "the dimension".into())?;
         if d != D {
             return Err(self.error(format!("the file is {d}D, expected {D}D")));
         }
@@ -121,14 +125,14 @@ pub fn parse_mesh_vertices<const D: usize>(text: &str, file: &str) -> Result<Vec
     if !t.seek("Vertices") {
         return Err(t.error("no `Vertices` section"));
     }
-    let n = t.int("the number of vertices")?;
+    let n = t.int(|| "the number of vertices".into())?;
     let mut out = Vec::with_capacity(n.min(1 << 24));
     for v in 0..n {
         let mut x = [0.0; D];
         for (k, xk) in x.iter_mut().enumerate() {
-            *xk = t.real(&format!("coordinate {k} of vertex {}", v + 1))?;
+            *xk = t.real(|| format!("coordinate {k} of vertex {}", v + 1))?;
         }
-        t.int(&format!("the reference of vertex {}", v + 1))?;
+        t.int(|| format!("the reference of vertex {}", v + 1))?;
         out.push(x);
     }
     Ok(out)
@@ -146,11 +150,11 @@ where
     if !t.seek("SolAtVertices") {
         return Err(t.error("no `SolAtVertices` section"));
     }
-    let n = t.int("the number of vertices")?;
-    let nfields = t.int("the number of fields")?;
+    let n = t.int(|| "the number of vertices".into())?;
+    let nfields = t.int(|| "the number of fields".into())?;
     let sizes: Vec<(usize, usize)> = (0..nfields)
         .map(|i| {
-            let ty = t.int(&format!("the type of field {}", i + 1))?;
+            let ty = t.int(|| format!("the type of field {}", i + 1))?;
             let size = match ty {
                 1 => 1,
                 2 => D,
@@ -171,7 +175,7 @@ where
     let mut row = vec![0.0; per];
     for v in 0..n {
         for (c, r) in row.iter_mut().enumerate() {
-            *r = t.real(&format!("entry {} of vertex {}", c + 1, v + 1))?;
+            *r = t.real(|| format!("entry {} of vertex {}", c + 1, v + 1))?;
         }
         let mut m = Matrix::<D>::zeros();
         for (e, &(i, j)) in order.iter().enumerate() {
