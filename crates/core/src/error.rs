@@ -122,6 +122,15 @@ pub enum Error {
     /// Reading or writing a file failed.
     #[error("{0}")]
     Io(String),
+    /// Another rank of a distributed run failed (its own error, as it printed it): every rank
+    /// stops at the same step ([`dist::Comm::agree`](crate::dist::Comm::agree)).
+    #[error("rank {rank}: {message}")]
+    OnRank {
+        /// The lowest rank that failed.
+        rank: usize,
+        /// Its error.
+        message: String,
+    },
     /// A malformed input file.
     #[error("{file}: line {line}, column {column}: {reason}")]
     Parse {
@@ -172,6 +181,32 @@ impl Error {
             }
             Error::RankDeficient { particle, condition, support } => {
                 Error::RankDeficient { particle: at(particle), condition, support }
+            }
+            other => other,
+        }
+    }
+    /// The same error with every particle index `i` replaced by `ids[i]`: what a rank does with an
+    /// error raised on its local particles (owned, then ghosts), `ids` their global numbers.
+    pub(crate) fn globalized(self, ids: &[u64]) -> Self {
+        let at = |i: usize| ids.get(i).map_or(i, |&g| g as usize);
+        match self {
+            Error::NonFinite { what, index, value } => Error::NonFinite { what, index: at(index), value },
+            Error::OutOfRange { what, index, value, limit } => {
+                Error::OutOfRange { what, index: at(index), value, limit }
+            }
+            Error::InvalidMetric { particle, reason } => Error::InvalidMetric { particle: particle.map(at), reason },
+            Error::TooFewNeighbors { particle, found, needed } => {
+                Error::TooFewNeighbors { particle: at(particle), found, needed }
+            }
+            Error::RankDeficient { particle, condition, support } => {
+                Error::RankDeficient { particle: at(particle), condition, support }
+            }
+            Error::StepCollapsed { step, t, dt, min_dt, particle } => {
+                Error::StepCollapsed { step, t, dt, min_dt, particle: at(particle) }
+            }
+            Error::DuplicateParticles { first, second } => {
+                let (a, b) = (at(first), at(second));
+                Error::DuplicateParticles { first: a.min(b), second: a.max(b) }
             }
             other => other,
         }

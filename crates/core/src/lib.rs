@@ -34,6 +34,7 @@
 #![warn(missing_docs)]
 
 pub mod dcpse;
+pub mod dist;
 pub mod error;
 pub mod evolve;
 pub mod io;

@@ -327,3 +327,36 @@ where
         Tensor::from_metric(*m)
     }
 }
+
+impl crate::dist::Pack for Iso {
+    const WORDS: usize = 1;
+    fn pack(&self, out: &mut Vec<Real>) {
+        out.push(self.h);
+    }
+    fn unpack(words: &[Real]) -> Self {
+        Iso { h: words[0] }
+    }
+}
+
+impl<const D: usize> crate::dist::Pack for Tensor<D>
+where
+    Const<D>: SpaceDim<D>,
+{
+    // T and G (both, so that nothing is recomputed), the extent and the shortest axis.
+    const WORDS: usize = 2 * D * D + 2;
+    fn pack(&self, out: &mut Vec<Real>) {
+        out.extend(self.t.iter());
+        out.extend(self.g.iter());
+        out.push(self.extent);
+        out.push(self.min_axis);
+    }
+    fn unpack(words: &[Real]) -> Self {
+        let n = D * D;
+        Tensor {
+            t: Matrix::<D>::from_column_slice(&words[..n]),
+            g: Matrix::<D>::from_column_slice(&words[n..2 * n]),
+            extent: words[2 * n],
+            min_axis: words[2 * n + 1],
+        }
+    }
+}

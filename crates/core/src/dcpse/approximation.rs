@@ -239,6 +239,15 @@ impl<W: Window> DcPse<W> {
         Ok(m)
     }
 
+    /// The neighbour count `k` of count-based supports for `ops` (`None` in the radius rule).
+    pub(crate) fn support_count<const D: usize>(&self, ops: &[Operator<D>]) -> Result<Option<usize>>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let m = self.largest_basis(ops, Form::WithinSet)?;
+        Ok(self.count_rule::<D>(m, usize::MAX, 1)?.map(|r| r.k))
+    }
+
     /// The neighbour count of count-based supports for a largest basis of `m` monomials among
     /// `available` candidate neighbours (`N − 1` within one set, `N` across two). Checked before
     /// any search: a basis larger than what the set can determine is refused at once; with a
@@ -347,20 +356,56 @@ impl<W: Window> DcPse<W> {
     where
         Const<D>: SpaceDim<D>,
     {
-        let n = set.len();
-        check_len("support rows (one per particle)", n, supports.list.len())?;
+        check_len("support rows (one per particle)", set.len(), supports.list.len())?;
+        self.rows_from(set, None, supports, ops, periodic)
+    }
+
+    /// The stencils of the particles `targets` of `set` (row `i` is particle `targets[i]`; `None`:
+    /// every particle) on their given supports (columns: the whole set), with the fallback
+    /// policy.
+    fn rows_from<const D: usize, M: LocalMetric<D>>(
+        &self,
+        set: &ParticleSet<D, M>,
+        targets: Option<&[usize]>,
+        supports: CountedList,
+        ops: &[Operator<D>],
+        periodic: Option<&PeriodicBox<D>>,
+    ) -> Result<StencilSet>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        // `rows` targets among `n` sources (all of the set); `at(i)` is row `i`'s particle.
+        let (n, rows) = (set.len(), supports.list.len());
+        check_len("support rows (one per target)", targets.map_or(n, <[usize]>::len), rows)?;
+        let at = |i: usize| targets.map_or(i, |t| t[i]);
         check_len("support sources", n, supports.list.n_sources())?;
-        check_len("support radii (one per particle)", n, supports.radius.len())?;
+        check_len("support radii (one per row)", rows, supports.radius.len())?;
         let m = self.largest_basis(ops, Form::WithinSet)?;
-        let rule = self.count_rule::<D>(m, n.saturating_sub(1), n)?;
+        let rule = self.count_rule::<D>(m, n.saturating_sub(1), rows)?;
         let fallback = self.fallback_params()?;
         let rc = self.kernel.cutoff();
         let mut sup = Supports { list: Arc::new(supports.list), radius: supports.radius };
-        let all = Targets { positions: set.positions(), metrics: set.metrics(), ids: None };
+        let (t_pos, t_met): (Vec<[Real; D]>, Vec<M>) = match targets {
+            Some(t) => (t.iter().map(|&p| set.positions()[p]).collect(), t.iter().map(|&p| set.metrics()[p]).collect()),
+            None => (Vec::new(), Vec::new()),
+        };
+        let all = match targets {
+            Some(_) => Targets { positions: &t_pos, metrics: &t_met, ids: targets },
+            None => Targets { positions: set.positions(), metrics: set.metrics(), ids: None },
+        };
+        let finish = |mut st: StencilSet| {
+            if let Some(t) = targets {
+                let rows_of: Arc<[u32]> = t.iter().map(|&p| p as u32).collect();
+                for s in &mut st.stencils {
+                    s.set_rows_of(Arc::clone(&rows_of));
+                }
+            }
+            st
+        };
         let Some((factor, max_rounds, min_order)) = fallback else {
             let mut st = self.assemble(&all, &sup, set.positions(), ops, Form::WithinSet, periodic, OnFailure::Stop)?.0;
             st.diagnostics.radius = sup.radius;
-            return Ok(st);
+            return Ok(finish(st));
         };
         // The search structure for re-queries, built once; widening re-queries only the
         // particles it grows.
@@ -375,14 +420,15 @@ impl<W: Window> DcPse<W> {
             }
         };
         // Grows the supports of `ids` (sorted) by `factor`: the radius, or the neighbour count.
-        let mut scale = vec![1.0; n];
+        let mut scale = vec![1.0; rows];
         let grow = |sup: &mut Supports, ids: &[usize], scale: &mut [Real]| -> Result<()> {
             let mut rows = vec![Vec::new(); ids.len()];
             let mut radii = vec![0.0; ids.len()];
             match &search {
                 Search::Radius(s) => {
-                    let grown: Vec<M> = ids.iter().map(|&p| set.metrics()[p].scaled(scale[p] * factor)).collect();
-                    rows = NeighborList::gather_subset(s, set, ids, &grown, rc, periodic)?;
+                    let grown: Vec<M> = ids.iter().map(|&p| set.metrics()[at(p)].scaled(scale[p] * factor)).collect();
+                    let particles: Vec<usize> = ids.iter().map(|&p| at(p)).collect();
+                    rows = NeighborList::gather_subset(s, set, &particles, &grown, rc, periodic)?;
                     // A metric scaled by f with cut-off r_c is the metric with radius f r_c.
                     for (i, &p) in ids.iter().enumerate() {
                         radii[i] = rc * scale[p] * factor;
@@ -400,7 +446,7 @@ impl<W: Window> DcPse<W> {
                         }
                     }
                     for (k, members) in groups {
-                        let sub: Vec<usize> = members.iter().map(|&i| ids[i]).collect();
+                        let sub: Vec<usize> = members.iter().map(|&i| at(ids[i])).collect();
                         let mets: Vec<M> = sub.iter().map(|&p| set.metrics()[p]).collect();
                         let c =
                             NeighborList::by_count_subset(s, set, &sub, &mets, CountRule { k, tie: r.tie }, periodic)?;
@@ -422,7 +468,7 @@ impl<W: Window> DcPse<W> {
         if matches!(search, Search::Radius(_)) {
             let reachable = (m + 2).min(n.saturating_sub(1));
             for _ in 0..max_rounds {
-                let short: Vec<usize> = (0..n).filter(|&p| sup.list.row(p).len() < reachable).collect();
+                let short: Vec<usize> = (0..rows).filter(|&p| sup.list.row(p).len() < reachable).collect();
                 if short.is_empty() {
                     break;
                 }
@@ -443,10 +489,10 @@ impl<W: Window> DcPse<W> {
                 order -= 1;
             } else {
                 // Nothing left to try: the error of the lowest particle left.
-                let ids = [left[0]];
+                let ids = [at(left[0])];
                 let one = Supports {
-                    list: Arc::new(NeighborList::from_rows(&[sup.list.row(ids[0]).to_vec()], n)?),
-                    radius: vec![sup.radius[ids[0]]],
+                    list: Arc::new(NeighborList::from_rows(&[sup.list.row(left[0]).to_vec()], n)?),
+                    radius: vec![sup.radius[left[0]]],
                 };
                 let t = Targets {
                     positions: &[set.positions()[ids[0]]],
@@ -469,9 +515,10 @@ impl<W: Window> DcPse<W> {
                 list: Arc::new(NeighborList::from_rows(&rows, n)?),
                 radius: left.iter().map(|&p| sup.radius[p]).collect(),
             };
-            let positions: Vec<[Real; D]> = left.iter().map(|&p| set.positions()[p]).collect();
-            let metrics: Vec<M> = left.iter().map(|&p| set.metrics()[p]).collect();
-            let t = Targets { positions: &positions, metrics: &metrics, ids: Some(&left) };
+            let positions: Vec<[Real; D]> = left.iter().map(|&p| set.positions()[at(p)]).collect();
+            let metrics: Vec<M> = left.iter().map(|&p| set.metrics()[at(p)]).collect();
+            let left_ids: Vec<usize> = left.iter().map(|&p| at(p)).collect();
+            let t = Targets { positions: &positions, metrics: &metrics, ids: Some(&left_ids) };
             let (st, failed) = DcPse { order, ..*self }.assemble(
                 &t,
                 &sub,
@@ -492,7 +539,7 @@ impl<W: Window> DcPse<W> {
         out.diagnostics.lowered.sort_unstable();
         out.diagnostics.widened = scale.iter().enumerate().filter(|(_, s)| **s > 1.0).map(|(p, s)| (p, *s)).collect();
         out.diagnostics.radius = sup.radius;
-        Ok(out)
+        Ok(finish(out))
     }
 
     /// Stencils of `ops` within one set on a given neighbour list (one row per particle). In the
@@ -516,6 +563,50 @@ impl<W: Window> DcPse<W> {
         let mut st = self.assemble(&t, &sup, set.positions(), ops, Form::WithinSet, periodic, OnFailure::Stop)?.0;
         st.diagnostics.radius = sup.radius;
         Ok(st)
+    }
+
+    /// Stencils of the particles `targets` of `set` only (sorted, distinct), their supports
+    /// searched among all of `set`: row `i` is particle `targets[i]`, the columns are the whole
+    /// set, and [`Stencil::apply`] takes a field on the whole set ([`Stencil::rows_of`] says
+    /// which particle each row is). What a rank of a distributed run builds: the rows of the
+    /// particles it owns, on its own particles and the ghosts of its neighbours
+    /// ([`dist`](crate::dist)). Rows, supports and weights are bitwise those that
+    /// [`DcPse::stencils`] gives these particles in a set that holds every particle their
+    /// supports reach, numbered in the same order. The fallback policy applies, its widened
+    /// supports searched among all of `set` as well: a caller that holds only the particles
+    /// near its rows checks every row's radius ([`Diagnostics::radius`]) against what it holds,
+    /// as [`dist::stencils`](crate::dist::stencils) does. Diagnostics are by row.
+    pub fn stencils_of<const D: usize, M: LocalMetric<D>>(
+        &self,
+        set: &ParticleSet<D, M>,
+        targets: &[usize],
+        ops: &[Operator<D>],
+        periodic: Option<&PeriodicBox<D>>,
+    ) -> Result<StencilSet>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        if let Some(w) = targets.windows(2).find(|w| w[0] >= w[1]) {
+            return Err(Error::param("targets", format!("must be sorted and distinct: {} before {}", w[0], w[1])));
+        }
+        if let Some(&p) = targets.last().filter(|&&p| p >= set.len()) {
+            return Err(Error::param("targets", format!("particle {p} of a set of {}", set.len())));
+        }
+        let m = self.largest_basis(ops, Form::WithinSet)?;
+        let metrics: Vec<M> = targets.iter().map(|&p| set.metrics()[p]).collect();
+        let supports = match self.count_rule::<D>(m, set.len().saturating_sub(1), targets.len())? {
+            None => {
+                let rc = self.kernel.cutoff();
+                let search = AutoSearch::for_queries(set.positions(), &metrics, rc)?;
+                let r = NeighborList::gather_subset(&search, set, targets, &metrics, rc, periodic)?;
+                CountedList { list: NeighborList::from_rows(&r, set.len())?, radius: vec![rc; targets.len()] }
+            }
+            Some(rule) => {
+                let search = AutoSearch::for_count(set.positions(), &metrics, |i| set.positions()[targets[i]], rule.k)?;
+                NeighborList::by_count_subset(&search, set, targets, &metrics, rule, periodic)?
+            }
+        };
+        self.rows_from(set, Some(targets), supports, ops, periodic)
     }
 
     /// The kernel radius of every row of a given list: `r_c` in the radius rule, the row's

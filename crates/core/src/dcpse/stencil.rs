@@ -23,12 +23,24 @@ pub struct Stencil {
     list: Arc<NeighborList>,
     weights: Vec<Real>,
     diag: Option<Vec<Real>>,
+    /// The particle of every row when the rows are some of the set's particles (the diagonal of
+    /// row `i` multiplies `u[rows_of[i]]`); `None`: row `p` is particle `p`.
+    rows_of: Option<Arc<[u32]>>,
 }
 
 impl Stencil {
     pub(crate) fn new(name: String, list: Arc<NeighborList>, weights: Vec<Real>, diag: Option<Vec<Real>>) -> Self {
         debug_assert_eq!(weights.len(), list.nnz());
-        Stencil { name, list, weights, diag }
+        Stencil { name, list, weights, diag, rows_of: None }
+    }
+    pub(crate) fn set_rows_of(&mut self, rows_of: Arc<[u32]>) {
+        debug_assert_eq!(rows_of.len(), self.rows());
+        self.rows_of = Some(rows_of);
+    }
+    /// The particle of every row, when the stencil was built for some particles of a set only
+    /// ([`DcPse::stencils_of`](super::DcPse::stencils_of)); `None` when row `p` is particle `p`.
+    pub fn rows_of(&self) -> Option<&[u32]> {
+        self.rows_of.as_deref()
     }
     /// The operator's name.
     pub fn name(&self) -> &str {
@@ -65,15 +77,17 @@ impl Stencil {
         let idx = self.list.indices();
         let w = &self.weights;
         let diag = self.diag.as_deref();
+        let rows_of = self.rows_of.as_deref();
         let bad = AtomicBool::new(false);
         out.par_chunks_mut(APPLY_CHUNK).enumerate().for_each(|(c, o)| {
             let base = c * APPLY_CHUNK;
             let mut ok = true;
             for (i, v) in o.iter_mut().enumerate() {
                 let p = base + i;
-                let mut s = match diag {
-                    Some(d) => d[p] * u[p],
-                    None => 0.0,
+                let mut s = match (diag, rows_of) {
+                    (Some(d), None) => d[p] * u[p],
+                    (Some(d), Some(r)) => d[p] * u[r[p] as usize],
+                    (None, _) => 0.0,
                 };
                 let (a, b) = (offsets[p], offsets[p + 1]);
                 for (wk, &q) in w[a..b].iter().zip(&idx[a..b]) {
@@ -122,13 +136,14 @@ impl Stencil {
         let offsets = self.list.offsets();
         for p in 0..n {
             let (a, b) = (offsets[p], offsets[p + 1]);
+            let col = self.rows_of.as_ref().map_or(p, |r| r[p] as usize);
             let mut diag_pending = self.diag.as_ref().map(|d| d[p]);
             for k in a..b {
                 let q = self.list.indices()[k] as usize;
                 if let Some(d) = diag_pending
-                    && q > p
+                    && q > col
                 {
-                    col_indices.push(p);
+                    col_indices.push(col);
                     values.push(d);
                     diag_pending = None;
                 }
@@ -136,7 +151,7 @@ impl Stencil {
                 values.push(self.weights[k]);
             }
             if let Some(d) = diag_pending {
-                col_indices.push(p);
+                col_indices.push(col);
                 values.push(d);
             }
             row_offsets.push(col_indices.len());
@@ -290,7 +305,13 @@ impl StencilSet {
                         }
                     }
                 }
-                Stencil { name: s.name.clone(), list: Arc::clone(&list), weights: w, diag: d }
+                Stencil {
+                    name: s.name.clone(),
+                    list: Arc::clone(&list),
+                    weights: w,
+                    diag: d,
+                    rows_of: s.rows_of.clone(),
+                }
             })
             .collect();
         let mut diagnostics = self.diagnostics.clone();
@@ -312,6 +333,35 @@ impl StencilSet {
             diagnostics.radius[p] = sub.diagnostics.radius[i];
         }
         StencilSet { stencils, diagnostics }
+    }
+
+    /// The same stencils with their columns renumbered by `map` (old column → new, increasing
+    /// on the columns any row uses, so that every row keeps its order) into `n_cols` columns.
+    pub(crate) fn renumbered(&self, map: &[u32], n_cols: usize) -> Result<Self> {
+        let mut lists: Vec<(*const NeighborList, Arc<NeighborList>)> = Vec::new();
+        let mut stencils = Vec::with_capacity(self.stencils.len());
+        for s in &self.stencils {
+            let key = Arc::as_ptr(&s.list);
+            let list = match lists.iter().find(|(k, _)| *k == key) {
+                Some((_, l)) => Arc::clone(l),
+                None => {
+                    let rows: Vec<Vec<u32>> =
+                        (0..s.list.len()).map(|p| s.list.row(p).iter().map(|&q| map[q as usize]).collect()).collect();
+                    let l = Arc::new(NeighborList::from_rows(&rows, n_cols)?);
+                    lists.push((key, Arc::clone(&l)));
+                    l
+                }
+            };
+            let rows_of = s.rows_of.as_ref().map(|r| r.iter().map(|&p| map[p as usize]).collect());
+            stencils.push(Stencil {
+                name: s.name.clone(),
+                list,
+                weights: s.weights.clone(),
+                diag: s.diag.clone(),
+                rows_of,
+            });
+        }
+        Ok(StencilSet { stencils, diagnostics: self.diagnostics.clone() })
     }
 
     /// Applies every stencil to `u`, one output vector per operator.

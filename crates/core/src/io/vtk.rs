@@ -241,6 +241,78 @@ pub fn read_vtp_summary(path: &Path) -> Result<(usize, Vec<(String, usize)>)> {
     Ok((d.points, arrays))
 }
 
+/// The text of a ParaView parallel PolyData file (`.pvtp`) over `pieces` (file names, relative
+/// to the `.pvtp`'s folder, one per rank, each written by [`write_vtp`] of that rank's owned
+/// particles): the point arrays of [`vtp_string`] for a set with the fields `fields` and, with
+/// `neighbors`, the support sizes.
+pub fn pvtp_string(pieces: &[String], fields: &[String], neighbors: bool) -> String {
+    let mut s = String::from(
+        "<?xml version=\"1.0\"?>\n<VTKFile type=\"PPolyData\" version=\"1.0\" byte_order=\"LittleEndian\" header_type=\"UInt64\">\n  <PPolyData GhostLevel=\"0\">\n    <PPointData>\n",
+    );
+    for f in fields {
+        let _ = writeln!(s, "      <PDataArray type=\"Float64\" Name=\"{}\" NumberOfComponents=\"1\"/>", xml_attr(f));
+    }
+    s += "      <PDataArray type=\"Float64\" Name=\"smoothing_tensor\" NumberOfComponents=\"9\"/>\n";
+    s += "      <PDataArray type=\"Float64\" Name=\"metric\" NumberOfComponents=\"9\"/>\n";
+    if neighbors {
+        s += "      <PDataArray type=\"Int64\" Name=\"neighbors\" NumberOfComponents=\"1\"/>\n";
+    }
+    s += "    </PPointData>\n    <PPoints>\n      <PDataArray type=\"Float64\" Name=\"Points\" NumberOfComponents=\"3\"/>\n    </PPoints>\n";
+    for p in pieces {
+        let _ = writeln!(s, "    <Piece Source=\"{}\"/>", xml_attr(p));
+    }
+    s += "  </PPolyData>\n</VTKFile>\n";
+    s
+}
+
+/// Reads a `.pvtp` file: its pieces ([`read_vtp`] each, resolved against the `.pvtp`'s folder),
+/// concatenated in piece order (point counts added, every array joined; topology arrays are
+/// renumbered as one piece's would be).
+pub fn read_pvtp(path: &Path) -> Result<VtpData> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::Io(format!("cannot read {}: {e}", path.display())))?;
+    let base = path.parent().unwrap_or(Path::new(""));
+    let mut all = VtpData { points: 0, arrays: Vec::new() };
+    let mut pieces = 0;
+    for (i, line) in text.lines().enumerate().filter(|(_, l)| l.contains("<Piece")) {
+        let src = attr(line, "Source").ok_or_else(|| Error::Parse {
+            file: path.display().to_string(),
+            line: i + 1,
+            column: 1,
+            reason: "a <Piece> without Source".into(),
+        })?;
+        let d = read_vtp(&base.join(&src))?;
+        if pieces == 0 {
+            all.arrays = d.arrays.iter().map(|a| (a.0.clone(), a.1, Vec::new())).collect();
+        }
+        let names_match = d.arrays.len() == all.arrays.len()
+            && d.arrays.iter().zip(&all.arrays).all(|(a, b)| a.0 == b.0 && a.1 == b.1);
+        if !names_match {
+            return Err(Error::Parse {
+                file: path.display().to_string(),
+                line: i + 1,
+                column: 1,
+                reason: format!("piece {src} has other arrays than the first piece"),
+            });
+        }
+        for (a, b) in all.arrays.iter_mut().zip(d.arrays) {
+            match a.0.as_str() {
+                "connectivity" => a.2.extend(b.2.iter().map(|v| v + all.points as f64)),
+                "offsets" => {
+                    let last = a.2.last().copied().unwrap_or(0.0);
+                    a.2.extend(b.2.iter().map(|v| v + last));
+                }
+                _ => a.2.extend(b.2),
+            }
+        }
+        all.points += d.points;
+        pieces += 1;
+    }
+    if pieces == 0 {
+        return Err(Error::Parse { file: path.display().to_string(), line: 1, column: 1, reason: "no <Piece>".into() });
+    }
+    Ok(all)
+}
+
 /// Writes a ParaView collection (`.pvd`) of a time series: one `DataSet` entry per `(t, file)`,
 /// with the file named relative to the collection's folder when it lies inside it.
 pub fn write_pvd(path: &Path, series: &[(f64, PathBuf)]) -> Result<()> {

@@ -4,6 +4,7 @@
 mod bad_input;
 mod common;
 mod determinism;
+mod distributed;
 mod energy;
 mod error_target;
 mod exactness;

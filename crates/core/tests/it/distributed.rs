@@ -1,0 +1,81 @@
+//! Distributed stencils on 2 and 3 ranks (threads of this process; the same stages run on MPI
+//! with the `mpi` feature, `.ci/mpi`) against one process holding every particle: the same
+//! supports, row by row in the same order, and bitwise the same derivatives.
+
+use aniso_particles::dist::{self, Comm, Decomposition};
+use aniso_particles::prelude::*;
+
+use crate::common::random_points;
+
+#[path = "../shared/distributed.rs"]
+mod shared;
+
+#[test]
+fn stencils_match_one_process_bitwise_on_2_and_3_ranks() {
+    for ranks in [2, 3] {
+        let out = dist::threads(ranks, shared::cases);
+        for (name, r) in &out[0] {
+            let c = r.as_ref().unwrap_or_else(|e| panic!("{name}, {ranks} ranks: {e}"));
+            assert_eq!(c.diff, 0.0, "{name}, {ranks} ranks: relative difference {:e}", c.diff);
+            // Ghosts are the union of the supports that cross a face: at these sizes (1000–2000
+            // particles a rank, 3D supports of ~30) under 60 % of the owned particles; the
+            // width alone, untrimmed, gave more ghosts than owned particles.
+            assert!(
+                c.ghost_fraction > 0.0 && c.ghost_fraction < 0.6,
+                "{name}, {ranks} ranks: ghosts {}",
+                c.ghost_fraction
+            );
+        }
+    }
+}
+
+#[test]
+fn a_failure_on_one_rank_stops_every_rank_with_the_global_number() {
+    // A duplicate pair: the build fails where the pair is owned, and every rank returns.
+    let mut pts = random_points::<2>(1500, 51);
+    pts[1234] = pts[77];
+    let metrics = vec![Iso::new(1.0).unwrap(); pts.len()];
+    let dcpse = DcPse::new(2).unwrap();
+    let out = dist::threads(2, |c| {
+        let share: Vec<usize> = (c.rank()..pts.len()).step_by(2).collect();
+        let pos: Vec<[f64; 2]> = share.iter().map(|&i| pts[i]).collect();
+        let met: Vec<Iso> = share.iter().map(|&i| metrics[i]).collect();
+        let ids: Vec<u64> = share.iter().map(|&i| i as u64).collect();
+        let dec = Decomposition::balanced(c, &pos, None).unwrap();
+        let owned = dist::migrate(c, &dec, &pos, &met, &ids, &[]).unwrap();
+        dist::stencils(c, &dcpse, &dec, &owned.local, &[Operator::dx()]).map(|_| ())
+    });
+    let texts: Vec<String> = out.iter().map(|r| r.as_ref().unwrap_err().to_string()).collect();
+    assert!(texts.iter().any(|t| t.contains("77") || t.contains("1234")), "{texts:?}");
+    assert!(out.iter().any(|r| matches!(r, Err(Error::OnRank { .. }))) || texts[0] == texts[1], "{texts:?}");
+}
+
+#[test]
+fn stencils_of_some_particles_are_those_rows_of_the_whole_set() {
+    let pts = random_points::<2>(2000, 61);
+    let set = ParticleSet::new(pts.clone(), sample::random_tensors::<2>(2000, 0.03, 3.0, 62).unwrap()).unwrap();
+    let dcpse = DcPse::new(2).unwrap();
+    let ops = [Operator::dx(), Operator::laplacian()];
+    let all = dcpse.stencils(&set, &ops, None).unwrap();
+    let some: Vec<usize> = (0..2000).filter(|i| i % 7 == 3).collect();
+    let st = dcpse.stencils_of(&set, &some, &ops, None).unwrap();
+    let u: Vec<f64> = pts.iter().map(|x| x[0].exp() * x[1]).collect();
+    for (a, b) in all.stencils.iter().zip(&st.stencils) {
+        assert_eq!(b.rows_of().unwrap().len(), some.len());
+        let (va, vb) = (a.apply_vec(&u).unwrap(), b.apply_vec(&u).unwrap());
+        let (ca, cb) = (a.to_csr(), b.to_csr());
+        for (i, &p) in some.iter().enumerate() {
+            assert_eq!(va[p], vb[i], "row of particle {p}");
+            let row = |c: &aniso_particles::dcpse::CsrMatrix, r: usize| {
+                (
+                    c.col_indices[c.row_offsets[r]..c.row_offsets[r + 1]].to_vec(),
+                    c.values[c.row_offsets[r]..c.row_offsets[r + 1]].to_vec(),
+                )
+            };
+            assert_eq!(row(&ca, p), row(&cb, i), "CSR row of particle {p} (the diagonal at its column)");
+        }
+    }
+    // Unsorted or out-of-range targets are refused.
+    assert!(dcpse.stencils_of(&set, &[5, 3], &ops, None).is_err());
+    assert!(dcpse.stencils_of(&set, &[1999, 2000], &ops, None).is_err());
+}

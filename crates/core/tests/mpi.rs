@@ -1,0 +1,35 @@
+//! The distributed checks on MPI: run under `mpirun -n K` (`.ci/mpi` runs K = 2 and 3). Every
+//! rank runs every case; rank 0 prints one line per case and the process exits non-zero if any
+//! case differs from one process holding every particle.
+
+use aniso_particles::dist::{Comm, MpiComm};
+
+#[path = "shared/distributed.rs"]
+mod shared;
+
+fn main() {
+    let comm = MpiComm::initialize().expect("MPI");
+    let mut failed = 0;
+    for (name, r) in shared::cases(&comm) {
+        let line = match &r {
+            Ok(c) if c.diff == 0.0 && c.ghost_fraction < 0.6 => {
+                format!("ok    {name}: bitwise equal to one process, ghosts {:.3} of owned", c.ghost_fraction)
+            }
+            Ok(c) => {
+                failed += 1;
+                format!("FAIL  {name}: relative difference {:e}, ghosts {:.3} of owned", c.diff, c.ghost_fraction)
+            }
+            Err(e) => {
+                failed += 1;
+                format!("FAIL  {name}: {e}")
+            }
+        };
+        if comm.rank() == 0 {
+            println!("[{} ranks] {line}", comm.size());
+        }
+    }
+    drop(comm);
+    if failed > 0 {
+        std::process::exit(1);
+    }
+}

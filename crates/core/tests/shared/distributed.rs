@@ -1,0 +1,105 @@
+//! The distributed-stencil check, run by the integration tests on threads (`it/distributed.rs`)
+//! and under `mpirun` on MPI (`mpi.rs`, feature `mpi`): one rank's part of building stencils
+//! distributed and comparing them with one process holding every particle.
+
+use aniso_particles::dist::{self, Comm, Decomposition, Pack};
+use aniso_particles::prelude::*;
+
+/// What one rank saw.
+#[derive(Debug)]
+pub struct Checked {
+    /// Largest difference of a derivative, relative to its largest value, over every particle
+    /// (on rank 0; 0 on the others). 0 means bitwise equal.
+    pub diff: f64,
+    /// Ghosts over owned particles, summed over the ranks.
+    pub ghost_fraction: f64,
+}
+
+/// Builds `ops` distributed on the ranks of `c` (each rank starting from every `size`-th
+/// particle) and on one process; checks that every owned row has the serial support, neighbour
+/// for neighbour in the same order, and that every particle is owned once (the gather checks
+/// it). Fails with a message naming the first difference.
+pub fn check<C: Comm, const D: usize, M: LocalMetric<D> + Pack>(
+    c: &C,
+    points: &[[f64; D]],
+    metrics: &[M],
+    dcpse: &DcPse,
+    ops: &[Operator<D>],
+    periodic: Option<&PeriodicBox<D>>,
+) -> Result<Checked, String>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let e = |e: Error| e.to_string();
+    let n = points.len();
+    let u: Vec<f64> = points.iter().map(|x| (3.0 * x[0]).sin() * (2.0 * x[1]).cos() + x[D - 1] * x[0]).collect();
+    let set = ParticleSet::new(points.to_vec(), metrics.to_vec()).map_err(e)?;
+    let serial = dcpse.stencils(&set, ops, periodic).map_err(e)?;
+
+    let share: Vec<usize> = (c.rank()..n).step_by(c.size()).collect();
+    let pos: Vec<[f64; D]> = share.iter().map(|&i| points[i]).collect();
+    let met: Vec<M> = share.iter().map(|&i| metrics[i]).collect();
+    let ids: Vec<u64> = share.iter().map(|&i| i as u64).collect();
+    let uu: Vec<f64> = share.iter().map(|&i| u[i]).collect();
+    let dec = Decomposition::balanced(c, &pos, periodic).map_err(e)?;
+    let owned = dist::migrate(c, &dec, &pos, &met, &ids, &[&uu]).map_err(e)?;
+    let (local, st) = dist::stencils(c, dcpse, &dec, &owned.local, ops).map_err(e)?;
+    let own = local.owned_ids();
+    let mut mismatch = None;
+    for (i, &g) in own.iter().enumerate() {
+        let row: Vec<u64> = st.stencils[0].neighbors().row(i).iter().map(|&q| local.ids()[q as usize]).collect();
+        let expect: Vec<u64> = serial.stencils[0].neighbors().row(g as usize).iter().map(|&q| q as u64).collect();
+        if row != expect {
+            mismatch = Some(format!("particle {g}: support {row:?}, one process {expect:?}"));
+            break;
+        }
+    }
+    c.agree(mismatch.map_or(Ok(()), |m| Err(Error::param("support", m)))).map_err(e)?;
+    let mut diff: f64 = 0.0;
+    for (s, t) in st.stencils.iter().zip(&serial.stencils) {
+        let v = dist::apply(c, &local, s, &owned.fields[0]).map_err(e)?;
+        if let Some(all) = dist::gather(c, &own, &v, n).map_err(e)? {
+            let expect = t.apply_vec(&u).map_err(e)?;
+            let scale = expect.iter().fold(0.0_f64, |a, v| a.max(v.abs())).max(1.0);
+            diff = diff.max(expect.iter().zip(&all).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max) / scale);
+        }
+    }
+    let counts = c.sum(&[local.ghosts() as u64, local.owned() as u64]);
+    Ok(Checked { diff, ghost_fraction: counts[0] as f64 / counts[1] as f64 })
+}
+
+/// The cases both runs check: (name, check on `c`), 2D and 3D, iso and aniso, by count and by
+/// radius, in a box and periodic.
+pub fn cases<C: Comm>(c: &C) -> Vec<(&'static str, Result<Checked, String>)> {
+    use aniso_particles::dcpse::{Support, SupportFallback};
+    let pts2 = random_points::<2>(3000, 21);
+    let mut clustered = random_points::<2>(1500, 11);
+    clustered.extend(random_points::<2>(1500, 12).into_iter().map(|x| [0.2 + 0.25 * x[0], 0.6 + 0.3 * x[1]]));
+    let pts3 = random_points::<3>(4000, 31);
+    let count = DcPse::new(2).expect("order 2");
+    let radius = DcPse {
+        fallback: SupportFallback::Widen { factor: 1.25, max_rounds: 30 },
+        ..DcPse::with_kernel(2, Kernel::with_expected_support(2, 20.0).expect("kernel"))
+            .expect("order 2")
+            .with_support(Support::Radius)
+    };
+    let iso = |n| vec![Iso::new(1.0).expect("h"); n];
+    let t2 = sample::random_tensors::<2>(3000, 0.02, 4.0, 22).expect("tensors");
+    let t3 = sample::random_tensors::<3>(4000, 0.06, 3.0, 32).expect("tensors");
+    let b = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2]).expect("box");
+    let ops2 = [Operator::dx(), Operator::laplacian()];
+    let ops3 = [Operator::dx(), Operator::laplacian()];
+    vec![
+        ("2D iso clustered, count", check(c, &clustered, &iso(3000), &count, &ops2, None)),
+        ("2D aniso, count", check(c, &pts2, &t2, &count, &[Operator::dx(), Operator::dxx()], None)),
+        ("2D aniso, radius widened", check(c, &pts2, &t2, &radius, &[Operator::dx(), Operator::dxx()], None)),
+        ("2D aniso periodic, count", check(c, &pts2, &t2, &count, &[Operator::dy()], Some(&b))),
+        ("3D iso, count", check(c, &pts3, &iso(4000), &count, &ops3, None)),
+        ("3D aniso, count", check(c, &pts3, &t3, &count, &ops3, None)),
+    ]
+}
+
+/// `n` uniform random points in `[0, 1]^D` (seeded).
+fn random_points<const D: usize>(n: usize, seed: u64) -> Vec<[f64; D]> {
+    sample::uniform_random::<D>(n, [0.0; D], [1.0; D], seed).expect("points")
+}
