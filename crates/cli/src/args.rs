@@ -113,6 +113,16 @@ pub struct DeriveArgs {
     /// JSON report: timings, supports, condition, estimated errors, suspects, warnings.
     #[arg(long, value_name = "R.json")]
     pub report: Option<PathBuf>,
+    /// Also write the particles with the field, the derivatives, the support sizes and the
+    /// tensors as VTK PolyData: a .vtp; on K ranks a .pvtp with one .vtp piece per rank beside it
+    /// (NAME_0.vtp, …).
+    #[arg(long, value_name = "V.vtp|V.pvtp")]
+    pub vtp: Option<PathBuf>,
+    /// Run on K ranks as threads of this process: the distributed path that `mpirun -n K` runs
+    /// over MPI (the `mpi` build), for trying a decomposition without MPI. The outputs are those
+    /// of one process (bitwise); error estimates are not computed.
+    #[arg(long, value_name = "K")]
+    pub ranks: Option<usize>,
 }
 
 /// The start of `organize`.

@@ -2,8 +2,11 @@
 
 use std::time::Instant;
 
-use aniso_particles::dcpse::{Quality, Support, SupportFallback, estimate};
-use aniso_particles::io::csv;
+use std::path::PathBuf;
+
+use aniso_particles::dcpse::{Diagnostics, Quality, Support, SupportFallback, estimate};
+use aniso_particles::dist::Pack;
+use aniso_particles::io::{csv, vtk};
 use aniso_particles::kernel::{Kernel, default_support};
 use aniso_particles::neighbors::local_spacing;
 use aniso_particles::prelude::*;
@@ -14,10 +17,17 @@ use crate::args::DeriveArgs;
 use crate::budget::Budget;
 use crate::input::{self, AXES, Points};
 use crate::output::Outputs;
+use crate::ranks::{self, Ranks};
 
 #[derive(Serialize)]
 struct Timings {
     read: f64,
+    /// Distributed runs: decomposition and migration.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    distribute: Option<f64>,
+    /// Distributed runs: gathering onto rank 0.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    gather: Option<f64>,
     neighbors: f64,
     stencil: f64,
     apply: f64,
@@ -71,10 +81,23 @@ struct Suspects {
 /// Particles up to which `derive` estimates errors by default.
 pub const ESTIMATE_LIMIT: usize = 200_000;
 
+/// How a distributed run split the particles.
+#[derive(Serialize)]
+struct Distributed {
+    ranks: usize,
+    owned_min: usize,
+    owned_max: usize,
+    ghosts: usize,
+    /// Ghosts over particles: the share of the work a rank repeats for its neighbours' data.
+    ghost_fraction: f64,
+}
+
 #[derive(Serialize)]
 struct Report {
     n: usize,
     dim: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    distributed: Option<Distributed>,
     op: Vec<String>,
     order: u8,
     support_rule: SupportRule,
@@ -100,8 +123,15 @@ fn median(v: &[f64]) -> f64 {
     *s.select_nth_unstable_by(k, |a, b| a.total_cmp(b)).1
 }
 
-/// Runs `derive`.
-pub fn run(a: &DeriveArgs, budget: &Budget) -> Result<(), String> {
+/// Runs `derive` (on `ranks`: one process, threads, or the ranks of an MPI run).
+pub fn run(a: &DeriveArgs, budget: &Budget, ranks: &Ranks) -> Result<(), String> {
+    let ranks = match (a.ranks, ranks) {
+        (Some(_), Ranks::Threads(_)) | (None, _) => ranks,
+        (Some(k), Ranks::One) if k >= 1 => &Ranks::Threads(k),
+        (Some(_), Ranks::One) => return Err("--ranks must be at least 1".into()),
+        #[cfg(feature = "mpi")]
+        (Some(_), Ranks::Mpi(_)) => return Err("--ranks runs ranks as threads: not inside an MPI run".into()),
+    };
     let t_total = Instant::now();
     let mut out = Outputs::new();
     out.input("--points", &a.points)?;
@@ -114,6 +144,16 @@ pub fn run(a: &DeriveArgs, budget: &Budget) -> Result<(), String> {
     out.output("--out", &a.out)?;
     if let Some(r) = &a.report {
         out.output("--report", r)?;
+    }
+    if let Some(v) = &a.vtp {
+        for (i, p) in vtp_paths(v, ranks.size())?.iter().enumerate() {
+            out.output(if i == 0 { "--vtp" } else { "--vtp (a piece)" }, p)?;
+        }
+    }
+    if ranks.size() > 1 && a.estimates {
+        return Err(
+            "--estimates: error estimates are not computed in distributed runs yet (one process computes them)".into(),
+        );
     }
     if let Some(s) = a.spacing
         && !(s.is_finite() && s > 0.0)
@@ -133,15 +173,35 @@ pub fn run(a: &DeriveArgs, budget: &Budget) -> Result<(), String> {
     let dim = input::dimension(&table, &a.points)?;
     let read = t.elapsed().as_secs_f64();
     if dim == 3 {
-        derive_dim::<3>(a, budget, table, read, out, t_total)
+        derive_dim::<3>(a, budget, ranks, table, read, out, t_total)
     } else {
-        derive_dim::<2>(a, budget, table, read, out, t_total)
+        derive_dim::<2>(a, budget, ranks, table, read, out, t_total)
+    }
+}
+
+/// The files `--vtp` writes: the file itself on one rank; on `K` ranks the `.pvtp` first, then
+/// one piece per rank beside it (`NAME_0.vtp`, …).
+fn vtp_paths(v: &std::path::Path, k: usize) -> Result<Vec<PathBuf>, String> {
+    let ext = v.extension().and_then(|e| e.to_str()).unwrap_or("");
+    match (k, ext) {
+        (1, "vtp") => Ok(vec![v.to_path_buf()]),
+        (1, _) => Err(format!("--vtp {}: a single process writes a .vtp", v.display())),
+        (_, "pvtp") => {
+            let stem = v.file_stem().and_then(|s| s.to_str()).unwrap_or("piece");
+            let mut out = vec![v.to_path_buf()];
+            out.extend((0..k).map(|r| v.with_file_name(format!("{stem}_{r}.vtp"))));
+            Ok(out)
+        }
+        _ => {
+            Err(format!("--vtp {}: a run on {k} ranks writes a .pvtp (one .vtp piece per rank beside it)", v.display()))
+        }
     }
 }
 
 fn derive_dim<const D: usize>(
     a: &DeriveArgs,
     budget: &Budget,
+    ranks: &Ranks,
     table: csv::Table,
     mut t_read: f64,
     mut outputs: Outputs,
@@ -181,7 +241,7 @@ where
         }
         d
     };
-    let estimate = a.estimates || (!a.no_estimates && n <= ESTIMATE_LIMIT);
+    let estimate = ranks.size() == 1 && (a.estimates || (!a.no_estimates && n <= ESTIMATE_LIMIT));
     if estimate {
         dcpse.quality = Quality::Moments;
     }
@@ -253,7 +313,7 @@ where
                 widths(&t.iter().map(|m| m.extent()).collect::<Vec<_>>(), "the tensors' longest axis", &mut warnings)?;
             }
             let set = ParticleSet::new(pts.positions.clone(), t).map_err(|e| input::describe(&e, &pts))?;
-            build(&dcpse, &set, &ops, &pts, &u, estimate)?
+            build(ranks, &dcpse, &set, &ops, &pts, &u, estimate, a, &names)?
         }
         None => {
             let metrics: Vec<Iso> = match (radius_rule, a.spacing) {
@@ -270,10 +330,32 @@ where
                     .map_err(|e| e.to_string())?,
             };
             let set = ParticleSet::new(pts.positions.clone(), metrics).map_err(|e| input::describe(&e, &pts))?;
-            build(&dcpse, &set, &ops, &pts, &u, estimate)?
+            build(ranks, &dcpse, &set, &ops, &pts, &u, estimate, a, &names)?
         }
     };
-    let Built { stencils, columns, estimates, t_neighbors: t_nb, t_stencil: t_st, t_apply, t_estimate: t_est } = built;
+    let Built {
+        stencils,
+        diagnostics,
+        columns,
+        estimates,
+        t_neighbors: t_nb,
+        t_stencil: t_st,
+        t_apply,
+        t_estimate: t_est,
+        t_distribute: t_dist,
+        t_gather,
+        vtp,
+        distributed,
+    } = built;
+    // The processes of an MPI run other than rank 0 have written their piece: done.
+    let (Some(columns), Some(diag)) = (columns, diagnostics) else {
+        for (path, text) in &vtp {
+            outputs.write_file(path, |w| w.write_all(text.as_bytes()).map_err(|e| e.to_string()))?;
+        }
+        ranks.agree(Ok(()))?;
+        outputs.commit()?;
+        return Ok(());
+    };
 
     // Estimated errors and suspects.
     let locate = |p: usize, value: f64| Located {
@@ -302,7 +384,7 @@ where
         });
         // An outlier of its own support (the field is smooth between neighbours, their errors
         // alike) among the errors that matter (at least 1 % of the largest).
-        let list = stencils.stencils[j].neighbors();
+        let list = stencils.as_ref().expect("estimates come with the stencils").stencils[j].neighbors();
         let mut near = Vec::new();
         for (p, &v) in abs.iter().enumerate() {
             if !(v >= 0.01 * max) {
@@ -340,10 +422,15 @@ where
             cols.push(e.clone());
         }
     }
-    outputs.write_file(&a.out, |w| csv::write_to(w, &header, &cols).map_err(|e| e.to_string()))?;
+    let written = outputs.write_file(&a.out, |w| csv::write_to(w, &header, &cols).map_err(|e| e.to_string()));
+    let written = written.and_then(|_| {
+        vtp.iter().try_for_each(|(path, text)| {
+            outputs.write_file(path, |w| w.write_all(text.as_bytes()).map_err(|e| e.to_string()))
+        })
+    });
+    ranks.agree(written)?;
     let t_write = t.elapsed().as_secs_f64();
 
-    let diag = &stencils.diagnostics;
     let s = diag.summary(1);
     let (worst_p, worst_c) = s.worst.first().copied().unwrap_or((0, 0.0));
     for w in &warnings {
@@ -353,6 +440,7 @@ where
         let report = Report {
             n,
             dim: D,
+            distributed,
             op: names.clone(),
             order: a.order,
             support_rule: match dcpse.support {
@@ -368,6 +456,8 @@ where
             },
             timings_s: Timings {
                 read: t_read,
+                distribute: t_dist,
+                gather: t_gather,
                 neighbors: t_nb,
                 stencil: t_st,
                 apply: t_apply,
@@ -381,6 +471,7 @@ where
             widened: diag.widened.len(),
             lowered: diag.lowered.len(),
             estimates: match (estimate, a.no_estimates) {
+                _ if ranks.size() > 1 => "skipped (distributed run: one process computes them)",
                 (true, _) => "computed",
                 (false, true) => "skipped (--no-estimates)",
                 (false, false) => "skipped above 200000 particles (--estimates computes them)",
@@ -402,27 +493,91 @@ where
 
 /// The stencils, the derivatives, their estimated errors, and the phase times.
 struct Built {
-    stencils: StencilSet,
-    columns: Vec<Vec<f64>>,
+    /// The stencils (one process only).
+    stencils: Option<StencilSet>,
+    /// The diagnostics in input order (on the writing process).
+    diagnostics: Option<Diagnostics>,
+    /// One column per operator (on the writing process).
+    columns: Option<Vec<Vec<f64>>>,
     estimates: Vec<Vec<f64>>,
     t_neighbors: f64,
     t_stencil: f64,
     t_apply: f64,
     t_estimate: f64,
+    t_distribute: Option<f64>,
+    t_gather: Option<f64>,
+    /// The `.vtp` files this process writes: `(path, text)`.
+    vtp: Vec<(PathBuf, String)>,
+    distributed: Option<Distributed>,
 }
 
-fn build<const D: usize, M: LocalMetric<D>>(
+#[allow(clippy::too_many_arguments)]
+fn build<const D: usize, M: LocalMetric<D> + Pack>(
+    ranks: &Ranks,
     dcpse: &DcPse,
     set: &ParticleSet<D, M>,
     ops: &[Operator<D>],
     pts: &Points<D>,
     u: &[f64],
     estimate: bool,
+    a: &DeriveArgs,
+    names: &[String],
 ) -> Result<Built, String>
 where
     Const<D>: SpaceDim<D>,
 {
     let d = |e: Error| input::describe(&e, pts);
+    let vtp_paths = match &a.vtp {
+        Some(v) => vtp_paths(v, ranks.size())?,
+        None => Vec::new(),
+    };
+    if ranks.size() > 1 {
+        let g = ranks::build(ranks, dcpse, set, ops, u, names, &a.field).map_err(|e| ranks::tagged(e, d))?;
+        let mut vtp = Vec::new();
+        if !vtp_paths.is_empty() {
+            let vtk_text = |p: &ranks::Piece<D, M>| -> Result<String, String> {
+                let mut set = p.set.clone();
+                set.add_field("support", p.support.iter().map(|&x| x as f64).collect()).map_err(|e| e.to_string())?;
+                vtk::vtp_string(&set, None).map_err(|e| e.to_string())
+            };
+            // Under MPI a process writes its own piece; with --ranks this process writes all.
+            let first = if g.pieces.len() == 1 { ranks.rank() } else { 0 };
+            for (i, p) in g.pieces.iter().enumerate() {
+                vtp.push((vtp_paths[1 + first + i].clone(), vtk_text(p)?));
+            }
+            if ranks.writes() {
+                let names_of =
+                    |p: &PathBuf| p.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default();
+                let fields: Vec<String> = std::iter::once(a.field.clone())
+                    .chain(names.iter().cloned())
+                    .chain(std::iter::once("support".to_string()))
+                    .collect();
+                let pieces: Vec<String> = vtp_paths[1..].iter().map(names_of).collect();
+                vtp.push((vtp_paths[0].clone(), vtk::pvtp_string(&pieces, &fields, false)));
+            }
+        }
+        let n = set.len();
+        return Ok(Built {
+            stencils: None,
+            diagnostics: g.diagnostics,
+            columns: g.columns,
+            estimates: Vec::new(),
+            t_neighbors: 0.0,
+            t_stencil: g.t_stencil,
+            t_apply: g.t_apply,
+            t_estimate: 0.0,
+            t_distribute: Some(g.t_distribute),
+            t_gather: Some(g.t_gather),
+            vtp,
+            distributed: Some(Distributed {
+                ranks: ranks.size(),
+                owned_min: g.owned.0,
+                owned_max: g.owned.1,
+                ghosts: g.ghosts,
+                ghost_fraction: g.ghosts as f64 / n.max(1) as f64,
+            }),
+        });
+    }
     let t = Instant::now();
     let supports = dcpse.supports(set, ops, None).map_err(d)?;
     let t_neighbors = t.elapsed().as_secs_f64();
@@ -435,5 +590,30 @@ where
     let t = Instant::now();
     let estimates = if estimate { estimate::leading_term(set, &stencils, u, None).map_err(d)? } else { Vec::new() };
     let t_estimate = t.elapsed().as_secs_f64();
-    Ok(Built { stencils, columns, estimates, t_neighbors, t_stencil, t_apply, t_estimate })
+    let mut vtp = Vec::new();
+    if let Some(path) = vtp_paths.first() {
+        let mut out = set.clone();
+        let e = |e: Error| e.to_string();
+        out.add_field(&a.field, u.to_vec()).map_err(e)?;
+        for (name, c) in names.iter().zip(&columns) {
+            out.add_field(name, c.clone()).map_err(e)?;
+        }
+        out.add_field("support", stencils.diagnostics.support.iter().map(|&x| x as f64).collect()).map_err(e)?;
+        vtp.push((path.clone(), vtk::vtp_string(&out, None).map_err(e)?));
+    }
+    let diagnostics = Some(stencils.diagnostics.clone());
+    Ok(Built {
+        stencils: Some(stencils),
+        diagnostics,
+        columns: Some(columns),
+        estimates,
+        t_neighbors,
+        t_stencil,
+        t_apply,
+        t_estimate,
+        t_distribute: None,
+        t_gather: None,
+        vtp,
+        distributed: None,
+    })
 }

@@ -10,9 +10,12 @@ mod derive;
 mod input;
 mod organize;
 mod output;
+mod ranks;
 
 use std::process::ExitCode;
 
+#[cfg(feature = "mpi")]
+use aniso_particles::dist::Comm;
 use clap::Parser;
 
 use crate::args::{Cli, Command};
@@ -28,15 +31,38 @@ fn main() -> ExitCode {
         }
     };
     let budget = Budget::new(cli.max_memory);
+    #[cfg(feature = "mpi")]
+    let ranks = match aniso_particles::dist::MpiComm::initialize() {
+        Ok(c) if c.size() > 1 => ranks::Ranks::Mpi(c),
+        Ok(_) => ranks::Ranks::One,
+        Err(e) => {
+            eprintln!("aniso-particles: {e}");
+            return ExitCode::from(2);
+        }
+    };
+    #[cfg(not(feature = "mpi"))]
+    let ranks = ranks::Ranks::One;
+    if ranks.size() > 1 && !matches!(cli.command, Command::Derive(_)) {
+        if ranks.rank() == 0 {
+            eprintln!(
+                "aniso-particles: only `derive` runs on several MPI ranks so far (organize and burgers: one process)"
+            );
+        }
+        return ExitCode::from(2);
+    }
     let result = std::panic::catch_unwind(|| match &cli.command {
-        Command::Derive(a) => derive::run(a, &budget),
+        Command::Derive(a) => derive::run(a, &budget, &ranks),
         Command::Organize(a) => organize::run(a, &budget),
         Command::Burgers(a) => burgers::run(a, &budget),
     });
     match result {
         Ok(Ok(())) => ExitCode::SUCCESS,
         Ok(Err(msg)) => {
-            eprintln!("aniso-particles: {msg}");
+            // In an MPI run every rank has the error (the stages agree on failures): the rank
+            // whose particles caused it says it, rank 0 an error that every rank met alike.
+            if let Some(m) = ranks::printed(&msg, ranks.rank()) {
+                eprintln!("aniso-particles: {m}");
+            }
             ExitCode::from(2)
         }
         Err(_) => {

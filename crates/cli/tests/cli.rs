@@ -922,3 +922,125 @@ fn organize_takes_its_start_tensors_from_a_metric_file() {
     assert_eq!(r.code, 2);
     assert!(r.stderr.contains(&format!("expected {}", pts.len())), "{}", r.stderr);
 }
+
+/// `derive --ranks K` runs the distributed path (the stages `mpirun -n K` runs over MPI) on
+/// threads: on random points, with random tensors, in 2D and 3D, the CSV is byte for byte the
+/// single process's; `--vtp` writes a `.pvtp` over one piece per rank that reads back as the
+/// whole set; an error names the particle, its line and its place as one process does.
+#[test]
+fn derive_on_ranks_writes_what_one_process_writes() {
+    let d = folder("ranks");
+    let mut r = aniso_particles::sample::uniform_random::<2>(4000, [0.0; 2], [1.0; 2], 71).unwrap();
+    r.extend(aniso_particles::sample::uniform_random::<2>(2000, [0.6, 0.1], [0.8, 0.3], 72).unwrap());
+    let t2 = sample::random_tensors::<2>(r.len(), 0.015, 4.0, 73).unwrap();
+    let p3 = aniso_particles::sample::uniform_random::<3>(5000, [0.0; 3], [1.0; 3], 74).unwrap();
+    let write_points = |name: &str, rows: Vec<String>, header: &str| {
+        let path = d.join(name);
+        std::fs::write(&path, format!("{header}\n{}\n", rows.join("\n"))).unwrap();
+        path
+    };
+    let p2 = write_points(
+        "p2.csv",
+        r.iter()
+            .zip(&t2)
+            .map(|(x, t)| {
+                let m = t.smoothing_tensor();
+                format!(
+                    "{:?},{:?},{:?},{:?},{:?},{:?},{:?}",
+                    x[0],
+                    x[1],
+                    (3.0 * x[0]).sin() * x[1],
+                    m[(0, 0)],
+                    m[(0, 1)],
+                    m[(1, 0)],
+                    m[(1, 1)]
+                )
+            })
+            .collect(),
+        "x,y,u,t00,t01,t10,t11",
+    );
+    let p3 = write_points(
+        "p3.csv",
+        p3.iter().map(|x| format!("{:?},{:?},{:?},{:?}", x[0], x[1], x[2], x[0] * x[1].exp() + x[2])).collect(),
+        "x,y,z,u",
+    );
+    let cases: [(&Path, &[&str]); 3] =
+        [(&p2, &["--op", "dx,lap"]), (&p2, &["--op", "dx,dyy", "--tensors", s(&p2)]), (&p3, &["--op", "lap,dz"])];
+    for (i, (p, extra)) in cases.iter().enumerate() {
+        let one = d.join(format!("one{i}.csv"));
+        let mut args = vec!["derive", "--points", s(p), "--field", "u", "--out", s(&one)];
+        args.extend_from_slice(extra);
+        let r = tool(&args);
+        assert_eq!(r.code, 0, "{}", r.stderr);
+        for k in ["2", "3"] {
+            let out = d.join(format!("r{i}_{k}.csv"));
+            let rep = d.join(format!("r{i}_{k}.json"));
+            let mut args = vec!["derive", "--points", s(p), "--field", "u", "--out", s(&out), "--report", s(&rep)];
+            args.extend_from_slice(extra);
+            args.extend_from_slice(&["--ranks", k]);
+            let r = tool(&args);
+            assert_eq!(r.code, 0, "{}", r.stderr);
+            assert_eq!(std::fs::read(&one).unwrap(), std::fs::read(&out).unwrap(), "case {i} on {k} ranks differs");
+            let j = json(&rep);
+            assert_eq!(j["distributed"]["ranks"], k.parse::<u64>().unwrap());
+            assert!(j["distributed"]["ghost_fraction"].as_f64().unwrap() < 0.5, "{}", j["distributed"]);
+        }
+    }
+    // The pieces read back as the whole set: every particle once, with its derivative.
+    let pv = d.join("r.pvtp");
+    let out = d.join("rv.csv");
+    let r = tool(&[
+        "derive",
+        "--points",
+        s(&p2),
+        "--field",
+        "u",
+        "--op",
+        "dx",
+        "--out",
+        s(&out),
+        "--vtp",
+        s(&pv),
+        "--ranks",
+        "3",
+    ]);
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let v = aniso_particles::io::vtk::read_pvtp(&pv).unwrap();
+    assert_eq!(v.points, 6000);
+    let table = csv::read(&out).unwrap();
+    let (_, xyz) = v.array("Points").unwrap();
+    let (_, dx) = v.array("dx").unwrap();
+    let mut rows: Vec<(f64, f64, f64)> = (0..v.points).map(|i| (xyz[3 * i], xyz[3 * i + 1], dx[i])).collect();
+    let mut expect: Vec<(f64, f64, f64)> =
+        (0..6000).map(|i| (table.columns[0][i], table.columns[1][i], table.columns[2][i])).collect();
+    rows.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    expect.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    assert_eq!(rows, expect);
+    // A .vtp for a run on ranks is refused (a .pvtp over pieces is what it writes), before any work.
+    let r = tool(&[
+        "derive",
+        "--points",
+        s(&p2),
+        "--field",
+        "u",
+        "--op",
+        "dx",
+        "--out",
+        s(&out),
+        "--vtp",
+        s(&d.join("x.vtp")),
+        "--ranks",
+        "2",
+    ]);
+    assert!(r.code == 2 && r.stderr.contains(".pvtp"), "{}", r.stderr);
+    // A duplicate: the rank that owns it names it with its line, as one process does.
+    let text = std::fs::read_to_string(&p2).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    let dup = d.join("dup.csv");
+    std::fs::write(&dup, format!("{}\n{}\n", lines.join("\n"), lines[10])).unwrap();
+    let one = tool(&["derive", "--points", s(&dup), "--field", "u", "--op", "dx", "--out", s(&out)]);
+    let two = tool(&["derive", "--points", s(&dup), "--field", "u", "--op", "dx", "--out", s(&out), "--ranks", "2"]);
+    assert_eq!((one.code, two.code), (2, 2));
+    assert!(two.stderr.contains("line 11") && two.stderr.contains("line 6002"), "{}", two.stderr);
+    assert_eq!(one.stderr, two.stderr);
+}
