@@ -13,7 +13,10 @@ fn main() {
     for (name, r) in shared::cases(&comm) {
         let line = match &r {
             Ok(c) if c.diff == 0.0 && c.ghost_fraction < 0.6 => {
-                format!("ok    {name}: bitwise equal to one process, ghosts {:.3} of owned", c.ghost_fraction)
+                format!(
+                    "ok    {name}: bitwise equal to one process, ghosts {:.3} of owned, {} build(s)",
+                    c.ghost_fraction, c.rounds
+                )
             }
             Ok(c) => {
                 failed += 1;

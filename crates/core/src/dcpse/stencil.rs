@@ -335,6 +335,27 @@ impl StencilSet {
         StencilSet { stencils, diagnostics }
     }
 
+    /// The same stencils with the rows `rows` (sorted) replaced by the rows of `sub` (built for
+    /// those rows, on the same columns), diagnostics included.
+    pub(crate) fn with_rows(&self, rows: &[usize], sub: &StencilSet) -> Result<Self> {
+        let Some(first) = self.stencils.first() else { return Ok(self.clone()) };
+        let sub_rows: Vec<Vec<u32>> = match sub.stencils.first() {
+            Some(t) => (0..rows.len()).map(|i| t.list.row(i).to_vec()).collect(),
+            None => return Ok(self.clone()),
+        };
+        let list = Arc::new(first.list.with_rows_replaced(rows, &sub_rows)?);
+        let mut out = self.merged(list, rows, sub, &[]);
+        let replaced = |p: &usize| rows.binary_search(p).is_ok();
+        let d = &mut out.diagnostics;
+        d.widened.retain(|(p, _)| !replaced(p));
+        d.widened.extend(sub.diagnostics.widened.iter().map(|&(i, f)| (rows[i], f)));
+        d.widened.sort_by_key(|w| w.0);
+        d.lowered.retain(|(p, _)| !replaced(p));
+        d.lowered.extend(sub.diagnostics.lowered.iter().map(|&(i, o)| (rows[i], o)));
+        d.lowered.sort_by_key(|l| l.0);
+        Ok(out)
+    }
+
     /// The same stencils with their columns renumbered by `map` (old column → new, increasing
     /// on the columns any row uses, so that every row keeps its order) into `n_cols` columns.
     pub(crate) fn renumbered(&self, map: &[u32], n_cols: usize) -> Result<Self> {

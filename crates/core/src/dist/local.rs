@@ -9,6 +9,7 @@ use crate::dcpse::{DcPse, Operator, Stencil, StencilSet, Support};
 use crate::error::{Error, Result, check_len};
 use crate::kernel::Window;
 use crate::metric::LocalMetric;
+use crate::neighbors::{AutoSearch, CountRule, NeighborList};
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim};
 
@@ -29,6 +30,8 @@ pub struct LocalSet<const D: usize, M> {
     recv: Vec<Vec<u32>>,
     /// The ghost width of every rank.
     width: Vec<Real>,
+    /// The builds [`stencils`] needed (1: the first width held every support).
+    rounds: usize,
 }
 
 /// Particles after [`migrate`]: what a rank owns, with its fields.
@@ -66,6 +69,7 @@ where
             sends: vec![Vec::new(); ranks],
             recv: vec![Vec::new(); ranks],
             width: vec![0.0; ranks],
+            rounds: 0,
         })
     }
 
@@ -96,6 +100,12 @@ where
     /// The ghost width of every rank (0 before [`LocalSet::with_ghosts`]).
     pub fn widths(&self) -> &[Real] {
         &self.width
+    }
+    /// How many builds [`stencils`] took (1 when its first width, from a sample of the
+    /// supports, held every support; each later build is of the rows that reached past the
+    /// ghosts only; 0 before it ran).
+    pub fn rounds(&self) -> usize {
+        self.rounds
     }
     /// The owned particles' positions, in their order.
     pub fn owned_positions(&self) -> Vec<[Real; D]> {
@@ -158,7 +168,7 @@ where
         )
         .map_err(|e| e.globalized(&ids));
         let set = comm.agree(set)?;
-        Ok(LocalSet { set, ids, owned, sends, recv, width })
+        Ok(LocalSet { set, ids, owned, sends, recv, width, rounds: 0 })
     }
 
     /// Drops the ghosts that no row of `built` uses (the width bounds the supports' reach from
@@ -209,6 +219,7 @@ where
             sends,
             recv,
             width: self.width,
+            rounds: self.rounds,
         };
         let st = built.renumbered(&map, next as usize)?;
         Ok((trimmed, st))
@@ -344,6 +355,11 @@ where
     radius * metric.extent()
 }
 
+/// Owned particles whose supports set a rank's first ghost width (supports by count).
+const WIDTH_SAMPLE: usize = 2048;
+/// The margin on the sample's largest reach.
+const WIDTH_MARGIN: Real = 1.25;
+
 /// Stencils of `ops` for a rank's owned particles, built on the owned particles and ghosts.
 ///
 /// The ghost rule (in the metric): particle `p`'s support lies in the ellipsoid
@@ -351,9 +367,13 @@ where
 /// whose ghosts reach `w ≥ max_p ρ_p` past its box holds every particle of every owned
 /// support, and then builds the same rows as one process holding all particles. `R_p` is the
 /// cut-off `r_c` in the radius rule, known before the search; with supports by count it is the
-/// `k`-th neighbour's distance, so a first search among the owned particles alone gives an upper
-/// bound (a subset's `k`-th nearest is no nearer), `w` is set from it, and the final supports are
-/// checked against `w` (grown and built again, on every rank, where one falls short). The
+/// `k`-th neighbour's distance, found by the search itself: a sample of the owned particles
+/// (2048) searched among the owned alone bounds their `R_p` from above (a subset's `k`-th nearest
+/// is no nearer), `w` is 1.25 times their largest reach, and the final supports are checked
+/// against `w`: a support computed on too few ghosts is never nearer than the true one, so one
+/// that fits inside `w` (or touches no other rank's box) is the true one; where one does not,
+/// `w` grows to 1.25 times its reach and only those rows are built again, on the wider ghosts.
+/// The
 /// width is each rank's own, so a rank of fine particles does not pay for another's coarse ones.
 ///
 /// Returns the rank's particles with their ghosts and the stencils (rows: the owned particles
@@ -382,38 +402,84 @@ where
             let rc = dcpse.kernel.cutoff();
             Ok(own_set.metrics().iter().map(|m| reach(m, rc)).fold(0.0, Real::max))
         }
-        (Support::Count { .. }, Some(k)) if n_own > k => dcpse
-            .supports(&own_set, ops, periodic)
-            .map(|s| s.radius.iter().zip(own_set.metrics()).map(|(&r, m)| reach(m, r)).fold(0.0, Real::max)),
+        // A sample of the owned particles searched among the owned alone (a subset's k-th
+        // nearest is no nearer): their largest reach, with a margin, is the first width; a
+        // support the sample missed that reaches farther is caught by the check below.
+        (Support::Count { tie, .. }, Some(k)) if n_own > k => {
+            let step = n_own.div_ceil(WIDTH_SAMPLE).max(1);
+            let ids: Vec<usize> = (0..n_own).step_by(step).collect();
+            let mets: Vec<M> = ids.iter().map(|&i| own_set.metrics()[i]).collect();
+            AutoSearch::for_count(own_set.positions(), &mets, |i| own_set.positions()[ids[i]], k)
+                .and_then(|search| {
+                    NeighborList::by_count_subset(&search, &own_set, &ids, &mets, CountRule { k, tie }, periodic)
+                })
+                .map(|c| WIDTH_MARGIN * c.radius.iter().zip(&mets).map(|(&r, m)| reach(m, r)).fold(0.0, Real::max))
+        }
         // Too few owned particles for one support: ghosts from the whole domain.
         _ => Ok(Real::INFINITY),
     };
     let mut width = comm.agree(first.map_err(|e| e.globalized(&owned.owned_ids())))?;
-    const ROUNDS: usize = 4;
-    for round in 0..ROUNDS {
-        let local = owned.with_ghosts(comm, dec, width)?;
-        let built =
-            dcpse.stencils_of(local.set(), local.owned_indices(), ops, periodic).map_err(|e| e.globalized(local.ids()));
-        let built = comm.agree(built)?;
-        let needed = built
-            .diagnostics
-            .radius
-            .iter()
-            .zip(local.owned_indices())
-            .map(|(&r, &p)| reach(&local.set().metrics()[p], r))
-            .fold(0.0, Real::max);
-        let short = comm.sum(&[u64::from(needed > width)])[0];
-        if short == 0 {
+    let mut local = owned.with_ghosts(comm, dec, width)?;
+    let built =
+        dcpse.stencils_of(local.set(), local.owned_indices(), ops, periodic).map_err(|e| e.globalized(local.ids()));
+    let mut built = comm.agree(built)?;
+    let me = comm.rank();
+    for round in 1..=ROUNDS {
+        // Rows whose support may reach a particle this rank does not hold: farther than the
+        // width, and into another rank's box.
+        let rho = |i: usize| reach(&local.set().metrics()[local.owned[i]], built.diagnostics.radius[i]);
+        let far: Vec<usize> = (0..n_own)
+            .filter(|&i| {
+                let (r, x) = (rho(i), &local.set().positions()[local.owned[i]]);
+                r > width && (0..comm.size()).any(|s| s != me && dec.distance_to(s, x) < r)
+            })
+            .collect();
+        if comm.sum(&[far.len() as u64])[0] == 0 {
+            local.rounds = round;
             return local.trimmed(comm, built);
         }
-        if round + 1 == ROUNDS {
+        if round == ROUNDS {
             break;
         }
-        if needed > width {
-            width = 1.25 * needed;
+        // Wider ghosts where rows reach farther; only those rows are built again (the others
+        // are already those of one process), and every column renumbered into the wider set.
+        if let Some(r) = far.iter().map(|&i| rho(i)).reduce(Real::max) {
+            width = WIDTH_MARGIN * r;
         }
+        let wider = owned.with_ghosts(comm, dec, width)?;
+        let sub = match far.is_empty() {
+            true => Ok(None),
+            false => {
+                let targets: Vec<usize> = far.iter().map(|&i| wider.owned[i]).collect();
+                dcpse.stencils_of(wider.set(), &targets, ops, periodic).map(Some).map_err(|e| e.globalized(wider.ids()))
+            }
+        };
+        let sub = comm.agree(sub)?;
+        let map = positions_in(local.ids(), wider.ids());
+        let moved = built.renumbered(&map, wider.set.len())?;
+        built = match sub {
+            Some(sub) => moved.with_rows(&far, &sub)?,
+            None => moved,
+        };
+        local = wider;
     }
-    Err(Error::param("ghost width", format!("supports still reach past the ghosts after {ROUNDS} rounds")))
+    Err(Error::param("ghost width", format!("supports still reach past the ghosts after {ROUNDS} builds")))
+}
+
+/// Most builds of [`stencils`] (the first, then the rows that reached past the ghosts).
+const ROUNDS: usize = 6;
+
+/// The position in `all` (sorted) of every number of `some` (sorted, a subset of `all`).
+fn positions_in(some: &[u64], all: &[u64]) -> Vec<u32> {
+    let mut out = Vec::with_capacity(some.len());
+    let mut j = 0;
+    for &g in some {
+        while all[j] != g {
+            j += 1;
+        }
+        out.push(j as u32);
+    }
+    out
 }
 
 /// `Q u` on the owned particles of a distributed stencil: refreshes the ghosts' values of `u`

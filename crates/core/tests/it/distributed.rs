@@ -25,6 +25,10 @@ fn stencils_match_one_process_bitwise_on_2_and_3_ranks() {
                 "{name}, {ranks} ranks: ghosts {}",
                 c.ghost_fraction
             );
+            // With supports by count the sampled width holds every support at once; a widened
+            // radius-rule support reaches past r_c and takes a second build.
+            let rounds = if name.contains("widened") { 2 } else { 1 };
+            assert!(c.rounds >= 1 && c.rounds <= rounds, "{name}, {ranks} ranks: {} builds", c.rounds);
         }
     }
 }

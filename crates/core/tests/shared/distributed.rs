@@ -13,6 +13,8 @@ pub struct Checked {
     pub diff: f64,
     /// Ghosts over owned particles, summed over the ranks.
     pub ghost_fraction: f64,
+    /// The builds the ghost width took (1: the first width held every support).
+    pub rounds: usize,
 }
 
 /// Builds `ops` distributed on the ranks of `c` (each rank starting from every `size`-th
@@ -65,7 +67,7 @@ where
         }
     }
     let counts = c.sum(&[local.ghosts() as u64, local.owned() as u64]);
-    Ok(Checked { diff, ghost_fraction: counts[0] as f64 / counts[1] as f64 })
+    Ok(Checked { diff, ghost_fraction: counts[0] as f64 / counts[1] as f64, rounds: local.rounds() })
 }
 
 /// The cases both runs check: (name, check on `c`), 2D and 3D, iso and aniso, by count and by
