@@ -27,7 +27,7 @@ use super::stencil::{Diagnostics, Stencil, StencilSet};
 use crate::error::{Error, Result, check_len};
 use crate::kernel::{DEFAULT_CUTOFF, Gaussian, Kernel, Window, default_count};
 use crate::metric::LocalMetric;
-use crate::neighbors::{AutoSearch, CountRule, CountedList, NeighborList, PeriodicBox};
+use crate::neighbors::{AutoSearch, CountRule, CountedList, NeighborList, PeriodicBox, SPATIAL_MIN, spatial_order};
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim, Vector};
 
@@ -357,6 +357,21 @@ impl<W: Window> DcPse<W> {
         Const<D>: SpaceDim<D>,
     {
         check_len("support rows (one per particle)", set.len(), supports.list.len())?;
+        let n = set.len();
+        // Rows built in an order along a space-filling curve, so that consecutive systems read
+        // nearby particles (measured: the build of 10⁶ random points 2× faster than in their
+        // given order); every row is the same whatever the order. An error is that of the
+        // lowest particle: where the curve's order meets one, the build runs in the given order.
+        if n >= SPATIAL_MIN && supports.list.n_sources() == n && supports.radius.len() == n {
+            let order = spatial_order(set.positions());
+            let permuted = CountedList {
+                list: supports.list.rows_in(&order),
+                radius: order.iter().map(|&p| supports.radius[p]).collect(),
+            };
+            if let Ok(st) = self.rows_from(set, Some(&order), permuted, ops, periodic) {
+                return Ok(st.rows_permuted(&order));
+            }
+        }
         self.rows_from(set, None, supports, ops, periodic)
     }
 
@@ -593,6 +608,30 @@ impl<W: Window> DcPse<W> {
             return Err(Error::param("targets", format!("particle {p} of a set of {}", set.len())));
         }
         let m = self.largest_basis(ops, Form::WithinSet)?;
+        // Built along a space-filling curve (as in [`DcPse::stencils_from`]), rows put back after.
+        if targets.len() >= SPATIAL_MIN {
+            let at: Vec<[Real; D]> = targets.iter().map(|&p| set.positions()[p]).collect();
+            let seq = spatial_order(&at);
+            let ordered: Vec<usize> = seq.iter().map(|&i| targets[i]).collect();
+            if let Ok(st) = self.rows_of_targets(set, &ordered, m, ops, periodic) {
+                return Ok(st.rows_permuted(&seq));
+            }
+        }
+        self.rows_of_targets(set, targets, m, ops, periodic)
+    }
+
+    /// [`DcPse::stencils_of`] for targets in any order (distinct), row `i` for `targets[i]`.
+    fn rows_of_targets<const D: usize, M: LocalMetric<D>>(
+        &self,
+        set: &ParticleSet<D, M>,
+        targets: &[usize],
+        m: usize,
+        ops: &[Operator<D>],
+        periodic: Option<&PeriodicBox<D>>,
+    ) -> Result<StencilSet>
+    where
+        Const<D>: SpaceDim<D>,
+    {
         let metrics: Vec<M> = targets.iter().map(|&p| set.metrics()[p]).collect();
         let supports = match self.count_rule::<D>(m, set.len().saturating_sub(1), targets.len())? {
             None => {

@@ -335,6 +335,72 @@ impl StencilSet {
         StencilSet { stencils, diagnostics }
     }
 
+    /// The same stencils with row `s` moved to row `to[s]` (a permutation), diagnostics
+    /// included; a row-to-particle map that becomes the identity is dropped.
+    pub(crate) fn rows_permuted(&self, to: &[usize]) -> Self {
+        let n = to.len();
+        let mut from = vec![0usize; n];
+        for (s, &t) in to.iter().enumerate() {
+            from[t] = s;
+        }
+        let mut lists: Vec<(*const NeighborList, Arc<NeighborList>)> = Vec::new();
+        let stencils = self
+            .stencils
+            .iter()
+            .map(|st| {
+                let key = Arc::as_ptr(&st.list);
+                let old = st.list.offsets();
+                let list = match lists.iter().find(|(k, _)| *k == key) {
+                    Some((_, l)) => Arc::clone(l),
+                    None => {
+                        let mut offsets = Vec::with_capacity(n + 1);
+                        offsets.push(0);
+                        let mut indices = Vec::with_capacity(st.list.nnz());
+                        for &s in &from {
+                            indices.extend_from_slice(st.list.row(s));
+                            offsets.push(indices.len());
+                        }
+                        let l = Arc::new(NeighborList::from_parts(offsets, indices, st.list.n_sources()));
+                        lists.push((key, Arc::clone(&l)));
+                        l
+                    }
+                };
+                let mut weights = Vec::with_capacity(st.weights.len());
+                for &s in &from {
+                    weights.extend_from_slice(&st.weights[old[s]..old[s + 1]]);
+                }
+                let diag = st.diag.as_ref().map(|d| from.iter().map(|&s| d[s]).collect());
+                let rows_of: Option<Arc<[u32]>> = st.rows_of.as_ref().and_then(|r| {
+                    let moved: Vec<u32> = from.iter().map(|&s| r[s]).collect();
+                    (!moved.iter().enumerate().all(|(i, &p)| p as usize == i)).then(|| moved.into())
+                });
+                Stencil { name: st.name.clone(), list, weights, diag, rows_of }
+            })
+            .collect();
+        let d = &self.diagnostics;
+        let per_row = |v: &[Real]| -> Vec<Real> {
+            match v.len().checked_div(n) {
+                Some(w) if w > 0 => from.iter().flat_map(|&s| v[s * w..(s + 1) * w].iter().copied()).collect(),
+                _ => v.to_vec(),
+            }
+        };
+        let mut widened: Vec<(usize, Real)> = d.widened.iter().map(|&(s, f)| (to[s], f)).collect();
+        widened.sort_by_key(|w| w.0);
+        let mut lowered: Vec<(usize, usize)> = d.lowered.iter().map(|&(s, o)| (to[s], o)).collect();
+        lowered.sort_by_key(|l| l.0);
+        let diagnostics = Diagnostics {
+            support: from.iter().map(|&s| d.support[s]).collect(),
+            condition: from.iter().map(|&s| d.condition[s]).collect(),
+            moments: d.moments.iter().map(|m| per_row(m)).collect(),
+            moment_degree: d.moment_degree.clone(),
+            radius: if d.radius.len() == n { from.iter().map(|&s| d.radius[s]).collect() } else { d.radius.clone() },
+            basis_sizes: d.basis_sizes.clone(),
+            widened,
+            lowered,
+        };
+        StencilSet { stencils, diagnostics }
+    }
+
     /// The same stencils with the rows `rows` (sorted) replaced by the rows of `sub` (built for
     /// those rows, on the same columns), diagnostics included.
     pub(crate) fn with_rows(&self, rows: &[usize], sub: &StencilSet) -> Result<Self> {

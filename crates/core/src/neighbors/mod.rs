@@ -25,6 +25,7 @@ mod kdtree;
 pub use brute::BruteForce;
 pub use cells::CellList;
 pub use count::{CountRule, CountedList};
+pub(crate) use count::{SPATIAL_MIN, spatial_order};
 pub use kdtree::KdTree;
 
 use nalgebra::Const;
@@ -559,6 +560,24 @@ impl NeighborList {
             offsets.push(indices.len());
         }
         Ok(NeighborList { offsets, indices, n_sources })
+    }
+
+    /// A list from its CSR arrays (rows sorted, indices below `n_sources`: the caller's word).
+    pub(crate) fn from_parts(offsets: Vec<usize>, indices: Vec<u32>, n_sources: usize) -> Self {
+        debug_assert_eq!(offsets.last().copied(), Some(indices.len()));
+        NeighborList { offsets, indices, n_sources }
+    }
+
+    /// The list whose row `i` is row `order[i]` of this one.
+    pub(crate) fn rows_in(&self, order: &[usize]) -> Self {
+        let mut offsets = Vec::with_capacity(order.len() + 1);
+        offsets.push(0);
+        let mut indices = Vec::with_capacity(self.nnz());
+        for &p in order {
+            indices.extend_from_slice(self.row(p));
+            offsets.push(indices.len());
+        }
+        NeighborList { offsets, indices, n_sources: self.n_sources }
     }
 
     /// Number of rows (targets).

@@ -91,7 +91,11 @@ pub fn cases<C: Comm>(c: &C) -> Vec<(&'static str, Result<Checked, String>)> {
     let b = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2]).expect("box");
     let ops2 = [Operator::dx(), Operator::laplacian()];
     let ops3 = [Operator::dx(), Operator::laplacian()];
+    // Above the size where searches and builds run along a space-filling curve (4096 targets),
+    // on one process and on every rank: the rows must not depend on the order.
+    let big = random_points::<2>(12_000, 13);
     vec![
+        ("2D iso 12 000, count", check(c, &big, &iso(12_000), &count, &ops2, None)),
         ("2D iso clustered, count", check(c, &clustered, &iso(3000), &count, &ops2, None)),
         ("2D aniso, count", check(c, &pts2, &t2, &count, &[Operator::dx(), Operator::dxx()], None)),
         ("2D aniso, radius widened", check(c, &pts2, &t2, &radius, &[Operator::dx(), Operator::dxx()], None)),
