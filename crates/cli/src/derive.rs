@@ -532,7 +532,8 @@ where
         None => Vec::new(),
     };
     if ranks.size() > 1 {
-        let g = ranks::build(ranks, dcpse, set, ops, u, names, &a.field).map_err(|e| ranks::tagged(e, d))?;
+        let job = ranks::Job { dcpse, set, ops, u, names, field: &a.field };
+        let g = ranks::build(ranks, &job).map_err(|e| ranks::tagged(e, d))?;
         let mut vtp = Vec::new();
         if !vtp_paths.is_empty() {
             let vtk_text = |p: &ranks::Piece<D, M>| -> Result<String, String> {

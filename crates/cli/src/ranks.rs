@@ -116,24 +116,33 @@ pub struct Gathered<const D: usize, M> {
     pub ghosts: usize,
 }
 
-/// Runs `ops` of `dcpse` on `set` (every rank holds it; each keeps every `K`-th particle as its
-/// share, the decomposition sends them where they belong) with the field `u`.
-pub fn build<const D: usize, M: LocalMetric<D> + Pack>(
-    ranks: &Ranks,
-    dcpse: &DcPse,
-    set: &ParticleSet<D, M>,
-    ops: &[Operator<D>],
-    u: &[f64],
-    names: &[String],
-    field: &str,
-) -> Result<Gathered<D, M>>
+/// What `derive` builds: `ops` of `dcpse` on `set` (every rank holds it; each keeps every `K`-th
+/// particle as its share, the decomposition sends them where they belong) with the field `u`
+/// (named `field`; the operators' columns named `names`).
+pub struct Job<'a, const D: usize, M> {
+    /// The method.
+    pub dcpse: &'a DcPse,
+    /// Every particle.
+    pub set: &'a ParticleSet<D, M>,
+    /// The operators.
+    pub ops: &'a [Operator<D>],
+    /// The field.
+    pub u: &'a [f64],
+    /// The operators' column names.
+    pub names: &'a [String],
+    /// The field's name.
+    pub field: &'a str,
+}
+
+/// Runs `job` on `ranks`.
+pub fn build<const D: usize, M: LocalMetric<D> + Pack>(ranks: &Ranks, job: &Job<'_, D, M>) -> Result<Gathered<D, M>>
 where
     Const<D>: SpaceDim<D>,
 {
     match ranks {
-        Ranks::One => build_on(&dist::Solo, dcpse, set, ops, u, names, field),
+        Ranks::One => build_on(&dist::Solo, job),
         Ranks::Threads(k) => {
-            let mut out = dist::threads(*k, |c| build_on(c, dcpse, set, ops, u, names, field));
+            let mut out = dist::threads(*k, |c| build_on(c, job));
             // A failure: the error of the rank that met it (the others have its message only).
             if let Some(i) = out.iter().position(|r| matches!(r, Err(e) if !matches!(e, Error::OnRank { .. }))) {
                 return Err(out.swap_remove(i).err().expect("an error"));
@@ -145,22 +154,15 @@ where
             Ok(first)
         }
         #[cfg(feature = "mpi")]
-        Ranks::Mpi(c) => build_on(c, dcpse, set, ops, u, names, field),
+        Ranks::Mpi(c) => build_on(c, job),
     }
 }
 
-fn build_on<C: Comm, const D: usize, M: LocalMetric<D> + Pack>(
-    c: &C,
-    dcpse: &DcPse,
-    set: &ParticleSet<D, M>,
-    ops: &[Operator<D>],
-    u: &[f64],
-    names: &[String],
-    field: &str,
-) -> Result<Gathered<D, M>>
+fn build_on<C: Comm, const D: usize, M: LocalMetric<D> + Pack>(c: &C, job: &Job<'_, D, M>) -> Result<Gathered<D, M>>
 where
     Const<D>: SpaceDim<D>,
 {
+    let Job { dcpse, set, ops, u, names, field } = *job;
     let n = set.len();
     let t = Instant::now();
     let share: Vec<usize> = (c.rank()..n).step_by(c.size()).collect();

@@ -989,21 +989,24 @@ fn derive_on_ranks_writes_what_one_process_writes() {
     // The pieces read back as the whole set: every particle once, with its derivative.
     let pv = d.join("r.pvtp");
     let out = d.join("rv.csv");
-    let r = tool(&[
-        "derive",
-        "--points",
-        s(&p2),
-        "--field",
-        "u",
-        "--op",
-        "dx",
-        "--out",
-        s(&out),
-        "--vtp",
-        s(&pv),
-        "--ranks",
-        "3",
-    ]);
+    let dx_with_vtp = |vtp: &Path, k: &str| {
+        tool(&[
+            "derive",
+            "--points",
+            s(&p2),
+            "--field",
+            "u",
+            "--op",
+            "dx",
+            "--out",
+            s(&out),
+            "--vtp",
+            s(vtp),
+            "--ranks",
+            k,
+        ])
+    };
+    let r = dx_with_vtp(&pv, "3");
     assert_eq!(r.code, 0, "{}", r.stderr);
     let v = aniso_particles::io::vtk::read_pvtp(&pv).unwrap();
     assert_eq!(v.points, 6000);
@@ -1017,21 +1020,7 @@ fn derive_on_ranks_writes_what_one_process_writes() {
     expect.sort_by(|a, b| a.partial_cmp(b).unwrap());
     assert_eq!(rows, expect);
     // A .vtp for a run on ranks is refused (a .pvtp over pieces is what it writes), before any work.
-    let r = tool(&[
-        "derive",
-        "--points",
-        s(&p2),
-        "--field",
-        "u",
-        "--op",
-        "dx",
-        "--out",
-        s(&out),
-        "--vtp",
-        s(&d.join("x.vtp")),
-        "--ranks",
-        "2",
-    ]);
+    let r = dx_with_vtp(&d.join("x.vtp"), "2");
     assert!(r.code == 2 && r.stderr.contains(".pvtp"), "{}", r.stderr);
     // A duplicate: the rank that owns it names it with its line, as one process does.
     let text = std::fs::read_to_string(&p2).unwrap();

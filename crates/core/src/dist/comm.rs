@@ -157,21 +157,21 @@ impl Comm for Threads {
         got
     }
     fn sum(&self, x: &[u64]) -> Vec<u64> {
-        self.shared.words.lock().expect("reduction")[self.rank] = x.to_vec();
-        self.shared.barrier.wait();
-        let out = {
-            let all = self.shared.words.lock().expect("reduction");
-            (0..x.len()).map(|i| all.iter().map(|v| v[i]).sum()).collect()
-        };
-        self.shared.barrier.wait();
-        out
+        self.reduce(&self.shared.words, x, |a, b| a + b)
     }
     fn max(&self, x: &[Real]) -> Vec<Real> {
-        self.shared.reals.lock().expect("reduction")[self.rank] = x.to_vec();
+        self.reduce(&self.shared.reals, x, Real::max)
+    }
+}
+
+impl Threads {
+    /// Element-wise `op` over every rank's `x`, in rank order.
+    fn reduce<T: Copy>(&self, slots: &Mutex<Vec<Vec<T>>>, x: &[T], op: impl Fn(T, T) -> T) -> Vec<T> {
+        slots.lock().expect("reduction")[self.rank] = x.to_vec();
         self.shared.barrier.wait();
         let out = {
-            let all = self.shared.reals.lock().expect("reduction");
-            (0..x.len()).map(|i| all.iter().map(|v| v[i]).fold(Real::NEG_INFINITY, Real::max)).collect()
+            let all = slots.lock().expect("reduction");
+            (0..x.len()).map(|i| all.iter().skip(1).fold(all[0][i], |a, v| op(a, v[i]))).collect()
         };
         self.shared.barrier.wait();
         out
