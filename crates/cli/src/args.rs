@@ -120,7 +120,7 @@ pub struct DeriveArgs {
     pub vtp: Option<PathBuf>,
     /// Run on K ranks as threads of this process: the distributed path that `mpirun -n K` runs
     /// over MPI (the `mpi` build), for trying a decomposition without MPI. The outputs are those
-    /// of one process (bitwise); error estimates are not computed.
+    /// of one process (bitwise), error estimates and suspects included.
     #[arg(long, value_name = "K")]
     pub ranks: Option<usize>,
 }

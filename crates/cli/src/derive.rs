@@ -114,7 +114,7 @@ struct Report {
 }
 
 /// The median of a slice (sorted copy; 0 for an empty one).
-fn median(v: &[f64]) -> f64 {
+pub(crate) fn median(v: &[f64]) -> f64 {
     let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
     if s.is_empty() {
         return 0.0;
@@ -149,11 +149,6 @@ pub fn run(a: &DeriveArgs, budget: &Budget, ranks: &Ranks) -> Result<(), String>
         for (i, p) in vtp_paths(v, ranks.size())?.iter().enumerate() {
             out.output(if i == 0 { "--vtp" } else { "--vtp (a piece)" }, p)?;
         }
-    }
-    if ranks.size() > 1 && a.estimates {
-        return Err(
-            "--estimates: error estimates are not computed in distributed runs yet (one process computes them)".into(),
-        );
     }
     if let Some(s) = a.spacing
         && !(s.is_finite() && s > 0.0)
@@ -241,7 +236,7 @@ where
         }
         d
     };
-    let estimate = ranks.size() == 1 && (a.estimates || (!a.no_estimates && n <= ESTIMATE_LIMIT));
+    let estimate = a.estimates || (!a.no_estimates && n <= ESTIMATE_LIMIT);
     if estimate {
         dcpse.quality = Quality::Moments;
     }
@@ -338,6 +333,7 @@ where
         diagnostics,
         columns,
         estimates,
+        near_median,
         t_neighbors: t_nb,
         t_stencil: t_st,
         t_apply,
@@ -384,15 +380,22 @@ where
         });
         // An outlier of its own support (the field is smooth between neighbours, their errors
         // alike) among the errors that matter (at least 1 % of the largest).
-        let list = stencils.as_ref().expect("estimates come with the stencils").stencils[j].neighbors();
+        // The median over the support: from the stencils here, or as the ranks computed it.
         let mut near = Vec::new();
         for (p, &v) in abs.iter().enumerate() {
             if !(v >= 0.01 * max) {
                 continue;
             }
-            near.clear();
-            near.extend(list.row(p).iter().map(|&q| abs[q as usize]));
-            if v > a.suspect_factor * median(&near) {
+            let m = match (&stencils, &near_median) {
+                (Some(st), _) => {
+                    near.clear();
+                    near.extend(st.stencils[j].neighbors().row(p).iter().map(|&q| abs[q as usize]));
+                    median(&near)
+                }
+                (None, Some(m)) => m[j][p],
+                (None, None) => unreachable!("estimates come with the stencils or their supports' medians"),
+            };
+            if v > a.suspect_factor * m {
                 suspects.push((p, v / scale));
             }
         }
@@ -500,6 +503,9 @@ struct Built {
     /// One column per operator (on the writing process).
     columns: Option<Vec<Vec<f64>>>,
     estimates: Vec<Vec<f64>>,
+    /// Per operator, the median of the estimated errors over every particle's support (from the
+    /// ranks of a distributed run; one process reads its stencils).
+    near_median: Option<Vec<Vec<f64>>>,
     t_neighbors: f64,
     t_stencil: f64,
     t_apply: f64,
@@ -532,7 +538,7 @@ where
         None => Vec::new(),
     };
     if ranks.size() > 1 {
-        let job = ranks::Job { dcpse, set, ops, u, names, field: &a.field };
+        let job = ranks::Job { dcpse, set, ops, u, names, field: &a.field, estimate };
         let g = ranks::build(ranks, &job).map_err(|e| ranks::tagged(e, d))?;
         let mut vtp = Vec::new();
         if !vtp_paths.is_empty() {
@@ -562,11 +568,12 @@ where
             stencils: None,
             diagnostics: g.diagnostics,
             columns: g.columns,
-            estimates: Vec::new(),
+            estimates: g.estimates.unwrap_or_default(),
+            near_median: g.near_median,
             t_neighbors: 0.0,
             t_stencil: g.t_stencil,
             t_apply: g.t_apply,
-            t_estimate: 0.0,
+            t_estimate: g.t_estimate,
             t_distribute: Some(g.t_distribute),
             t_gather: Some(g.t_gather),
             vtp,
@@ -608,6 +615,7 @@ where
         diagnostics,
         columns: Some(columns),
         estimates,
+        near_median: None,
         t_neighbors,
         t_stencil,
         t_apply,

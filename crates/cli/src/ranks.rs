@@ -10,6 +10,8 @@ use aniso_particles::dcpse::Diagnostics;
 use aniso_particles::dist::{self, Comm, Decomposition, LocalSet, Pack};
 use aniso_particles::prelude::*;
 
+use crate::derive::median;
+
 /// Where a command runs.
 pub enum Ranks {
     /// One process.
@@ -99,6 +101,12 @@ pub struct Gathered<const D: usize, M> {
     pub columns: Option<Vec<Vec<f64>>>,
     /// The diagnostics in input order, as a single process has them (no moments).
     pub diagnostics: Option<Diagnostics>,
+    /// Estimated errors, one column per operator (on the writing rank, when asked).
+    pub estimates: Option<Vec<Vec<f64>>>,
+    /// Per operator, the median estimated error over every particle's support (as `estimates`).
+    pub near_median: Option<Vec<Vec<f64>>>,
+    /// Seconds estimating errors.
+    pub t_estimate: f64,
     /// This process's pieces (one per rank with `--ranks`, its own under MPI).
     pub pieces: Vec<Piece<D, M>>,
     /// Seconds: decomposition and migration, stencils (search and build), apply (with the ghost
@@ -132,6 +140,8 @@ pub struct Job<'a, const D: usize, M> {
     pub names: &'a [String],
     /// The field's name.
     pub field: &'a str,
+    /// Also estimate every row's error (METHOD §9; the stencils carry their moments).
+    pub estimate: bool,
 }
 
 /// Runs `job` on `ranks`.
@@ -162,7 +172,7 @@ fn build_on<C: Comm, const D: usize, M: LocalMetric<D> + Pack>(c: &C, job: &Job<
 where
     Const<D>: SpaceDim<D>,
 {
-    let Job { dcpse, set, ops, u, names, field } = *job;
+    let Job { dcpse, set, ops, u, names, field, estimate } = *job;
     let n = set.len();
     let t = Instant::now();
     let share: Vec<usize> = (c.rank()..n).step_by(c.size()).collect();
@@ -181,9 +191,40 @@ where
         st.stencils.iter().map(|s| dist::apply(c, &local, s, &owned.fields[0])).collect::<Result<_>>()?;
     let t_apply = t.elapsed().as_secs_f64();
 
+    // Estimated errors, and their median over every owned row's support (ghosts refreshed):
+    // what one process computes from its stencils, for the suspects.
+    let t = Instant::now();
+    let mut est_owned = Vec::new();
+    let mut near_owned = Vec::new();
+    if estimate {
+        est_owned = dist::leading_term(c, &dec, &owned.local, &st, &owned.fields[0])?;
+        for (e, s) in est_owned.iter().zip(&st.stencils) {
+            let abs: Vec<f64> = e.iter().map(|v| v.abs()).collect();
+            let all = local.refresh(c, &abs)?;
+            let list = s.neighbors();
+            let mut near = Vec::new();
+            near_owned.push(
+                (0..abs.len())
+                    .map(|i| {
+                        near.clear();
+                        near.extend(list.row(i).iter().map(|&q| all[q as usize]));
+                        median(&near)
+                    })
+                    .collect::<Vec<f64>>(),
+            );
+        }
+    }
+    let t_estimate = t.elapsed().as_secs_f64();
+
     let t = Instant::now();
     let own = local.owned_ids();
     let gather = |v: &[f64]| dist::gather(c, &own, v, n);
+    let gather_all = |vs: &[Vec<f64>]| -> Result<Option<Vec<Vec<f64>>>> {
+        let got: Vec<Option<Vec<f64>>> = vs.iter().map(|v| gather(v)).collect::<Result<_>>()?;
+        Ok(if estimate { got.into_iter().collect() } else { None })
+    };
+    let estimates = gather_all(&est_owned)?;
+    let near_median = gather_all(&near_owned)?;
     let columns: Vec<Option<Vec<f64>>> = values.iter().map(|v| gather(v)).collect::<Result<_>>()?;
     let d = &st.diagnostics;
     let f64s = |v: &[u32]| v.iter().map(|&x| x as f64).collect::<Vec<_>>();
@@ -222,6 +263,9 @@ where
     Ok(Gathered {
         columns: columns.into_iter().collect(),
         diagnostics,
+        estimates,
+        near_median,
+        t_estimate,
         pieces: vec![piece],
         t_distribute,
         t_stencil,

@@ -964,14 +964,23 @@ fn derive_on_ranks_writes_what_one_process_writes() {
         p3.iter().map(|x| format!("{:?},{:?},{:?},{:?}", x[0], x[1], x[2], x[0] * x[1].exp() + x[2])).collect(),
         "x,y,z,u",
     );
-    let cases: [(&Path, &[&str]); 3] =
-        [(&p2, &["--op", "dx,lap"]), (&p2, &["--op", "dx,dyy", "--tensors", s(&p2)]), (&p3, &["--op", "lap,dz"])];
+    // The error estimates (by default at these sizes; with --estimates also as columns) and the
+    // suspects they flag are those of one process too.
+    let cases: [(&Path, &[&str]); 4] = [
+        (&p2, &["--op", "dx,lap"]),
+        (&p2, &["--op", "dx,dyy", "--tensors", s(&p2), "--estimates"]),
+        (&p3, &["--op", "lap,dz"]),
+        (&p3, &["--op", "dxx", "--estimates", "--suspect-factor", "2"]),
+    ];
     for (i, (p, extra)) in cases.iter().enumerate() {
         let one = d.join(format!("one{i}.csv"));
-        let mut args = vec!["derive", "--points", s(p), "--field", "u", "--out", s(&one)];
+        let one_rep = d.join(format!("one{i}.json"));
+        let mut args = vec!["derive", "--points", s(p), "--field", "u", "--out", s(&one), "--report", s(&one_rep)];
         args.extend_from_slice(extra);
         let r = tool(&args);
         assert_eq!(r.code, 0, "{}", r.stderr);
+        let j1 = json(&one_rep);
+        assert!(j1["estimated_error"].as_array().is_some_and(|e| !e.is_empty()), "{}", j1["estimates"]);
         for k in ["2", "3"] {
             let out = d.join(format!("r{i}_{k}.csv"));
             let rep = d.join(format!("r{i}_{k}.json"));
@@ -984,6 +993,8 @@ fn derive_on_ranks_writes_what_one_process_writes() {
             let j = json(&rep);
             assert_eq!(j["distributed"]["ranks"], k.parse::<u64>().unwrap());
             assert!(j["distributed"]["ghost_fraction"].as_f64().unwrap() < 0.5, "{}", j["distributed"]);
+            assert_eq!(j["estimated_error"], j1["estimated_error"], "case {i} on {k} ranks: estimates");
+            assert_eq!(j["suspect"], j1["suspect"], "case {i} on {k} ranks: suspects");
         }
     }
     // The pieces read back as the whole set: every particle once, with its derivative.

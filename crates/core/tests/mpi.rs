@@ -12,15 +12,20 @@ fn main() {
     let mut failed = 0;
     for (name, r) in shared::cases(&comm) {
         let line = match &r {
-            Ok(c) if c.diff == 0.0 && c.ghost_fraction < 0.6 => {
+            Ok(c) if c.diff == 0.0 && c.estimate_diff.unwrap_or(0.0) == 0.0 && c.ghost_fraction < 0.6 => {
                 format!(
-                    "ok    {name}: bitwise equal to one process, ghosts {:.3} of owned, {} build(s)",
-                    c.ghost_fraction, c.rounds
+                    "ok    {name}: bitwise equal to one process{}, ghosts {:.3} of owned, {} build(s)",
+                    if c.estimate_diff.is_some() { " (estimated errors too)" } else { "" },
+                    c.ghost_fraction,
+                    c.rounds
                 )
             }
             Ok(c) => {
                 failed += 1;
-                format!("FAIL  {name}: relative difference {:e}, ghosts {:.3} of owned", c.diff, c.ghost_fraction)
+                format!(
+                    "FAIL  {name}: relative difference {:e}, estimates {:?}, ghosts {:.3} of owned",
+                    c.diff, c.estimate_diff, c.ghost_fraction
+                )
             }
             Err(e) => {
                 failed += 1;

@@ -15,7 +15,7 @@ use nalgebra::Const;
 use super::approximation::{DcPse, Quality};
 use super::multi_index::{MultiIndex, of_degree};
 use super::operator::Operator;
-use super::stencil::StencilSet;
+use super::stencil::{Diagnostics, StencilSet};
 use crate::error::{Error, Result, check_len};
 use crate::metric::LocalMetric;
 use crate::neighbors::PeriodicBox;
@@ -30,7 +30,8 @@ pub const DERIVATIVE_ORDER: usize = 1;
 /// The leading error term `E_p` (signed, in the operator's units) of every stencil of `stencils`
 /// (built on `set` with [`Quality::Moments`]) for the field `u`, one vector per operator. The
 /// `K`-th derivatives are estimated by DC-PSE of order [`DERIVATIVE_ORDER`]; a particle whose
-/// moments are not available (a fallback lowered its order) gets `NaN`.
+/// moments are not available (a fallback lowered its order) gets `NaN`. On the ranks of a
+/// distributed run, [`dist::leading_term`](crate::dist::leading_term) gives the same numbers.
 pub fn leading_term<const D: usize, M: LocalMetric<D>>(
     set: &ParticleSet<D, M>,
     stencils: &StencilSet,
@@ -42,10 +43,35 @@ where
 {
     let n = set.len();
     check_len("field (one value per particle)", n, u.len())?;
+    check_moments(stencils, n)?;
+    let d = derivative_estimator()?;
+    combine(&stencils.diagnostics, n, |ops| d.stencils(set, ops, periodic)?.apply_all(u))
+}
+
+/// The DC-PSE that estimates the `K`-th derivatives: order [`DERIVATIVE_ORDER`], default
+/// supports, no moments of its own.
+pub(crate) fn derivative_estimator() -> Result<DcPse> {
+    let mut d = DcPse::new(DERIVATIVE_ORDER)?;
+    d.quality = Quality::ConditionOnly;
+    Ok(d)
+}
+
+/// `stencils` (of `rows` rows) carry the moments an estimate needs.
+pub(crate) fn check_moments(stencils: &StencilSet, rows: usize) -> Result<()> {
     let diag = &stencils.diagnostics;
-    if diag.moments.len() != stencils.stencils.len() || (n > 0 && diag.moments.iter().any(|m| m.is_empty())) {
+    if diag.moments.len() != stencils.stencils.len() || (rows > 0 && diag.moments.iter().any(|m| m.is_empty())) {
         return Err(Error::param("stencils", "build them with Quality::Moments to estimate their errors"));
     }
+    Ok(())
+}
+
+/// `E_p` for the `rows` rows of `diag` from `derive(ops)`, the values of the operators `ops`
+/// (every `∂^α` of one degree `K`, in the order of [`of_degree`]) at those rows.
+pub(crate) fn combine<const D: usize>(
+    diag: &Diagnostics,
+    rows: usize,
+    mut derive: impl FnMut(&[Operator<D>]) -> Result<Vec<Vec<Real>>>,
+) -> Result<Vec<Vec<Real>>> {
     // The K-th derivatives for every distinct K, estimated once each.
     let mut degrees: Vec<usize> = diag.moment_degree.clone();
     degrees.sort_unstable();
@@ -54,10 +80,7 @@ where
     for &k in &degrees {
         let alphas = of_degree::<D>(k);
         let ops: Vec<Operator<D>> = alphas.iter().map(|a| Operator::derivative(*a)).collect();
-        let mut d = DcPse::new(DERIVATIVE_ORDER)?;
-        d.quality = Quality::ConditionOnly;
-        let st = d.stencils(set, &ops, periodic)?;
-        derivs.push((k, alphas, st.apply_all(u)?));
+        derivs.push((k, alphas, derive(&ops)?));
     }
     Ok(diag
         .moments
@@ -67,7 +90,7 @@ where
             let (_, alphas, d) = derivs.iter().find(|e| e.0 == k).expect("every degree estimated");
             let w = alphas.len();
             let inv: Vec<Real> = alphas.iter().map(|a| 1.0 / a.factorial()).collect();
-            (0..n).map(|p| (0..w).map(|j| d[j][p] * inv[j] * m[p * w + j]).sum()).collect()
+            (0..rows).map(|p| (0..w).map(|j| d[j][p] * inv[j] * m[p * w + j]).sum()).collect()
         })
         .collect())
 }

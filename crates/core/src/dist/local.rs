@@ -497,6 +497,38 @@ where
     comm.agree(stencil.apply_vec(&all).map_err(|e| e.globalized(local.ids())))
 }
 
+/// The leading error term of every owned row of `stencils` for the field `u` (owned values):
+/// [`estimate::leading_term`](crate::dcpse::estimate::leading_term) on the ranks. `stencils` are
+/// those [`stencils`] built with [`Quality::Moments`](crate::dcpse::Quality::Moments) for the
+/// owned particles of `owned` (rows in owned order); the `K`-th derivatives come from
+/// distributed stencils of their own, so every number is bitwise that of one process.
+pub fn leading_term<C: Comm, const D: usize, M: LocalMetric<D> + Pack>(
+    comm: &C,
+    dec: &Decomposition<D>,
+    owned: &LocalSet<D, M>,
+    stencils: &StencilSet,
+    u: &[Real],
+) -> Result<Vec<Vec<Real>>>
+where
+    Const<D>: SpaceDim<D>,
+{
+    use crate::dcpse::estimate::{check_moments, combine, derivative_estimator};
+    let rows = owned.owned();
+    comm.agree(
+        check_len("field values (one per owned particle)", rows, u.len())
+            .and_then(|_| match stencils.stencils.first() {
+                Some(s) => check_len("stencil rows (one per owned particle)", rows, s.rows()),
+                None => Ok(()),
+            })
+            .and_then(|_| check_moments(stencils, rows)),
+    )?;
+    let d = comm.agree(derivative_estimator())?;
+    combine(&stencils.diagnostics, rows, |ops| {
+        let (local, st) = self::stencils(comm, &d, dec, owned, ops)?;
+        st.stencils.iter().map(|s| apply(comm, &local, s, u)).collect()
+    })
+}
+
 /// Gathers one value per owned particle onto rank 0, in global order: `Some(values)` there
 /// (indexed by global number, `n` of them), `None` elsewhere. Fails where the numbers are not
 /// `0..n`, each once.

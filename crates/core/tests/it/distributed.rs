@@ -17,6 +17,14 @@ fn stencils_match_one_process_bitwise_on_2_and_3_ranks() {
         for (name, r) in &out[0] {
             let c = r.as_ref().unwrap_or_else(|e| panic!("{name}, {ranks} ranks: {e}"));
             assert_eq!(c.diff, 0.0, "{name}, {ranks} ranks: relative difference {:e}", c.diff);
+            // Estimated errors (METHOD §9) on ranks: bitwise those of one process.
+            assert_eq!(
+                c.estimate_diff.unwrap_or(0.0),
+                0.0,
+                "{name}, {ranks} ranks: estimates differ by {:?}",
+                c.estimate_diff
+            );
+            assert_eq!(c.estimate_diff.is_some(), name.contains("estimates"), "{name}: moments as asked");
             // Ghosts are the union of the supports that cross a face: at these sizes (1000–2000
             // particles a rank, 3D supports of ~30) under 60 % of the owned particles; the
             // width alone, untrimmed, gave more ghosts than owned particles.

@@ -2,6 +2,7 @@
 //! and under `mpirun` on MPI (`mpi.rs`, feature `mpi`): one rank's part of building stencils
 //! distributed and comparing them with one process holding every particle.
 
+use aniso_particles::dcpse::{Quality, estimate};
 use aniso_particles::dist::{self, Comm, Decomposition, Pack};
 use aniso_particles::prelude::*;
 
@@ -15,6 +16,10 @@ pub struct Checked {
     pub ghost_fraction: f64,
     /// The builds the ghost width took (1: the first width held every support).
     pub rounds: usize,
+    /// With [`Quality::Moments`]: the largest difference of an estimated error
+    /// ([`dist::leading_term`] against [`estimate::leading_term`]), relative to the largest
+    /// estimate, over every particle (on rank 0); `None` for stencils built without moments.
+    pub estimate_diff: Option<f64>,
 }
 
 /// Builds `ops` distributed on the ranks of `c` (each rank starting from every `size`-th
@@ -66,8 +71,29 @@ where
             diff = diff.max(expect.iter().zip(&all).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max) / scale);
         }
     }
+    // The estimated errors, where the stencils carry their moments.
+    let estimate_diff = match dcpse.quality {
+        Quality::Moments => {
+            let est = dist::leading_term(c, &dec, &owned.local, &st, &owned.fields[0]).map_err(e)?;
+            let expect = estimate::leading_term(&set, &serial, &u, periodic).map_err(e)?;
+            let mut worst: f64 = 0.0;
+            for (v, t) in est.iter().zip(&expect) {
+                if let Some(all) = dist::gather(c, &own, v, n).map_err(e)? {
+                    let scale = t.iter().filter(|x| x.is_finite()).fold(0.0_f64, |a, x| a.max(x.abs()));
+                    for (a, b) in t.iter().zip(&all) {
+                        // Rows without moments (a lowered order) are NaN on both sides.
+                        let d =
+                            if a.is_nan() && b.is_nan() { 0.0 } else { (a - b).abs() / scale.max(f64::MIN_POSITIVE) };
+                        worst = worst.max(if d.is_nan() { f64::INFINITY } else { d });
+                    }
+                }
+            }
+            Some(worst)
+        }
+        Quality::ConditionOnly => None,
+    };
     let counts = c.sum(&[local.ghosts() as u64, local.owned() as u64]);
-    Ok(Checked { diff, ghost_fraction: counts[0] as f64 / counts[1] as f64, rounds: local.rounds() })
+    Ok(Checked { diff, ghost_fraction: counts[0] as f64 / counts[1] as f64, rounds: local.rounds(), estimate_diff })
 }
 
 /// The cases both runs check: (name, check on `c`), 2D and 3D, iso and aniso, by count and by
@@ -79,6 +105,8 @@ pub fn cases<C: Comm>(c: &C) -> Vec<(&'static str, Result<Checked, String>)> {
     clustered.extend(random_points::<2>(1500, 12).into_iter().map(|x| [0.2 + 0.25 * x[0], 0.6 + 0.3 * x[1]]));
     let pts3 = random_points::<3>(4000, 31);
     let count = DcPse::new(2).expect("order 2");
+    // With the residual moments: the estimated errors are compared too.
+    let moments = DcPse { quality: Quality::Moments, ..count };
     let radius = DcPse {
         fallback: SupportFallback::Widen { factor: 1.25, max_rounds: 30 },
         ..DcPse::with_kernel(2, Kernel::with_expected_support(2, 20.0).expect("kernel"))
@@ -97,11 +125,11 @@ pub fn cases<C: Comm>(c: &C) -> Vec<(&'static str, Result<Checked, String>)> {
     vec![
         ("2D iso 12 000, count", check(c, &big, &iso(12_000), &count, &ops2, None)),
         ("2D iso clustered, count", check(c, &clustered, &iso(3000), &count, &ops2, None)),
-        ("2D aniso, count", check(c, &pts2, &t2, &count, &[Operator::dx(), Operator::dxx()], None)),
+        ("2D aniso, count, estimates", check(c, &pts2, &t2, &moments, &[Operator::dx(), Operator::dxx()], None)),
         ("2D aniso, radius widened", check(c, &pts2, &t2, &radius, &[Operator::dx(), Operator::dxx()], None)),
         ("2D aniso periodic, count", check(c, &pts2, &t2, &count, &[Operator::dy()], Some(&b))),
         ("3D iso, count", check(c, &pts3, &iso(4000), &count, &ops3, None)),
-        ("3D aniso, count", check(c, &pts3, &t3, &count, &ops3, None)),
+        ("3D aniso, count, estimates", check(c, &pts3, &t3, &moments, &ops3, None)),
     ]
 }
 
