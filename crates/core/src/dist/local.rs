@@ -9,7 +9,7 @@ use crate::dcpse::{DcPse, Operator, Stencil, StencilSet, Support};
 use crate::error::{Error, Result, check_len};
 use crate::kernel::Window;
 use crate::metric::LocalMetric;
-use crate::neighbors::{AutoSearch, CountRule, NeighborList};
+use crate::neighbors::{AutoSearch, CountRule, NeighborList, PeriodicBox};
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim};
 
@@ -495,6 +495,27 @@ where
 {
     let all = local.refresh(comm, owned_values)?;
     comm.agree(stencil.apply_vec(&all).map_err(|e| e.globalized(local.ids())))
+}
+
+/// A new decomposition balanced on the particles the ranks own now, and every owned particle
+/// with its `fields` (one value per owned particle each) moved to its new owner: what a run does
+/// after insertion and removal have left some ranks with more particles than others. The
+/// decomposition is [`Decomposition::balanced`] on the owned positions (the same on every rank,
+/// counts within one particle of the mean where positions are distinct); global numbers, metrics
+/// and field values travel unchanged.
+pub fn rebalance<C: Comm, const D: usize, M: LocalMetric<D> + Pack>(
+    comm: &C,
+    owned: &LocalSet<D, M>,
+    fields: &[&[Real]],
+    periodic: Option<&PeriodicBox<D>>,
+) -> Result<(Decomposition<D>, Owned<D, M>)>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let (pos, met, ids) = (owned.owned_positions(), owned.owned_metrics(), owned.owned_ids());
+    let dec = Decomposition::balanced(comm, &pos, periodic)?;
+    let moved = migrate(comm, &dec, &pos, &met, &ids, fields)?;
+    Ok((dec, moved))
 }
 
 /// The leading error term of every owned row of `stencils` for the field `u` (owned values):

@@ -36,7 +36,7 @@ mod mpi;
 
 pub use comm::{Comm, Solo, Threads, threads};
 pub use decomposition::Decomposition;
-pub use local::{LocalSet, Owned, apply, gather, leading_term, migrate, stencils};
+pub use local::{LocalSet, Owned, apply, gather, leading_term, migrate, rebalance, stencils};
 #[cfg(feature = "mpi")]
 pub use mpi::MpiComm;
 

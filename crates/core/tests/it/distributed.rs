@@ -91,3 +91,61 @@ fn stencils_of_some_particles_are_those_rows_of_the_whole_set() {
     assert!(dcpse.stencils_of(&set, &[5, 3], &ops, None).is_err());
     assert!(dcpse.stencils_of(&set, &[1999, 2000], &ops, None).is_err());
 }
+
+#[test]
+fn rebalancing_after_insertion_evens_the_counts_and_keeps_every_particle() {
+    // 3 000 random points on 3 ranks; then rank 0 refines its box (a new particle beside each of
+    // its own, numbered after the others), as insertion would: rank 0 holds twice its share.
+    let pts = random_points::<2>(3000, 61);
+    let f = |x: &[f64; 2]| (5.0 * x[0]).sin() + x[1] * x[1];
+    let out = dist::threads(3, |c| {
+        let share: Vec<usize> = (c.rank()..pts.len()).step_by(3).collect();
+        let pos: Vec<[f64; 2]> = share.iter().map(|&i| pts[i]).collect();
+        let met = vec![Iso::new(0.02).unwrap(); pos.len()];
+        let ids: Vec<u64> = share.iter().map(|&i| i as u64).collect();
+        let dec = Decomposition::balanced(c, &pos, None).unwrap();
+        let u: Vec<f64> = pos.iter().map(f).collect();
+        let owned = dist::migrate(c, &dec, &pos, &met, &ids, &[&u]).unwrap();
+        let mut pos = owned.local.owned_positions();
+        let mut met = owned.local.owned_metrics();
+        let mut ids = owned.local.owned_ids();
+        if c.rank() == 0 {
+            let n0 = pos.len();
+            for i in 0..n0 {
+                let x = pos[i];
+                pos.push([x[0] * 0.999 + 1e-4, x[1] * 0.999 + 1e-4]);
+                met.push(met[i]);
+                ids.push(pts.len() as u64 + i as u64);
+            }
+        }
+        let before = c.max(&[pos.len() as f64, -(pos.len() as f64)]);
+        let u: Vec<f64> = pos.iter().map(f).collect();
+        let grown = dist::LocalSet::owned_only(pos, met, ids, c.size()).unwrap();
+        let (dec, moved) = dist::rebalance(c, &grown, &[&u], None).unwrap();
+        let mine = moved.local.owned_positions();
+        // Every particle in its new owner's box, with its own field value.
+        let placed = mine.iter().all(|x| dec.owner(x) == c.rank());
+        let carried = mine.iter().zip(&moved.fields[0]).all(|(x, v)| *v == f(x));
+        let after = c.max(&[mine.len() as f64, -(mine.len() as f64)]);
+        let all_ids: Vec<u64> = c.all_gather(&moved.local.owned_ids()).concat();
+        (before, after, placed, carried, all_ids)
+    });
+    let (before, after, _, _, ids) = &out[0];
+    // Rank 0 held about 2 000 particles, the others about 1 000.
+    assert!(before[0] + before[1] > 800.0, "the insertion unbalanced the ranks: {before:?}");
+    let mean = ids.len() as f64 / 3.0;
+    assert!(
+        after[0] - mean <= 1.0 && mean + after[1] <= 1.0,
+        "after rebalancing: max {} min {} of mean {mean}",
+        after[0],
+        -after[1]
+    );
+    for (r, o) in out.iter().enumerate() {
+        assert!(o.2 && o.3, "rank {r}: particles outside their box or fields not carried");
+    }
+    let mut sorted = ids.clone();
+    sorted.sort_unstable();
+    sorted.dedup();
+    assert_eq!(sorted.len(), ids.len(), "a particle owned twice");
+    assert!(sorted.len() > 3000 && sorted[..3000].iter().enumerate().all(|(i, &g)| g == i as u64), "a particle lost");
+}
