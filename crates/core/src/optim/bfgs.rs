@@ -68,9 +68,9 @@ impl<L: LineSearch> Minimizer for Bfgs<L> {
             line_search,
             |st, d| {
                 if st.iteration > 1 {
-                    let sy = dot(st.s, st.y);
-                    let yy = dot(st.y, st.y);
-                    if sy > 1e-12 * (dot(st.s, st.s) * yy).sqrt() {
+                    let sy = st.dot(st.s, st.y);
+                    let yy = st.dot(st.y, st.y);
+                    if sy > 1e-12 * (st.dot(st.s, st.s) * yy).sqrt() {
                         if !*updated {
                             let scale = sy / yy;
                             h.iter_mut().for_each(|v| *v *= scale);
@@ -80,7 +80,7 @@ impl<L: LineSearch> Minimizer for Bfgs<L> {
                         for i in 0..n {
                             hy[i] = dot(&h[i * n..(i + 1) * n], st.y);
                         }
-                        let yhy = dot(st.y, &hy);
+                        let yhy = st.dot(st.y, &hy);
                         let c = rho * rho * yhy + rho;
                         for i in 0..n {
                             let row = &mut h[i * n..(i + 1) * n];

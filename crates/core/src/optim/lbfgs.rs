@@ -3,7 +3,7 @@
 
 use std::collections::VecDeque;
 
-use super::{Driver, LineSearch, MinimizeOptions, MinimizeReport, Minimizer, Objective, dot};
+use super::{Driver, LineSearch, MinimizeOptions, MinimizeReport, Minimizer, Objective};
 use crate::error::Result;
 use crate::observe::Observer;
 use crate::space::Real;
@@ -51,8 +51,8 @@ impl<L: LineSearch> Minimizer for Lbfgs<L> {
             line_search,
             |st, d| {
                 if st.iteration > 1 {
-                    let sy = dot(st.s, st.y);
-                    if sy > 1e-12 * (dot(st.s, st.s) * dot(st.y, st.y)).sqrt() {
+                    let sy = st.dot(st.s, st.y);
+                    if sy > 1e-12 * (st.dot(st.s, st.s) * st.dot(st.y, st.y)).sqrt() {
                         let (mut s, mut y) = if pairs.len() == memory {
                             let (s, y, _) = pairs.pop_front().expect("full");
                             (s, y)
@@ -68,16 +68,16 @@ impl<L: LineSearch> Minimizer for Lbfgs<L> {
                     *di = -gi;
                 }
                 for (k, (s, y, rho)) in pairs.iter().enumerate().rev() {
-                    let a = rho * dot(s, d);
+                    let a = rho * st.dot(s, d);
                     alpha[k] = a;
                     d.iter_mut().zip(y).for_each(|(di, yi)| *di -= a * yi);
                 }
                 if let Some((s, y, _)) = pairs.back() {
-                    let gamma = dot(s, y) / dot(y, y);
+                    let gamma = st.dot(s, y) / st.dot(y, y);
                     d.iter_mut().for_each(|v| *v *= gamma);
                 }
                 for (k, (s, y, rho)) in pairs.iter().enumerate() {
-                    let b = rho * dot(y, d);
+                    let b = rho * st.dot(y, d);
                     let a = alpha[k];
                     d.iter_mut().zip(s).for_each(|(di, si)| *di += (a - b) * si);
                 }

@@ -1,7 +1,7 @@
 //! Line searches: backtracking with the Armijo condition, and a strong-Wolfe search
 //! (bracketing and zoom with safeguarded cubic interpolation, Nocedal & Wright Alg. 3.5–3.6).
 
-use super::{Objective, dot};
+use super::Objective;
 use crate::space::Real;
 
 /// The outcome of a line search. When `accepted`, `x_new` and `g_new` hold the accepted point.
@@ -78,10 +78,14 @@ impl LineSearch for Backtracking {
         if !(a > 0.0) || !a.is_finite() {
             a = alpha_max.min(1.0);
         }
+        let mut step = vec![0.0; x.len()];
         for k in 1..=self.max_evaluations {
             let f = trial(o, x, d, a, x_new, g_new);
             // Decrease predicted by the actual (possibly projected) step.
-            let pred: Real = g0.iter().zip(x_new.iter().zip(x)).map(|(g, (xn, xi))| g * (xn - xi)).sum();
+            for ((s, xn), xi) in step.iter_mut().zip(x_new.iter()).zip(x) {
+                *s = xn - xi;
+            }
+            let pred = o.dot(g0, &step);
             let ok = if pred < 0.0 { f <= f0 + self.c1 * pred } else { f < f0 };
             if f.is_finite() && ok && g_new.iter().all(|v| v.is_finite()) {
                 return LineSearchResult { accepted: true, alpha: a, value: f, evaluations: k };
@@ -145,7 +149,7 @@ impl LineSearch for StrongWolfe {
         x_new: &mut [Real],
         g_new: &mut [Real],
     ) -> LineSearchResult {
-        let dphi0 = dot(g0, d);
+        let dphi0 = o.dot(g0, d);
         let fail = |evals| LineSearchResult { accepted: false, alpha: 0.0, value: f0, evaluations: evals };
         if !(dphi0 < 0.0) {
             return fail(0);
@@ -154,7 +158,7 @@ impl LineSearch for StrongWolfe {
         let mut eval = |a: Real, x_new: &mut [Real], g_new: &mut [Real], evals: &mut usize| {
             *evals += 1;
             let f = trial(o, x, d, a, x_new, g_new);
-            let dphi = dot(g_new, d);
+            let dphi = o.dot(g_new, d);
             if f.is_finite() && dphi.is_finite() { (f, dphi) } else { (Real::INFINITY, Real::NAN) }
         };
         let armijo = |a: Real, f: Real| f <= f0 + self.c1 * a * dphi0;

@@ -3,10 +3,13 @@
 //!
 //! An [`Objective`] evaluates value and gradient in one fused call over flat `&[f64]` variables
 //! (for particles: the positions). It may restrict steps ([`Objective::max_step`], e.g. a particle
-//! moves at most a fraction of its shortest axis) and project trial points onto a feasible set
-//! ([`Objective::project`], e.g. a box). A [`LineSearch`] finds an acceptable step along a descent
-//! direction; a [`Minimizer`] chooses the directions. Every accepted step lowers the objective
-//! (sufficient decrease), so minimizers are monotone.
+//! moves at most a fraction of its shortest axis), project trial points onto a feasible set
+//! ([`Objective::project`], e.g. a box) and define the inner product of its variables
+//! ([`Objective::dot`], e.g. a sum over the ranks of a distributed run, where each rank holds its
+//! own particles' positions: every minimizer and line search measures with it). A
+//! [`LineSearch`] finds an acceptable step along a descent direction; a [`Minimizer`] chooses the
+//! directions. Every accepted step lowers the objective (sufficient decrease), so minimizers are
+//! monotone.
 
 mod bfgs;
 mod lbfgs;
@@ -36,6 +39,15 @@ pub trait Objective {
     }
     /// Projects a trial point onto the feasible set (default: none).
     fn project(&self, _x: &mut [Real]) {}
+    /// The inner product of the variables' space (default: `aᵀb`, [`dot`]). Every minimizer and
+    /// line search of this module measures gradients, steps and directions with it, so an
+    /// objective whose variables are spread over the ranks of a distributed run sums over the
+    /// ranks here (in a fixed order: every rank then takes the same steps and stops at the same
+    /// iteration). Only [`Bfgs`], whose dense inverse Hessian couples every pair of variables,
+    /// also multiplies rows of its matrix with plain [`dot`].
+    fn dot(&self, a: &[Real], b: &[Real]) -> Real {
+        dot(a, b)
+    }
 }
 
 /// Why a minimization stopped.
@@ -117,7 +129,9 @@ pub fn norm(a: &[Real]) -> Real {
 /// step by [`Objective::max_step`], lets the line search (which calls [`Objective::project`])
 /// find the step, reports every iteration to the observer ([`Event::Iteration`](crate::observe::Event))
 /// and stops on the tolerances of [`MinimizeOptions`] or when the observer asks. Honouring
-/// `max_step` and `project` is the contract of every [`Minimizer`]; the driver keeps it.
+/// `max_step`, `project` and the objective's inner product ([`Objective::dot`], which a
+/// direction rule reads as [`State::dot`]) is the contract of every [`Minimizer`]; the driver
+/// keeps it.
 pub struct Driver<'a, O, Obs> {
     /// The objective.
     pub objective: &'a mut O,
@@ -141,6 +155,20 @@ pub struct State<'a> {
     pub y: &'a [Real],
     /// The iteration, from 1.
     pub iteration: usize,
+    /// The objective's inner product ([`Objective::dot`]).
+    inner: &'a dyn Fn(&[Real], &[Real]) -> Real,
+}
+
+impl State<'_> {
+    /// `aᵀb` in the objective's inner product ([`Objective::dot`]): what a direction rule uses,
+    /// so that it holds for variables spread over the ranks of a distributed run.
+    pub fn dot(&self, a: &[Real], b: &[Real]) -> Real {
+        (self.inner)(a, b)
+    }
+    /// `|a|` in the objective's inner product.
+    pub fn norm(&self, a: &[Real]) -> Real {
+        self.dot(a, a).sqrt()
+    }
 }
 
 impl<O: Objective, Obs: Observer> Driver<'_, O, Obs> {
@@ -167,7 +195,8 @@ impl<O: Objective, Obs: Observer> Driver<'_, O, Obs> {
         if !f.is_finite() || g.iter().any(|v| !v.is_finite()) {
             return Err(Error::NonFinite { what: "objective at the start point".into(), index: 0, value: f });
         }
-        let g0 = norm(&g).max(1.0);
+        let norm_of = |o: &O, v: &[Real]| o.dot(v, v).sqrt();
+        let g0 = norm_of(self.objective, &g).max(1.0);
         let (mut g_prev, mut d_prev, mut s, mut y) = (vec![0.0; n], vec![0.0; n], vec![0.0; n], vec![0.0; n]);
         let mut d = vec![0.0; n];
         let mut x_new = vec![0.0; n];
@@ -176,7 +205,7 @@ impl<O: Objective, Obs: Observer> Driver<'_, O, Obs> {
         let mut gd_prev = 0.0;
         let mut iteration = 0;
         let termination = loop {
-            let gn = norm(&g);
+            let gn = norm_of(self.objective, &g);
             if gn <= self.options.gradient_tolerance * g0 {
                 break Termination::GradientTolerance;
             }
@@ -184,8 +213,12 @@ impl<O: Objective, Obs: Observer> Driver<'_, O, Obs> {
                 break Termination::MaxIterations;
             }
             iteration += 1;
-            dir(&State { g: &g, g_prev: &g_prev, d_prev: &d_prev, s: &s, y: &y, iteration }, &mut d);
-            let mut gd = dot(&g, &d);
+            {
+                let o: &O = self.objective;
+                let inner = |a: &[Real], b: &[Real]| o.dot(a, b);
+                dir(&State { g: &g, g_prev: &g_prev, d_prev: &d_prev, s: &s, y: &y, iteration, inner: &inner }, &mut d);
+            }
+            let mut gd = self.objective.dot(&g, &d);
             if !(gd < 0.0) || d.iter().any(|v| !v.is_finite()) {
                 // Not a descent direction: fall back to steepest descent.
                 for (di, gi) in d.iter_mut().zip(&g) {
@@ -223,7 +256,13 @@ impl<O: Objective, Obs: Observer> Driver<'_, O, Obs> {
             f = res.value;
             last_alpha = res.alpha;
             gd_prev = gd;
-            let info = IterationInfo { iteration, value: f, gradient_norm: norm(&g), step: res.alpha, evaluations };
+            let info = IterationInfo {
+                iteration,
+                value: f,
+                gradient_norm: norm_of(self.objective, &g),
+                step: res.alpha,
+                evaluations,
+            };
             if self.observer.observe(&Event::Iteration(info)).is_break() {
                 break Termination::Stopped;
             }
@@ -231,7 +270,8 @@ impl<O: Objective, Obs: Observer> Driver<'_, O, Obs> {
                 break Termination::ValueTolerance;
             }
         };
-        Ok(MinimizeReport { iterations: iteration, evaluations, value: f, gradient_norm: norm(&g), termination })
+        let gradient_norm = norm_of(self.objective, &g);
+        Ok(MinimizeReport { iterations: iteration, evaluations, value: f, gradient_norm, termination })
     }
 }
 

@@ -5,22 +5,19 @@
 
 use std::fmt::Debug;
 
-use super::{Driver, LineSearch, MinimizeOptions, MinimizeReport, Minimizer, Objective, dot};
+use super::{Driver, LineSearch, MinimizeOptions, MinimizeReport, Minimizer, Objective, State};
 use crate::error::Result;
 use crate::observe::Observer;
 use crate::space::Real;
 
-/// The β of a nonlinear CG step from the gradient `g`, the previous gradient `g₋` and the
-/// previous direction `d₋` (a non-finite β restarts with steepest descent).
+/// The β of a nonlinear CG step from the gradient `g`, the previous gradient `g₋`, their
+/// difference `y = g − g₋` and the previous direction `d₋` (a non-finite β restarts with
+/// steepest descent), in the objective's inner product ([`State::dot`]).
 pub trait BetaRule: Copy + Debug + Default {
-    /// `β(g, g₋, d₋)`.
-    fn beta(&self, g: &[Real], g_prev: &[Real], d_prev: &[Real]) -> Real;
+    /// `β` from `st.g`, `st.g_prev`, `st.y` and `st.d_prev`.
+    fn beta(&self, st: &State<'_>) -> Real;
     /// The method's name.
     fn name(&self) -> &'static str;
-}
-
-fn diff_dot(a: &[Real], g: &[Real], g_prev: &[Real]) -> Real {
-    a.iter().zip(g.iter().zip(g_prev)).map(|(a, (g, gp))| a * (g - gp)).sum()
 }
 
 /// Polak–Ribière+: `β = max(0, gᵀ(g − g₋) / g₋ᵀg₋)` (the default: restarts itself where the
@@ -29,8 +26,8 @@ fn diff_dot(a: &[Real], g: &[Real], g_prev: &[Real]) -> Real {
 pub struct PolakRibierePlus;
 
 impl BetaRule for PolakRibierePlus {
-    fn beta(&self, g: &[Real], g_prev: &[Real], _: &[Real]) -> Real {
-        (diff_dot(g, g, g_prev) / dot(g_prev, g_prev)).max(0.0)
+    fn beta(&self, st: &State<'_>) -> Real {
+        (st.dot(st.g, st.y) / st.dot(st.g_prev, st.g_prev)).max(0.0)
     }
     fn name(&self) -> &'static str {
         "nonlinear CG (PR+)"
@@ -42,8 +39,8 @@ impl BetaRule for PolakRibierePlus {
 pub struct FletcherReeves;
 
 impl BetaRule for FletcherReeves {
-    fn beta(&self, g: &[Real], g_prev: &[Real], _: &[Real]) -> Real {
-        dot(g, g) / dot(g_prev, g_prev)
+    fn beta(&self, st: &State<'_>) -> Real {
+        st.dot(st.g, st.g) / st.dot(st.g_prev, st.g_prev)
     }
     fn name(&self) -> &'static str {
         "nonlinear CG (FR)"
@@ -55,8 +52,8 @@ impl BetaRule for FletcherReeves {
 pub struct HestenesStiefelPlus;
 
 impl BetaRule for HestenesStiefelPlus {
-    fn beta(&self, g: &[Real], g_prev: &[Real], d_prev: &[Real]) -> Real {
-        (diff_dot(g, g, g_prev) / diff_dot(d_prev, g, g_prev)).max(0.0)
+    fn beta(&self, st: &State<'_>) -> Real {
+        (st.dot(st.g, st.y) / st.dot(st.d_prev, st.y)).max(0.0)
     }
     fn name(&self) -> &'static str {
         "nonlinear CG (HS+)"
@@ -68,8 +65,8 @@ impl BetaRule for HestenesStiefelPlus {
 pub struct DaiYuan;
 
 impl BetaRule for DaiYuan {
-    fn beta(&self, g: &[Real], g_prev: &[Real], d_prev: &[Real]) -> Real {
-        dot(g, g) / diff_dot(d_prev, g, g_prev)
+    fn beta(&self, st: &State<'_>) -> Real {
+        st.dot(st.g, st.g) / st.dot(st.d_prev, st.y)
     }
     fn name(&self) -> &'static str {
         "nonlinear CG (DY)"
@@ -115,9 +112,9 @@ impl<L: LineSearch, B: BetaRule> Minimizer for NonlinearCg<L, B> {
             x,
             &mut self.line_search,
             |st, d| {
-                let gg_prev = dot(st.g_prev, st.g_prev);
+                let gg_prev = st.dot(st.g_prev, st.g_prev);
                 let restart = st.iteration == 1 || (st.iteration - 1) % period == 0 || gg_prev == 0.0;
-                let beta = if restart { 0.0 } else { rule.beta(st.g, st.g_prev, st.d_prev) };
+                let beta = if restart { 0.0 } else { rule.beta(st) };
                 let beta = if beta.is_finite() { beta } else { 0.0 };
                 for ((di, gi), dp) in d.iter_mut().zip(st.g).zip(st.d_prev) {
                     *di = -gi + beta * dp;

@@ -149,3 +149,92 @@ fn rebalancing_after_insertion_evens_the_counts_and_keeps_every_particle() {
     assert_eq!(sorted.len(), ids.len(), "a particle owned twice");
     assert!(sorted.len() > 3000 && sorted[..3000].iter().enumerate().all(|(i, &g)| g == i as u64), "a particle lost");
 }
+
+/// `f(x) = Σ_i (x_i − a_i)² + x_i⁴/10 + (Σ_i c_i x_i)²/2` over variables spread over the ranks
+/// of `comm` (each rank its own block): the coupling and every inner product are sums over the
+/// ranks, taken in rank order so that every rank sees the same numbers.
+struct Spread<'c, C> {
+    comm: &'c C,
+    a: Vec<f64>,
+    c: Vec<f64>,
+}
+
+impl<C: Comm> Spread<'_, C> {
+    fn total(&self, local: f64) -> f64 {
+        self.comm.all_gather_real(local).iter().sum()
+    }
+}
+
+impl<C: Comm> aniso_particles::optim::Objective for Spread<'_, C> {
+    fn dim(&self) -> usize {
+        self.a.len()
+    }
+    fn value_and_gradient(&mut self, x: &[f64], g: &mut [f64]) -> f64 {
+        let s = self.total(x.iter().zip(&self.c).map(|(x, c)| x * c).sum());
+        let mut f = 0.0;
+        for i in 0..x.len() {
+            f += (x[i] - self.a[i]).powi(2) + 0.1 * x[i].powi(4);
+            g[i] = 2.0 * (x[i] - self.a[i]) + 0.4 * x[i].powi(3) + s * self.c[i];
+        }
+        self.total(f) + 0.5 * s * s
+    }
+    fn dot(&self, a: &[f64], b: &[f64]) -> f64 {
+        self.total(aniso_particles::optim::dot(a, b))
+    }
+}
+
+#[test]
+fn minimizers_on_variables_spread_over_ranks_take_the_steps_of_one_process() {
+    use aniso_particles::optim::{
+        Backtracking, Lbfgs, MinimizeOptions, Minimizer, NonlinearCg, SteepestDescent, StrongWolfe, Termination,
+    };
+    let n = 600;
+    let a: Vec<f64> = (0..n).map(|i| ((i * 7919) % 1000) as f64 / 250.0 - 2.0).collect();
+    let c: Vec<f64> = (0..n).map(|i| ((i * 104_729) % 997) as f64 / 997.0 / (n as f64).sqrt()).collect();
+    let opts = MinimizeOptions { max_iterations: 2000, gradient_tolerance: 1e-8, value_tolerance: 0.0 };
+    // Each minimizer on one process, then on 2 and 3 ranks (blocks of the variables).
+    fn run<M: Minimizer + Clone + Send, C: Comm>(
+        comm: &C,
+        m: &M,
+        a: &[f64],
+        c: &[f64],
+        opts: &MinimizeOptions,
+    ) -> (Vec<f64>, usize, Termination) {
+        let n = a.len();
+        let (lo, hi) = (n * comm.rank() / comm.size(), n * (comm.rank() + 1) / comm.size());
+        let mut obj = Spread { comm, a: a[lo..hi].to_vec(), c: c[lo..hi].to_vec() };
+        let mut x = vec![0.0; hi - lo];
+        let r = m.clone().minimize(&mut obj, &mut x, opts, &mut ()).expect("minimizes");
+        (x, r.iterations, r.termination)
+    }
+    fn check<M: Minimizer + Clone + Send + Sync>(m: M, a: &[f64], c: &[f64], opts: &MinimizeOptions) {
+        let (x1, it1, t1) = run(&dist::Solo, &m, a, c, opts);
+        assert_eq!(t1, Termination::GradientTolerance, "{}: one process", m.name());
+        for k in [2, 3] {
+            let out = dist::threads(k, |comm| run(comm, &m, a, c, opts));
+            let x: Vec<f64> = out.iter().flat_map(|o| o.0.iter().copied()).collect();
+            for (r, o) in out.iter().enumerate() {
+                assert_eq!((o.1, o.2), (out[0].1, out[0].2), "{}: rank {r} of {k} stopped elsewhere", m.name());
+            }
+            // The same iterations up to the rounding of the sums' order (the problem is strongly
+            // convex: nothing amplifies it).
+            assert!(out[0].1.abs_diff(it1) <= 1, "{}: {} iterations on {k} ranks, {it1} on one", m.name(), out[0].1);
+            let diff = x.iter().zip(&x1).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+            assert!(diff < 1e-8, "{} on {k} ranks: |x − x₁| = {diff:e}", m.name());
+        }
+        // Step for step: after a few iterations (far from the minimum, where a direction taken in
+        // another inner product shows) the iterate of one process to the rounding of the sums.
+        let few = MinimizeOptions { max_iterations: 6, gradient_tolerance: 0.0, value_tolerance: 0.0 };
+        let (x1, _, _) = run(&dist::Solo, &m, a, c, &few);
+        let scale = x1.iter().fold(0.0_f64, |s, v| s.max(v.abs()));
+        for k in [2, 3] {
+            let out = dist::threads(k, |comm| run(comm, &m, a, c, &few));
+            let x: Vec<f64> = out.iter().flat_map(|o| o.0.iter().copied()).collect();
+            let diff = x.iter().zip(&x1).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+            assert!(diff < 1e-12 * scale, "{} on {k} ranks after 6 iterations: |x − x₁| = {diff:e}", m.name());
+        }
+    }
+    check(Lbfgs::new(StrongWolfe::default()), &a, &c, &opts);
+    check(NonlinearCg::new(StrongWolfe::for_cg()), &a, &c, &opts);
+    check(SteepestDescent::new(Backtracking::default()), &a, &c, &opts);
+}
