@@ -152,6 +152,15 @@ pub enum StartArg {
     Fill,
 }
 
+/// How the pair energy weights a pair.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum PairWeightArg {
+    /// (det D_p)^{2/D}, the same in every direction (settles).
+    Volume,
+    /// The paper's (|r|/s)² (METHOD Eq. 27; anisotropic runs cycle).
+    Directional,
+}
+
 /// A minimizer.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum MinimizerArg {
@@ -240,6 +249,10 @@ pub struct OrganizeArgs {
     /// fill of the box at unit spacing in the target metric (METHOD §10).
     #[arg(long, value_enum, default_value_t = StartArg::Coarsened)]
     pub start: StartArg,
+    /// How the pair energy weights a pair: by each particle's cell volume, or by the paper's
+    /// directional length (|r|/s)², with which anisotropic runs keep inserting and removing.
+    #[arg(long, value_enum, default_value_t = PairWeightArg::Volume)]
+    pub pair_weight: PairWeightArg,
     /// Output CSV.
     #[arg(long, value_name = "O.csv")]
     pub out: Option<PathBuf>,

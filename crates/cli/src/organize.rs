@@ -6,14 +6,14 @@ use aniso_particles::neighbors::local_spacing;
 use aniso_particles::observe::Progress;
 use aniso_particles::optim::{Backtracking, Bfgs, Lbfgs, Minimizer, NonlinearCg, SteepestDescent, StrongWolfe};
 use aniso_particles::organize::{
-    FillOptions, OrganizeOptions, Organized, ParticleLimit, Round, SelfOrganizer, StartRule, ToleranceOptions,
-    organize_to_tolerance,
+    FillOptions, OrganizeOptions, Organized, PairWeight, ParticleLimit, Round, SelfOrganizer, StartRule,
+    ToleranceOptions, organize_to_tolerance,
 };
 use aniso_particles::prelude::*;
 use nalgebra::Const;
 use serde::Serialize;
 
-use crate::args::{Case, MinimizerArg, MonitorArg, OrganizeArgs, StartArg};
+use crate::args::{Case, MinimizerArg, MonitorArg, OrganizeArgs, PairWeightArg, StartArg};
 use crate::budget::{Budget, show};
 use crate::input::{self, AXES, Points};
 use crate::output::Outputs;
@@ -326,6 +326,10 @@ where
         if a.start == StartArg::Fill {
             opts.start = StartRule::Fill(FillOptions { seed: a.seed, ..FillOptions::default() });
         }
+        opts.pair_weight = match a.pair_weight {
+            PairWeightArg::Volume => PairWeight::Volume,
+            PairWeightArg::Directional => PairWeight::Directional,
+        };
         if let Some(k) = a.max_outer {
             if k == 0 {
                 return Err("--max-outer must be at least 1".into());

@@ -7,7 +7,8 @@
 //! - **Insertion**: a particle with fewer neighbours (`|D_p⁻¹(x_p − x_q)| < r*`) than it needs
 //!   gets one new particle in the largest hole near it: of 32 seeded points `x_p + 1.6 D_p y`
 //!   (`y` uniform in the unit ball outside radius 0.3; reflected into the box at walls, wrapped on
-//!   periodic axes) the one farthest, in scaled distance, from every existing particle. It is
+//!   periodic axes; if none of them has the clearance below, 32 more out to `0.975 r*`) the one
+//!   farthest, in scaled distance, from every existing particle. It is
 //!   accepted only if removal would not delete it at once: at least 1/2 from every existing
 //!   particle and every earlier accepted candidate, in both metrics. (METHOD's rule, a random
 //!   point at scaled distance 1, misses the holes of a near-hexagonal arrangement, which lie at
@@ -174,12 +175,14 @@ fn reflect<const D: usize>(mut x: [Real; D], b: &PeriodicBox<D>) -> [Real; D] {
 }
 
 /// New particles (positions and inherited metrics) around the particles whose neighbour
-/// count `counts[p]` is below `need[p]`.
+/// count `counts[p]` (within `r_star`) is below `need[p]`.
+#[allow(clippy::too_many_arguments)]
 pub fn insertion_candidates<const D: usize, M: LocalMetric<D>>(
     positions: &[[Real; D]],
     metrics: &[M],
     counts: &[usize],
     need: &[usize],
+    r_star: Real,
     domain: &PeriodicBox<D>,
     seed: u64,
     iteration: u64,
@@ -225,19 +228,29 @@ where
             let half: [Real; D] = [m.extent() * (1.0 + 1e-9); D];
             let r2 = m.extent().powi(2) * (1.0 + 1e-9);
             let mut best: Option<([Real; D], Real)> = None;
-            for attempt in 0..TRIES {
-                let mut rng = rng_for(seed, iteration, p as u64, attempt);
-                let y = loop {
-                    let v = Vector::<D>::from_fn(|_, _| rng.random_range(-1.0..1.0));
-                    let n = v.norm();
-                    if n > 0.3 && n <= 1.0 {
-                        break v;
+            // First in the ellipse of scaled radius 1.6 (outside 0.3·1.6); where no hole is found
+            // there, in the rest of the neighbourhood out to 0.975 r* (a settled set can have
+            // its only hole near the rim: measured on the ridge, isotropic Dmax 0.14, one
+            // interior particle with 14 of 15 neighbours and none in reach of 1.6).
+            let rim = (0.975 * r_star / 1.6).max(1.0);
+            for (stage, inner, outer) in [(0u64, 0.3, 1.0), (1, 1.0, rim)] {
+                if stage == 1 && (best.is_some_and(|b| b.1 >= 0.5) || rim <= 1.0) {
+                    break;
+                }
+                for attempt in 0..TRIES {
+                    let mut rng = rng_for(seed, iteration, p as u64, attempt + stage * TRIES);
+                    let y = loop {
+                        let v = Vector::<D>::from_fn(|_, _| rng.random_range(-outer..outer));
+                        let n = v.norm();
+                        if n > inner && n <= outer {
+                            break v;
+                        }
+                    };
+                    let x = reflect((Vector::<D>::from(positions[p]) + t * y * 1.6).into(), domain);
+                    let c = clearance(&x, m, &half, r2);
+                    if best.is_none_or(|b| c > b.1) {
+                        best = Some((x, c));
                     }
-                };
-                let x = reflect((Vector::<D>::from(positions[p]) + t * y * 1.6).into(), domain);
-                let c = clearance(&x, m, &half, r2);
-                if best.is_none_or(|b| c > b.1) {
-                    best = Some((x, c));
                 }
             }
             best.filter(|b| b.1 >= 0.5).map(|b| (b.0, p))

@@ -9,13 +9,17 @@
 //!    stays SPD), and take `steps_per_outer` minimizer steps on the pair energy with the metrics
 //!    frozen;
 //! 4. stop when at least `min_steps` descent steps are done, an iteration inserts and removes
-//!    nothing and the energy changed by less than `energy_tolerance`; or when insertions and
-//!    removals cycle (the count stays within 0.2 % over 10 churning iterations); or at
-//!    `max_outer`; the reason is reported; a last removal pass then guarantees that no two
-//!    particles are closer than the removal bound, and up to 8 insertion passes (into holes that
-//!    pass the removal test, without moving anything) serve the particles still short of their
-//!    neighbour count; what remains is reported ([`Organized::short`]; measured on the ridge: none
-//!    for Dmax ≥ 0.025, 6 of 20 081 interior anisotropic particles at Dmax = 0.014);
+//!    nothing and the energy changed by less than `energy_tolerance` (that check is the last entry
+//!    of the history, with no insertion and no removal); or when insertions and removals cycle
+//!    (the count stays within 0.2 % over 10 churning iterations and the churn of their last five
+//!    is more than half that of their first five: a guard); or at `max_outer`; the
+//!    reason is reported; a last removal pass then guarantees that no two particles are closer
+//!    than the removal bound, and up to 8 insertion passes (into holes that pass the removal
+//!    test, without moving anything) serve the particles still short of their neighbour count;
+//!    what remains is reported ([`Organized::short`]). With the volume pair weight and
+//!    `N_abs = 6` every run of the 2D ridge sweep from Dmax 0.25 to 0.045 ends `Converged` but the
+//!    Hessian monitor's at 0.045 (14 particles short at the inflection lines, where the metric
+//!    doubles within one neighbourhood); see the README for the table;
 //! 5. interpolate every field from the old set to the new by DC-PSE interpolation of order `r`
 //!    (METHOD §4.4), widening thin ellipses until they hold `3m` old particles.
 //!
@@ -29,13 +33,13 @@ use std::time::Instant;
 use nalgebra::Const;
 
 use super::adapt::{insertion_candidates, needed_neighbors, removal_mask};
-use super::potential::{Morse, PairEnergy};
+use super::potential::{Morse, PairEnergy, PairWeight};
 use crate::dcpse::{DcPse, Operator, SupportFallback};
 use crate::error::{Error, Result, check_len};
 use crate::kernel::Kernel;
 use crate::metric::LocalMetric;
 use crate::monitor::{FieldSample, Monitor};
-use crate::neighbors::{NeighborList, PeriodicBox};
+use crate::neighbors::{NeighborList, NeighborSearch, PeriodicBox};
 use crate::observe::{Event, Observer, OuterInfo};
 use crate::optim::{MinimizeOptions, Minimizer};
 use crate::particles::ParticleSet;
@@ -50,7 +54,8 @@ pub struct OrganizeOptions<const D: usize> {
     pub r_star: Real,
     /// Neighbours every interior particle needs, `N*`.
     pub n_star: usize,
-    /// Neighbours every particle needs, even in a corner, `N_abs`.
+    /// Neighbours every particle needs, even in a corner, `N_abs` (at walls the need is
+    /// `max(⌈N* f⌉, N_abs)`, `f` the part of the neighbourhood inside the box).
     pub n_abs: usize,
     /// Order of the DC-PSE gradient (and Hessian) the monitor reads.
     pub order: usize,
@@ -80,6 +85,9 @@ pub struct OrganizeOptions<const D: usize> {
     pub max_move: Real,
     /// Where the new set starts.
     pub start: StartRule,
+    /// How the pair energy weights a pair ([`PairWeight`]; `Volume` by default, the paper's
+    /// `Directional` weight makes anisotropic runs cycle, see [`potential`](super::potential)).
+    pub pair_weight: PairWeight,
 }
 
 /// Where the new set of a self-organization starts (METHOD §6.5, §10).
@@ -95,14 +103,22 @@ pub enum StartRule {
 }
 
 impl<const D: usize> OrganizeOptions<D> {
-    /// METHOD §6.5's defaults in `domain`: `r* = 2`, `N* = 15` (2D) or 25 (3D), `N_abs = 8` or
-    /// 12, order 2, 150 outer iterations of 5 steps, at least 60 steps.
+    /// METHOD §6.5's defaults in `domain`: `r* = 2`, `N* = 15` (2D) or 25 (3D), order 2, 150
+    /// outer iterations of 5 steps, at least 60 steps; and, changed from METHOD's 8 or 12,
+    /// `N_abs = 6` (2D) or 10 (3D), one more than the basis size of an order-2 gradient: a corner
+    /// holds a quarter (an eighth) of an interior neighbourhood, about 4 of 15 (3 of 25) at the
+    /// potential's spacing, so 8 (12) asks for twice the interior density there, which the
+    /// potential undoes after every insertion (measured on the 2D ridge: the four corner particles
+    /// short at 6–7 of 8 in every run from Dmax 0.045 down, insertions into the corners in every
+    /// iteration, no run converged). The operators' supports do not depend on it (the organizer's
+    /// stencils widen, `derive` chooses supports by count). The pair energy is weighted by
+    /// [`PairWeight::Volume`].
     pub fn new(domain: PeriodicBox<D>) -> Self {
         OrganizeOptions {
             domain,
             r_star: 2.0,
             n_star: if D == 2 { 15 } else { 25 },
-            n_abs: if D == 2 { 8 } else { 12 },
+            n_abs: if D == 2 { 6 } else { 10 },
             order: 2,
             interpolation_order: 2,
             max_outer: 150,
@@ -114,6 +130,7 @@ impl<const D: usize> OrganizeOptions<D> {
             skin: 0.3,
             max_move: 0.3,
             start: StartRule::Coarsened,
+            pair_weight: PairWeight::Volume,
         }
     }
 }
@@ -421,7 +438,7 @@ where
             let counts: Vec<usize> = nn.support_sizes().collect();
             let need = needed_neighbors(&pos, &met, o.r_star, o.n_star, o.n_abs, domain);
             short_now = counts.iter().zip(&need).filter(|(c, n)| c < n).count();
-            let (new_p, new_m) = insertion_candidates(&pos, &met, &counts, &need, domain, o.seed, it as u64)?;
+            let (new_p, new_m) = insertion_candidates(&pos, &met, &counts, &need, o.r_star, domain, o.seed, it as u64)?;
             let inserted = new_p.len();
             pos.extend(new_p);
             met.extend(new_m);
@@ -436,13 +453,28 @@ where
             timings.adapt += t.elapsed().as_secs_f64();
             // Converged: the energy settled in the previous iteration and the state it left needs
             // no removal and no insertion (so the result is checked after its last move).
+            // The check is an iteration of its own in the history (no insertion, no removal, no
+            // move: the energy and gradient of the state it checked).
             if energy_settled && inserted == 0 && removed == 0 {
                 termination = OrganizeTermination::Converged;
+                if let Some(last) = history.last().copied() {
+                    let info = OuterInfo {
+                        iteration: it,
+                        n: pos.len(),
+                        inserted: 0,
+                        removed: 0,
+                        min_neighbors: counts.iter().copied().min().unwrap_or(0),
+                        short: short_now,
+                        ..last
+                    };
+                    history.push(info);
+                    let _ = observer.observe(&Event::Outer(info));
+                }
                 break;
             }
             // Target metric at the new positions, from the old set.
             let t = Instant::now();
-            met = interpolate_metric(&pos, &met, old_pos, &d_old, o.r_star, periodic)?;
+            met = interpolate_metric(&pos, old_pos, start.metrics(), &d_old, o.r_star, periodic)?;
             timings.metric_interpolation += t.elapsed().as_secs_f64();
             // Minimization with frozen metrics.
             let t = Instant::now();
@@ -454,7 +486,7 @@ where
                 self.minimizer.reset();
                 last_n = pos.len();
             }
-            let mut energy = PairEnergy::new(&met, &pairs, Some(domain), morse, o.max_move)?;
+            let mut energy = PairEnergy::new(&met, &pairs, Some(domain), morse, o.max_move)?.with_weight(o.pair_weight);
             let mut x = flat(&pos);
             let opts =
                 MinimizeOptions { max_iterations: o.steps_per_outer, gradient_tolerance: 1e-12, value_tolerance: 0.0 };
@@ -489,7 +521,12 @@ where
                 let w = &history[history.len() - 10..];
                 let n0 = history[history.len() - 11].n as Real;
                 let steady = w.iter().all(|h| (h.n as Real - n0).abs() <= 0.002 * n0 + 2.0);
-                if steady && w.iter().all(|h| h.inserted + h.removed > 0) {
+                // A churn that halves from the first five iterations of the window to the last
+                // five is settling, not cycling (measured on 3 300 clustered random points: 47
+                // then 14, and converged when let run).
+                let churn = |s: &[OuterInfo]| s.iter().map(|h| h.inserted + h.removed).sum::<usize>();
+                let settling = 2 * churn(&w[5..]) <= churn(&w[..5]);
+                if steady && !settling && w.iter().all(|h| h.inserted + h.removed > 0) {
                     termination = OrganizeTermination::Cycling;
                     break;
                 }
@@ -511,7 +548,8 @@ where
             let counts: Vec<usize> = nn.support_sizes().collect();
             let need = needed_neighbors(&pos, &met, o.r_star, o.n_star, o.n_abs, domain);
             let seed_round = (o.max_outer as u64 + 1) * 1000 + round;
-            let (new_p, new_m) = insertion_candidates(&pos, &met, &counts, &need, domain, o.seed, seed_round)?;
+            let (new_p, new_m) =
+                insertion_candidates(&pos, &met, &counts, &need, o.r_star, domain, o.seed, seed_round)?;
             if new_p.is_empty() {
                 break;
             }
@@ -582,13 +620,21 @@ where
     Ok(before - pos.len())
 }
 
-/// The target metric at `targets` (current estimates `current`) as the Gaussian-weighted mean of
-/// the old particles' metrics `D⁻ᵀD⁻¹` within `r*` (METHOD §6.5); SPD by construction. A target
-/// with no old particle in reach keeps its current metric.
-pub fn interpolate_metric<const D: usize, M: LocalMetric<D>>(
+/// The target metric at `targets`, interpolated from the old particles: the mean of their
+/// target metrics `D_q⁻ᵀD_q⁻¹` weighted by `exp(−|T_q⁻¹(x − x_q)|²)` over the old particles whose
+/// own ellipse `T_q` (`windows`, the old set's smoothing tensors: the resolution of the data),
+/// scaled by `r*`, holds `x` (METHOD §6.5); SPD by construction, and a fixed function of the
+/// position. A target in no old particle's reach takes the nearest old particle's metric.
+///
+/// Earlier the weights were measured in each target's *current* metric, which made the metric of
+/// an iteration depend on that of the one before: on 3 300 clustered random points with a
+/// circular front (gradient-aligned monitor, Dmax 0.08) it oscillated with period two, every other
+/// minimization started with 40–58 pairs below the removal bound (most of them pairs of old
+/// particles that had not moved), and the run never stopped.
+pub fn interpolate_metric<const D: usize, M: LocalMetric<D>, W: LocalMetric<D>>(
     targets: &[[Real; D]],
-    current: &[M],
     sources: &[[Real; D]],
+    windows: &[W],
     source_metrics: &[M],
     r_star: Real,
     periodic: Option<&PeriodicBox<D>>,
@@ -597,13 +643,23 @@ where
     Const<D>: SpaceDim<D>,
 {
     use rayon::prelude::*;
-    let list = NeighborList::cross(targets, current, sources, r_star, periodic)?;
+    check_len("metric interpolation windows", sources.len(), windows.len())?;
+    check_len("metric interpolation sources", sources.len(), source_metrics.len())?;
+    if sources.is_empty() {
+        return Err(Error::param("sources", "no old particles to interpolate the metric from"));
+    }
+    // Scatter: the old particles whose window holds each target, in increasing order.
+    let list = NeighborList::cross(sources, windows, targets, r_star, periodic)?.transpose();
+    let lonely = (0..targets.len()).any(|p| list.row(p).is_empty());
+    let tree = if lonely { Some(<crate::neighbors::KdTree<D> as NeighborSearch<D>>::build(sources)?) } else { None };
     (0..targets.len())
         .into_par_iter()
         .map(|p| {
             let row = list.row(p);
             if row.is_empty() {
-                return Ok(current[p]);
+                let tree = tree.as_ref().expect("built for targets out of reach");
+                let q = tree.nearest(&targets[p], 1)[0].1 as usize;
+                return Ok(source_metrics[q]);
             }
             let mut acc = Matrix::<D>::zeros();
             let mut wsum = 0.0;
@@ -613,7 +669,7 @@ where
                 if let Some(b) = periodic {
                     dx = b.min_image(dx);
                 }
-                let z = current[p].to_reference(&Vector::<D>::from(dx));
+                let z = windows[q].to_reference(&Vector::<D>::from(dx));
                 let w = (-z.norm_squared()).exp();
                 acc += source_metrics[q].metric() * w;
                 wsum += w;

@@ -6,14 +6,29 @@
 //! the cut-off.
 //!
 //! For particles `p, q` with `r = x_p − x_q` and `p`'s target resolution tensor `D_p` (frozen
-//! during a minimization; `M = D_p⁻¹`): `s = |M r|`, `ℓ = |r| / s` (`p`'s length scale towards
-//! `q`, METHOD Eq. 27), `V_pq = ℓ² V_c(s)`, and the energy is `W = Σ_p Σ_{q ≠ p} V_pq`. The exact
-//! gradient is
-//! `∂V_pq/∂r = 2 ℓ V_c(s) ∂ℓ/∂r + ℓ² V_c'(s) Mᵀ M r / s`,
-//! `∂ℓ/∂r = r / (|r| s) − |r| Mᵀ M r / s³`; the paper's Eqs. 29–30 drop the `∂ℓ/∂r` term, which
-//! is zero only for isotropic tensors. Every particle evaluates both `V_pq` and `V_qp` of its pairs
-//! (on the symmetrized list), so its gradient is computed locally, in parallel, and the value is
-//! summed in a fixed order: the result does not depend on the thread count.
+//! during a minimization; `M = D_p⁻¹`): `s = |M r|`, `V_pq = w_pq V_c(s)`, and the energy is
+//! `W = Σ_p Σ_{q ≠ p} V_pq`. The weight `w_pq` is one of ([`PairWeight`]):
+//!
+//! - **`Volume`** (the default): `w_p = (det D_p)^{2/D}`, the squared side of the cube of `p`'s
+//!   cell volume, the same for every direction. In `p`'s reference space the energy is then the
+//!   isotropic one, so the pressure that insertion builds up (the `N*` neighbours ask for a
+//!   denser set than the potential's equilibrium) is spread evenly over `p`'s axes. The gradient
+//!   is `∂V_pq/∂r = w_p V_c'(s) Mᵀ M r / s`.
+//! - **`Directional`** (METHOD Eq. 27, the paper's): `ℓ = |r| / s`, `p`'s length scale towards
+//!   `q`, and `w_pq = ℓ²`. A pair along the short axis then costs `(short/long)²` of one along the
+//!   long axis at the same `s`, so the pressure goes into the short axes: measured on the 2D
+//!   ridge (gradient-aligned monitor, cap 5), each minimization pushes 6–40 pairs of *old*
+//!   particles, almost all along the short axis, below the removal bound 1/2 (to 0.40–0.50 in both
+//!   metrics), removal deletes them, insertion refills the holes, and no run ends: this is the
+//!   cause of the `Cycling` of every anisotropic run. The exact gradient is
+//!   `∂V_pq/∂r = 2 ℓ V_c(s) ∂ℓ/∂r + ℓ² V_c'(s) Mᵀ M r / s`,
+//!   `∂ℓ/∂r = r / (|r| s) − |r| Mᵀ M r / s³`; the paper's Eqs. 29–30 drop the `∂ℓ/∂r` term,
+//!   which is zero only for isotropic tensors.
+//!
+//! For isotropic tensors both weights are `h_p²` and the energies agree. Every particle evaluates
+//! both `V_pq` and `V_qp` of its pairs (on the symmetrized list), so its gradient is computed
+//! locally, in parallel, and the value is summed in a fixed order: the result does not depend on
+//! the thread count.
 
 use nalgebra::Const;
 use rayon::prelude::*;
@@ -68,6 +83,16 @@ impl Morse {
     }
 }
 
+/// How a pair's energy is weighted (see the [module docs](self)).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum PairWeight {
+    /// `w_p = (det D_p)^{2/D}`, the same in every direction of `p`'s ellipse.
+    #[default]
+    Volume,
+    /// `w_pq = ℓ²`, `ℓ = |r| / |D_p⁻¹ r|` (METHOD Eq. 27, the paper's).
+    Directional,
+}
+
 /// The particle energy `W(x)` for frozen per-particle target tensors, as an [`Objective`] over
 /// the flat positions `[x_0, y_0, (z_0,) x_1, …]`.
 pub struct PairEnergy<'a, const D: usize, M> {
@@ -76,6 +101,9 @@ pub struct PairEnergy<'a, const D: usize, M> {
     domain: Option<&'a PeriodicBox<D>>,
     potential: Morse,
     max_move: Real,
+    /// `w_p` per particle for [`PairWeight::Volume`]; empty for [`PairWeight::Directional`].
+    volume: Vec<Real>,
+    weight: PairWeight,
 }
 
 impl<'a, const D: usize, M: LocalMetric<D>> PairEnergy<'a, D, M>
@@ -86,7 +114,8 @@ where
     /// symmetric pair list (see [`NeighborList::symmetrized`]; build it with a skin beyond the
     /// cut-off so that pairs entering during the minimization are present), an optional domain
     /// (walls project, periodic axes wrap and use the minimum image), and the largest move of a
-    /// particle per step as a fraction of its shortest axis.
+    /// particle per step as a fraction of its shortest axis. Pairs are weighted by
+    /// [`PairWeight::Volume`]; see [`with_weight`](Self::with_weight).
     pub fn new(
         metrics: &'a [M],
         pairs: &'a NeighborList,
@@ -99,24 +128,56 @@ where
         if !(max_move > 0.0) {
             return Err(Error::param("max_move", format!("must be positive, got {max_move}")));
         }
-        Ok(PairEnergy { metrics, pairs, domain, potential, max_move })
+        let mut e =
+            PairEnergy { metrics, pairs, domain, potential, max_move, volume: Vec::new(), weight: PairWeight::Volume };
+        e.set_volume_weights();
+        Ok(e)
+    }
+
+    /// The energy with pairs weighted by `weight`.
+    pub fn with_weight(mut self, weight: PairWeight) -> Self {
+        self.weight = weight;
+        match weight {
+            PairWeight::Volume => self.set_volume_weights(),
+            PairWeight::Directional => self.volume = Vec::new(),
+        }
+        self
+    }
+
+    /// The weight in use.
+    pub fn weight(&self) -> PairWeight {
+        self.weight
+    }
+
+    fn set_volume_weights(&mut self) {
+        self.volume = self
+            .metrics
+            .iter()
+            .map(|m| <Const<D> as SpaceDim<D>>::determinant(&m.smoothing_tensor()).abs().powf(2.0 / D as Real))
+            .collect();
     }
 
     /// `(V_pq, ∂V_pq/∂r)` for `r = x_p − x_q` seen with `p`'s metric.
     #[inline]
-    fn pair(&self, m: &M, r: &Vector<D>) -> (Real, Vector<D>) {
+    fn pair(&self, p: usize, r: &Vector<D>) -> (Real, Vector<D>) {
+        let m = &self.metrics[p];
         let z = m.to_reference(r);
         let s = z.norm();
         if s >= self.potential.cutoff() {
             return (0.0, Vector::<D>::zeros());
         }
         let rn = r.norm();
+        let volume = self.volume.get(p).copied();
         if rn == 0.0 || s == 0.0 {
-            // Coincident particles: the value of the limit along the shortest axis, no force.
+            // Coincident particles: the value of the limit (along the shortest axis for the
+            // directional weight), no force.
             let l = m.min_axis();
-            return (l * l * self.potential.eval(0.0).0, Vector::<D>::zeros());
+            return (volume.unwrap_or(l * l) * self.potential.eval(0.0).0, Vector::<D>::zeros());
         }
         let (v, dv) = self.potential.eval(s);
+        if let Some(w) = volume {
+            return (w * v, m.frame().transpose() * z * (w * dv / s));
+        }
         let l = rn / s;
         let mtmr = m.frame().transpose() * z; // Mᵀ M r
         let ds = mtmr / s;
@@ -157,9 +218,9 @@ where
                     for &q in this.pairs.row(p) {
                         let q = q as usize;
                         let r = this.displacement(xp, &x[q * D..(q + 1) * D]);
-                        let (v, dv) = this.pair(&this.metrics[p], &r);
+                        let (v, dv) = this.pair(p, &r);
                         // V_qp uses q's metric and r_qp = −r, so ∂V_qp/∂x_p = −∂V_qp/∂r_qp.
-                        let (_, dv_q) = this.pair(&this.metrics[q], &(-r));
+                        let (_, dv_q) = this.pair(q, &(-r));
                         e += v;
                         acc += dv - dv_q;
                     }

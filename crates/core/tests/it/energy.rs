@@ -1,9 +1,11 @@
 //! The particle energy's gradient equals central finite differences (METHOD §6.2), 2D and 3D,
-//! isotropic and anisotropic, in a box and periodic; the potential has its minimum at s = 1.
+//! isotropic and anisotropic, in a box and periodic, with both pair weights; the potential has its
+//! minimum at s = 1; the two weights agree on isotropic sets and the volume weight is the
+//! isotropic energy of the reference space.
 
 use aniso_particles::neighbors::PeriodicBox;
 use aniso_particles::optim::Objective;
-use aniso_particles::organize::{Morse, PairEnergy};
+use aniso_particles::organize::{Morse, PairEnergy, PairWeight};
 use aniso_particles::prelude::*;
 use nalgebra::Const;
 use rand::Rng;
@@ -12,10 +14,24 @@ fn check<const D: usize, M: LocalMetric<D>>(set: &ParticleSet<D, M>, domain: Opt
 where
     Const<D>: SpaceDim<D>,
 {
+    for w in [PairWeight::Volume, PairWeight::Directional] {
+        check_weight(set, domain, w, &format!("{label}, {w:?}"));
+    }
+}
+
+fn check_weight<const D: usize, M: LocalMetric<D>>(
+    set: &ParticleSet<D, M>,
+    domain: Option<&PeriodicBox<D>>,
+    weight: PairWeight,
+    label: &str,
+) where
+    Const<D>: SpaceDim<D>,
+{
     let morse = Morse::new(2.0).unwrap();
     let pairs = NeighborList::gather(set, 2.0 * 1.3, domain).unwrap().symmetrized().unwrap();
     assert!(pairs.is_symmetric() && pairs.nnz() > 4 * set.len(), "{label}: {} pairs", pairs.nnz());
-    let mut e = PairEnergy::new(set.metrics(), &pairs, domain, morse, 0.3).unwrap();
+    let mut e = PairEnergy::new(set.metrics(), &pairs, domain, morse, 0.3).unwrap().with_weight(weight);
+    assert_eq!(e.weight(), weight);
     let x: Vec<f64> = set.positions().iter().flat_map(|p| p.iter().copied()).collect();
     let mut g = vec![0.0; x.len()];
     let w = e.value_and_gradient(&x, &mut g);
@@ -73,4 +89,94 @@ fn gradient_matches_finite_differences_3d() {
     check(&ParticleSet::new(pts.clone(), iso).unwrap(), None, "3D iso");
     let t = sample::random_tensors::<3>(200, 0.13, 5.0, 4).unwrap();
     check(&ParticleSet::new(pts, t).unwrap(), None, "3D aniso");
+}
+
+/// The two weights give the same energy and gradient on isotropic particles (both `h_p²`), and
+/// different ones on anisotropic particles; the volume weight of an affinely mapped isotropic set
+/// is the isotropic energy times `(det A)^{2/D}`: in the reference space it is the isotropic energy.
+#[test]
+fn weights_agree_on_isotropic_sets_and_the_volume_weight_is_affine_invariant() {
+    let pts = random_points::<2>(300, 11);
+    let iso: Vec<Iso> = (0..300).map(|i| Iso::new(0.06 + 0.02 * ((i * 3 % 5) as f64 / 5.0)).unwrap()).collect();
+    let pairs = |p: &[[f64; 2]], m: &[Iso]| {
+        NeighborList::gather(&ParticleSet::new(p.to_vec(), m.to_vec()).unwrap(), 2.6, None)
+            .unwrap()
+            .symmetrized()
+            .unwrap()
+    };
+    let list = pairs(&pts, &iso);
+    let x: Vec<f64> = pts.iter().flat_map(|p| p.iter().copied()).collect();
+    let eval = |w: PairWeight, metrics: &[Tensor<2>], x: &[f64], list: &NeighborList| {
+        let mut e = PairEnergy::new(metrics, list, None, Morse::new(2.0).unwrap(), 0.3).unwrap().with_weight(w);
+        let mut g = vec![0.0; x.len()];
+        let v = e.value_and_gradient(x, &mut g);
+        (v, g)
+    };
+    let as_tensors: Vec<Tensor<2>> = iso.iter().map(|m| Tensor::<2>::isotropic(m.h()).unwrap()).collect();
+    let (va, ga) = eval(PairWeight::Volume, &as_tensors, &x, &list);
+    let (vb, gb) = eval(PairWeight::Directional, &as_tensors, &x, &list);
+    assert!(va != 0.0 && (va - vb).abs() <= 1e-12 * va.abs(), "iso: {va} against {vb}");
+    assert!(ga.iter().zip(&gb).all(|(a, b)| (a - b).abs() <= 1e-9 * (1.0 + a.abs())), "iso gradients differ");
+    // Map by A = [[3, 1], [0, 0.5]] (det 1.5): positions x ↦ A x, tensors h I ↦ h A.
+    let a = nalgebra::Matrix2::new(3.0, 1.0, 0.0, 0.5);
+    let mapped: Vec<[f64; 2]> = pts.iter().map(|p| (a * nalgebra::Vector2::new(p[0], p[1])).into()).collect();
+    let xm: Vec<f64> = mapped.iter().flat_map(|p| p.iter().copied()).collect();
+    let aat = (a * a.transpose()).try_inverse().unwrap();
+    let tm: Vec<Tensor<2>> = iso.iter().map(|m| Tensor::<2>::from_metric(aat / (m.h() * m.h())).unwrap()).collect();
+    let (vm, _) = eval(PairWeight::Volume, &tm, &xm, &list);
+    assert!((vm - 1.5 * va).abs() <= 1e-10 * va.abs(), "volume weight: {vm} against 1.5 × {va}");
+    let (vd, _) = eval(PairWeight::Directional, &tm, &xm, &list);
+    assert!(
+        (vd - 1.5 * va).abs() > 1e-3 * va.abs(),
+        "the directional weight is not affine invariant: {vd} against {}",
+        1.5 * va
+    );
+}
+
+/// The cause of the anisotropic runs' churn, on a scene without walls or metric gradients: a
+/// periodic set of ellipses 5:1 at the density `N* = 15` asks for (a jittered lattice of spacing
+/// 0.83 in the metric, no pair closer than 0.53). Minimizing the directional energy (METHOD Eq. 27)
+/// compresses pairs along the short axis below the removal bound 1/2; the volume weight, the
+/// isotropic energy of the reference space, keeps every pair above it.
+#[test]
+fn the_directional_weight_pushes_short_axis_pairs_below_the_removal_bound_and_the_volume_weight_does_not() {
+    use aniso_particles::optim::{Backtracking, Lbfgs, MinimizeOptions, minimize};
+    let (nx, ny) = (120, 24);
+    let metric =
+        Tensor::<2>::from_axes([nalgebra::Vector2::new(1.0, 0.0), nalgebra::Vector2::new(0.0, 1.0)], [0.01, 0.05])
+            .unwrap();
+    let mut rng = crate::common::rng(5);
+    // ±0.15 in the metric, in lattice cells of the axis.
+    let mut jitter = |axis: f64, n: usize| 0.15 * axis * n as f64 * (2.0 * rng.random::<f64>() - 1.0);
+    let pts: Vec<[f64; 2]> = (0..nx * ny)
+        .map(|i| {
+            let (ix, iy) = ((i % nx) as f64, (i / nx) as f64);
+            [(ix + 0.5 + jitter(0.01, nx)) / nx as f64, (iy + 0.5 + jitter(0.05, ny)) / ny as f64]
+        })
+        .collect();
+    let domain = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2]).unwrap();
+    let metrics = vec![metric; pts.len()];
+    let close = |pts: &[[f64; 2]]| {
+        let set = ParticleSet::new(pts.to_vec(), metrics.clone()).unwrap();
+        NeighborList::gather(&set, 0.5, Some(&domain)).unwrap().nnz()
+    };
+    assert_eq!(close(&pts), 0, "the start has close pairs");
+    let mut closed = Vec::new();
+    for weight in [PairWeight::Directional, PairWeight::Volume] {
+        let mut x: Vec<f64> = pts.iter().flat_map(|p| p.iter().copied()).collect();
+        for _ in 0..6 {
+            let now: Vec<[f64; 2]> = x.chunks(2).map(|c| [c[0], c[1]]).collect();
+            let set = ParticleSet::new(now, metrics.clone()).unwrap();
+            let pairs = NeighborList::gather(&set, 2.6, Some(&domain)).unwrap().symmetrized().unwrap();
+            let mut e = PairEnergy::new(&metrics, &pairs, Some(&domain), Morse::new(2.0).unwrap(), 0.3)
+                .unwrap()
+                .with_weight(weight);
+            let opts = MinimizeOptions { max_iterations: 10, gradient_tolerance: 1e-14, value_tolerance: 0.0 };
+            minimize(&mut Lbfgs::new(Backtracking::default()), &mut e, &mut x, &opts).unwrap();
+        }
+        let now: Vec<[f64; 2]> = x.chunks(2).map(|c| [c[0], c[1]]).collect();
+        closed.push(close(&now));
+    }
+    assert!(closed[0] > 0, "directional: no pair below the removal bound");
+    assert_eq!(closed[1], 0, "volume: {} pairs below the removal bound", closed[1]);
 }

@@ -10,9 +10,13 @@ use aniso_particles::neighbors::PeriodicBox;
 use aniso_particles::observe::Event;
 use aniso_particles::optim::*;
 use aniso_particles::organize::adapt::needed_neighbors;
-use aniso_particles::organize::{Morse, OrganizeOptions, OrganizeTermination, PairEnergy, SelfOrganizer};
+use aniso_particles::organize::{
+    FillOptions, Morse, OrganizeOptions, OrganizeTermination, PairEnergy, SelfOrganizer, StartRule,
+};
 use aniso_particles::prelude::*;
-use paper::experiments::{MonitorKind, RidgeRun, count_at_error, organize_ridge, ridge, ridge_start};
+use paper::experiments::{
+    MonitorKind, RidgeRun, count_at_error, organize_field_from, organize_ridge, ridge, ridge_start,
+};
 
 fn lbfgs() -> Lbfgs<Backtracking> {
     Lbfgs::new(Backtracking::default())
@@ -29,7 +33,8 @@ fn check_properties(r: &RidgeRun, max_interior_short: f64, label: &str) {
     let min = nn.support_sizes().min().unwrap();
     assert!(min >= m, "{label}: a particle has {min} neighbours, the basis has {m}");
     let domain = PeriodicBox::new([0.0; 2], [1.0; 2], [false; 2]).unwrap();
-    let need = needed_neighbors(set.positions(), set.metrics(), 2.0, 15, 8, &domain);
+    let o = OrganizeOptions::new(domain);
+    let need = needed_neighbors(set.positions(), set.metrics(), o.r_star, o.n_star, o.n_abs, &domain);
     let (mut interior, mut short) = (0, 0);
     for p in 0..set.len() {
         let e = set.metrics()[p].extent();
@@ -59,6 +64,13 @@ fn ridge_iso_and_aniso() {
     for r in &aniso {
         check_properties(r, 0.0, &format!("aniso Dmax {}", r.dmax));
     }
+    // Every run settles (no insertion, no removal in its last iteration, energy converged);
+    // with the paper's directional pair weight the anisotropic ones cycle.
+    for r in iso.iter().chain(&aniso) {
+        assert_eq!(r.termination, OrganizeTermination::Converged, "Dmax {}: churn {:?}", r.dmax, r.churn);
+        assert_eq!(r.churn.last(), Some(&0), "Dmax {}: churn {:?}", r.dmax, r.churn);
+        assert_eq!(r.short, 0);
+    }
     // Refinement: max error against h = N^{-1/2}, order-2 operators.
     let (a, b) = (&iso[0], &iso[2]);
     let slope = (a.max_error / b.max_error).ln() / (0.5 * (b.n as f64 / a.n as f64).ln());
@@ -68,6 +80,23 @@ fn ridge_iso_and_aniso() {
     for r in &aniso {
         let ratio = count_at_error(&pts, r.max_error).unwrap() / r.n as f64;
         assert!(ratio >= 3.0, "Dmax {}: only {ratio:.2}× fewer particles", r.dmax);
+    }
+}
+
+/// From a fill in the target metric (METHOD §10) the runs only polish: isotropic, gradient-aligned
+/// and Hessian monitors at Dmax 0.045 end `Converged` (measured: in 20, 24 and 30 outer
+/// iterations; the bound here leaves room for rounding differences between machines), nothing
+/// inserted or removed in the last, every particle with its neighbours.
+#[test]
+fn runs_from_the_fill_converge() {
+    for monitor in [MonitorKind::Iso, MonitorKind::Aniso(5.0), MonitorKind::Hessian { c: 0.045, cap: 5.0 }] {
+        let rule = StartRule::Fill(FillOptions::default());
+        let r = organize_field_from(rule, &ridge_start().unwrap(), ridge, 0.045, monitor, lbfgs(), 7).unwrap();
+        let label = format!("{monitor:?}");
+        assert_eq!(r.termination, OrganizeTermination::Converged, "{label}: churn {:?}", r.churn);
+        assert!(r.outer <= 40, "{label}: {} outer iterations", r.outer);
+        assert_eq!(r.churn.last(), Some(&0), "{label}");
+        check_properties(&r, 0.0, &label);
     }
 }
 
