@@ -16,10 +16,10 @@
 //!    reason is reported; a last removal pass then guarantees that no two particles are closer
 //!    than the removal bound, and up to 8 insertion passes (into holes that pass the removal
 //!    test, without moving anything) serve the particles still short of their neighbour count;
-//!    what remains is reported ([`Organized::short`]). With the volume pair weight and
-//!    `N_abs = 6` every run of the 2D ridge sweep from Dmax 0.25 to 0.045 ends `Converged` but the
-//!    Hessian monitor's at 0.045 (14 particles short at the inflection lines, where the metric
-//!    doubles within one neighbourhood); see the README for the table;
+//!    what remains is reported ([`Organized::short`]). With the volume pair weight, the metric
+//!    interpolated in the old particles' own ellipses and `N_abs = 6`, every run of the 2D ridge
+//!    sweep (iso, gradient-aligned, Hessian; Dmax 0.25 to 0.014) ends `Converged` with none short
+//!    from the lattice start; see the README (*Stopping*) for the table;
 //! 5. interpolate every field from the old set to the new by DC-PSE interpolation of order `r`
 //!    (METHOD §4.4), widening thin ellipses until they hold `3m` old particles.
 //!

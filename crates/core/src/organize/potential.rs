@@ -19,8 +19,9 @@
 //!   long axis at the same `s`, so the pressure goes into the short axes: measured on the 2D
 //!   ridge (gradient-aligned monitor, cap 5), each minimization pushes 6–40 pairs of *old*
 //!   particles, almost all along the short axis, below the removal bound 1/2 (to 0.40–0.50 in both
-//!   metrics), removal deletes them, insertion refills the holes, and no run ends: this is the
-//!   cause of the `Cycling` of every anisotropic run. The exact gradient is
+//!   metrics), removal deletes them, insertion refills the holes, and no run ends: the first of
+//!   the three causes of the anisotropic runs' `Cycling` (see the README, *Stopping*). The exact
+//!   gradient is
 //!   `∂V_pq/∂r = 2 ℓ V_c(s) ∂ℓ/∂r + ℓ² V_c'(s) Mᵀ M r / s`,
 //!   `∂ℓ/∂r = r / (|r| s) − |r| Mᵀ M r / s³`; the paper's Eqs. 29–30 drop the `∂ℓ/∂r` term,
 //!   which is zero only for isotropic tensors.
