@@ -7,7 +7,8 @@
 //! - **Insertion**: a particle with fewer neighbours (`|D_p⁻¹(x_p − x_q)| < r*`) than it needs
 //!   gets one new particle in the largest hole near it: of 32 seeded points `x_p + 1.6 D_p y`
 //!   (`y` uniform in the unit ball outside radius 0.3; reflected into the box at walls, wrapped on
-//!   periodic axes; if none of them has the clearance below, 32 more out to `0.975 r*`) the one
+//!   periodic axes; if none of them has the clearance below, 32 more out to `0.975 r*`, and then
+//!   up to 24 steps climbing from the best of them away from the particle nearest to it) the one
 //!   farthest, in scaled distance, from every existing particle. It is
 //!   accepted only if removal would not delete it at once: at least 1/2 from every existing
 //!   particle and every earlier accepted candidate, in both metrics. (METHOD's rule, a random
@@ -34,6 +35,9 @@ use crate::space::{Real, SpaceDim, Vector};
 
 /// Insertion attempts per short particle.
 const TRIES: u64 = 32;
+
+/// Most steps of the clearance climb from the best attempt when no attempt clears 1/2.
+const CLIMB: usize = 24;
 
 /// A generator for one `(seed, iteration, particle, try)`.
 pub(crate) fn rng_for(seed: u64, a: u64, b: u64, c: u64) -> sample::SeededRng {
@@ -193,12 +197,18 @@ where
     let search = AutoSearch::for_queries(positions, metrics, 0.5)?;
     // The clearance of a candidate: its smallest scaled distance to an existing particle, in the
     // candidate's (the mother's) metric or the other particle's, whichever is smaller (Eq. 26).
+    // Also the displacement from the particle that sets it (towards the candidate).
     let clearance = |x: &[Real; D], m: &M, half: &[Real; D], r2: Real| {
         let mut c = Real::INFINITY;
+        let mut from = Vector::<D>::zeros();
         let mut visit = |q: u32, xq: &[Real; D]| {
             let dx: [Real; D] = std::array::from_fn(|k| x[k] - xq[k]);
             let dx = Vector::<D>::from(domain.min_image(dx));
-            c = c.min(m.to_reference(&dx).norm()).min(metrics[q as usize].to_reference(&dx).norm());
+            let s = m.to_reference(&dx).norm().min(metrics[q as usize].to_reference(&dx).norm());
+            if s < c {
+                c = s;
+                from = dx;
+            }
         };
         search.for_each_candidate(x, half, r2, &mut visit);
         for k in 0..D {
@@ -210,7 +220,7 @@ where
                 }
             }
         }
-        c
+        (c, from)
     };
     // Candidates in parallel against the existing particles: of TRIES seeded points in the
     // mother's ellipse of scaled radius 1.6, the one with the largest clearance, if it is at
@@ -247,11 +257,38 @@ where
                         }
                     };
                     let x = reflect((Vector::<D>::from(positions[p]) + t * y * 1.6).into(), domain);
-                    let c = clearance(&x, m, &half, r2);
+                    let (c, _) = clearance(&x, m, &half, r2);
                     if best.is_none_or(|b| c > b.1) {
                         best = Some((x, c));
                     }
                 }
+            }
+            // Where no sampled point clears 1/2, climb from the best one: step away from the
+            // particle that sets the clearance while that raises it, halving a failed step. The
+            // holes of a settled set are small (around the vertices of its Voronoi diagram) and
+            // 64 random points can miss them: measured on the ridge from the fill at Dmax 0.045,
+            // one interior particle with 14 of 15 neighbours, its nearest at 0.8, none served.
+            if let Some((mut x, mut c)) = best.filter(|b| b.1 < 0.5 && b.1 > 0.0) {
+                let mut step = 0.25;
+                for _ in 0..CLIMB {
+                    let (_, from) = clearance(&x, m, &half, r2);
+                    let z = m.to_reference(&from);
+                    let zn = z.norm();
+                    if !(zn > 0.0) {
+                        break;
+                    }
+                    let y = reflect((Vector::<D>::from(x) + t * z * (step / zn)).into(), domain);
+                    let (cy, _) = clearance(&y, m, &half, r2);
+                    if cy > c {
+                        (x, c) = (y, cy);
+                        if c >= 0.5 {
+                            break;
+                        }
+                    } else {
+                        step *= 0.5;
+                    }
+                }
+                best = Some((x, c));
             }
             best.filter(|b| b.1 >= 0.5).map(|b| (b.0, p))
         })

@@ -5,21 +5,26 @@
 //! 2. the monitor gives the target resolution `D` of every old particle;
 //! 3. the new set starts as a copy of the old one with metrics `D`; then, per outer iteration:
 //!    remove close pairs, insert around particles short of neighbours, rebuild lists,
-//!    interpolate `D` from the old set (Gaussian-weighted average of the metrics `D⁻ᵀD⁻¹`, which
-//!    stays SPD), and take `steps_per_outer` minimizer steps on the pair energy with the metrics
-//!    frozen;
+//!    interpolate `D` from the old set ([`TargetMetric`]: Gaussian-weighted average of the
+//!    metrics `D⁻ᵀD⁻¹` in the old particles' own windows, which stays SPD; the fill start places
+//!    its particles in the same function), and take `steps_per_outer` minimizer steps on the pair
+//!    energy with the metrics frozen (after an iteration without insertion or removal, twice the
+//!    steps of the one before, up to `max_steps_per_outer`, while no particle has moved half
+//!    the lists' skin);
 //! 4. stop when at least `min_steps` descent steps are done, an iteration inserts and removes
 //!    nothing and the energy changed by less than `energy_tolerance` (that check is the last entry
 //!    of the history, with no insertion and no removal); or when insertions and removals cycle
-//!    (the count stays within 0.2 % over 10 churning iterations and the churn of their last five
-//!    is more than half that of their first five: a guard); or at `max_outer`; the
+//!    (the count stays within 0.2 % over 10 churning iterations, removals undo at least half of
+//!    what is inserted, and the churn of their last five is more than half that of their first
+//!    five: a guard; a trickle of insertions alone is the set still filling); or at `max_outer`; the
 //!    reason is reported; a last removal pass then guarantees that no two particles are closer
 //!    than the removal bound, and up to 8 insertion passes (into holes that pass the removal
 //!    test, without moving anything) serve the particles still short of their neighbour count;
 //!    what remains is reported ([`Organized::short`]). With the volume pair weight, the metric
-//!    interpolated in the old particles' own ellipses and `N_abs = 6`, every run of the 2D ridge
-//!    sweep (iso, gradient-aligned, Hessian; Dmax 0.25 to 0.014) ends `Converged` with none short
-//!    from the lattice start; see the README (*Stopping*) for the table;
+//!    interpolated in the old particles' own ellipses, `N_abs = 6` and insertion that climbs into
+//!    the holes it samples near, every run of the 2D ridge sweep (iso, gradient-aligned, Hessian;
+//!    Dmax 0.25 to 0.014) ends `Converged` with none short, from the lattice and from the fill;
+//!    see the README (*Stopping*) for the table;
 //! 5. interpolate every field from the old set to the new by DC-PSE interpolation of order `r`
 //!    (METHOD §4.4), widening thin ellipses until they hold `3m` old particles.
 //!
@@ -34,16 +39,17 @@ use nalgebra::Const;
 
 use super::adapt::{insertion_candidates, needed_neighbors, removal_mask};
 use super::potential::{Morse, PairEnergy, PairWeight};
+use super::target::TargetMetric;
 use crate::dcpse::{DcPse, Operator, SupportFallback};
 use crate::error::{Error, Result, check_len};
 use crate::kernel::Kernel;
 use crate::metric::LocalMetric;
 use crate::monitor::{FieldSample, Monitor};
-use crate::neighbors::{NeighborList, NeighborSearch, PeriodicBox};
+use crate::neighbors::{NeighborList, PeriodicBox};
 use crate::observe::{Event, Observer, OuterInfo};
 use crate::optim::{MinimizeOptions, Minimizer};
 use crate::particles::ParticleSet;
-use crate::space::{Matrix, Real, SpaceDim, Vector};
+use crate::space::{Matrix, Real, SpaceDim};
 
 /// Parameters of self-organization.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -69,6 +75,14 @@ pub struct OrganizeOptions<const D: usize> {
     pub max_outer: usize,
     /// Minimizer steps per outer iteration.
     pub steps_per_outer: usize,
+    /// Most minimizer steps of an outer iteration that follows one without insertion or
+    /// removal: each such quiet iteration doubles the steps of the next, up to this bound, and
+    /// any insertion or removal returns to `steps_per_outer`. The energy test is taken per step
+    /// (the change over `k` steps against `energy_tolerance · k / steps_per_outer`), so a longer
+    /// iteration converges no sooner than the same steps split up, and only the rebuilding of
+    /// lists and metrics between them is saved. Set it to `steps_per_outer` for the paper's fixed
+    /// schedule.
+    pub max_steps_per_outer: usize,
     /// Descent steps before convergence may be declared.
     pub min_steps: usize,
     /// Relative energy change per outer iteration below which the energy counts as converged.
@@ -123,6 +137,7 @@ impl<const D: usize> OrganizeOptions<D> {
             interpolation_order: 2,
             max_outer: 150,
             steps_per_outer: 5,
+            max_steps_per_outer: 20,
             min_steps: 60,
             energy_tolerance: 1e-3,
             max_particles: ParticleLimit::default(),
@@ -402,6 +417,7 @@ where
         // how dense the start set was (METHOD §6.5).
         // (Or a fill of the box in the target metric, METHOD §10.)
         let t = Instant::now();
+        let target = TargetMetric::new(old_pos, start.metrics(), &d_old, o.r_star, periodic)?;
         let (mut pos, mut met): (Vec<[Real; D]>, Vec<Mon::Metric>) = match o.start {
             StartRule::Coarsened => {
                 let mut pos = old_pos.to_vec();
@@ -413,7 +429,7 @@ where
                 }
                 (pos, met)
             }
-            StartRule::Fill(f) => super::fill::metric_fill(domain, old_pos, &d_old, &f, max_particles)?,
+            StartRule::Fill(f) => super::fill::metric_fill(domain, &target, &f, max_particles)?,
         };
         timings.adapt += t.elapsed().as_secs_f64();
         let morse = Morse::new(o.r_star)?;
@@ -424,6 +440,7 @@ where
         let mut termination = OrganizeTermination::MaxIterations;
         let mut last_n = 0;
         let mut short_now = 0;
+        let mut steps_now = o.steps_per_outer;
         for it in 1..=o.max_outer {
             // Removal.
             let t = Instant::now();
@@ -474,7 +491,7 @@ where
             }
             // Target metric at the new positions, from the old set.
             let t = Instant::now();
-            met = interpolate_metric(&pos, old_pos, start.metrics(), &d_old, o.r_star, periodic)?;
+            met = target.at_all(&pos)?;
             timings.metric_interpolation += t.elapsed().as_secs_f64();
             // Minimization with frozen metrics.
             let t = Instant::now();
@@ -492,9 +509,19 @@ where
                 MinimizeOptions { max_iterations: o.steps_per_outer, gradient_tolerance: 1e-12, value_tolerance: 0.0 };
             // The minimizer's iterations reach the observer too (Progress::inner_every); a stop
             // asked for there stops the whole run after this iteration is recorded.
-            let rep = self.minimizer.minimize(&mut energy, &mut x, &opts, observer)?;
+            let mut rep = self.minimizer.minimize(&mut energy, &mut x, &opts, observer)?;
+            let mut taken = rep.iterations;
+            // A longer (quiet) iteration goes on in chunks of `steps_per_outer` while no particle
+            // has moved half the lists' skin (in its metric), so that the pair list stays valid.
+            while taken < steps_now
+                && rep.termination == crate::optim::Termination::MaxIterations
+                && largest_move(&x, &pos, &met, periodic) < 0.5 * o.skin * o.r_star
+            {
+                rep = self.minimizer.minimize(&mut energy, &mut x, &opts, observer)?;
+                taken += rep.iterations;
+            }
             let stop_inner = rep.termination == crate::optim::Termination::Stopped;
-            steps += rep.iterations;
+            steps += taken;
             pos = unflat(&x);
             timings.minimize += t.elapsed().as_secs_f64();
             let min_neighbors = counts.iter().copied().min().unwrap_or(0);
@@ -516,7 +543,13 @@ where
             let de =
                 last_energy.map_or(Real::INFINITY, |e: Real| (rep.value - e).abs() / e.abs().max(Real::MIN_POSITIVE));
             last_energy = Some(rep.value);
-            energy_settled = steps >= o.min_steps && de < o.energy_tolerance;
+            let per_step = taken.max(1) as Real / o.steps_per_outer as Real;
+            energy_settled = steps >= o.min_steps && de < o.energy_tolerance * per_step.max(1.0);
+            steps_now = if inserted + removed == 0 {
+                (2 * steps_now).min(o.max_steps_per_outer.max(o.steps_per_outer))
+            } else {
+                o.steps_per_outer
+            };
             if history.len() > 10 && steps >= o.min_steps {
                 let w = &history[history.len() - 10..];
                 let n0 = history[history.len() - 11].n as Real;
@@ -526,7 +559,13 @@ where
                 // then 14, and converged when let run).
                 let churn = |s: &[OuterInfo]| s.iter().map(|h| h.inserted + h.removed).sum::<usize>();
                 let settling = 2 * churn(&w[5..]) <= churn(&w[..5]);
-                if steady && !settling && w.iter().all(|h| h.inserted + h.removed > 0) {
+                // Insertions that removals undo are a cycle; a trickle of insertions alone (the
+                // count growing by what is inserted) is the set still filling, measured from the
+                // fill at Dmax 0.014 on the ridge: 1–6 insertions and 0–2 removals per
+                // iteration at 40 800 (Hessian) and 70 500 (isotropic) particles, dying out.
+                let net = (w[w.len() - 1].n as Real - n0).abs();
+                let undone = 2.0 * net < churn(w) as Real;
+                if steady && !settling && undone && w.iter().all(|h| h.inserted + h.removed > 0) {
                     termination = OrganizeTermination::Cycling;
                     break;
                 }
@@ -591,6 +630,30 @@ where
     }
 }
 
+/// The largest move from `before` to the flat positions `x`, each measured in its particle's
+/// metric (minimum image on periodic axes).
+fn largest_move<const D: usize, M: LocalMetric<D>>(
+    x: &[Real],
+    before: &[[Real; D]],
+    metrics: &[M],
+    periodic: Option<&PeriodicBox<D>>,
+) -> Real
+where
+    Const<D>: SpaceDim<D>,
+{
+    x.chunks(D)
+        .zip(before)
+        .zip(metrics)
+        .map(|((a, b), m)| {
+            let mut dx: [Real; D] = std::array::from_fn(|k| a[k] - b[k]);
+            if let Some(bx) = periodic {
+                dx = bx.min_image(dx);
+            }
+            m.to_reference(&crate::space::Vector::<D>::from(dx)).norm()
+        })
+        .fold(0.0, Real::max)
+}
+
 /// One removal pass: drops one particle of every pair closer than `threshold` target spacings
 /// (METHOD Eq. 26 at `threshold = 1/2`). Returns how many were removed.
 fn remove_close<const D: usize, M: LocalMetric<D>>(
@@ -620,11 +683,13 @@ where
     Ok(before - pos.len())
 }
 
-/// The target metric at `targets`, interpolated from the old particles: the mean of their
-/// target metrics `D_q⁻ᵀD_q⁻¹` weighted by `exp(−|T_q⁻¹(x − x_q)|²)` over the old particles whose
-/// own ellipse `T_q` (`windows`, the old set's smoothing tensors: the resolution of the data),
-/// scaled by `r*`, holds `x` (METHOD §6.5); SPD by construction, and a fixed function of the
-/// position. A target in no old particle's reach takes the nearest old particle's metric.
+/// The target metric at `targets`, interpolated from the old particles ([`TargetMetric`]: the
+/// mean of their target metrics `D_q⁻ᵀD_q⁻¹` weighted by `exp(−|T_q⁻¹(x − x_q)|²)` over the old
+/// particles whose own ellipse `T_q` (`windows`, the old set's smoothing tensors: the resolution
+/// of the data), scaled by `r*`, holds `x`, METHOD §6.5; SPD by construction, and a fixed function
+/// of the position; a target in no old particle's reach takes the nearest old particle's metric).
+/// A run that interpolates often builds the [`TargetMetric`] once and calls
+/// [`TargetMetric::at_all`].
 ///
 /// Earlier the weights were measured in each target's *current* metric, which made the metric of
 /// an iteration depend on that of the one before: on 3 300 clustered random points with a
@@ -642,41 +707,7 @@ pub fn interpolate_metric<const D: usize, M: LocalMetric<D>, W: LocalMetric<D>>(
 where
     Const<D>: SpaceDim<D>,
 {
-    use rayon::prelude::*;
-    check_len("metric interpolation windows", sources.len(), windows.len())?;
-    check_len("metric interpolation sources", sources.len(), source_metrics.len())?;
-    if sources.is_empty() {
-        return Err(Error::param("sources", "no old particles to interpolate the metric from"));
-    }
-    // Scatter: the old particles whose window holds each target, in increasing order.
-    let list = NeighborList::cross(sources, windows, targets, r_star, periodic)?.transpose();
-    let lonely = (0..targets.len()).any(|p| list.row(p).is_empty());
-    let tree = if lonely { Some(<crate::neighbors::KdTree<D> as NeighborSearch<D>>::build(sources)?) } else { None };
-    (0..targets.len())
-        .into_par_iter()
-        .map(|p| {
-            let row = list.row(p);
-            if row.is_empty() {
-                let tree = tree.as_ref().expect("built for targets out of reach");
-                let q = tree.nearest(&targets[p], 1)[0].1 as usize;
-                return Ok(source_metrics[q]);
-            }
-            let mut acc = Matrix::<D>::zeros();
-            let mut wsum = 0.0;
-            for &q in row {
-                let q = q as usize;
-                let mut dx: [Real; D] = std::array::from_fn(|k| targets[p][k] - sources[q][k]);
-                if let Some(b) = periodic {
-                    dx = b.min_image(dx);
-                }
-                let z = windows[q].to_reference(&Vector::<D>::from(dx));
-                let w = (-z.norm_squared()).exp();
-                acc += source_metrics[q].metric() * w;
-                wsum += w;
-            }
-            M::from_metric(&(acc / wsum)).map_err(|e| e.at_particle(p))
-        })
-        .collect()
+    TargetMetric::new(sources, windows, source_metrics, r_star, periodic)?.at_all(targets)
 }
 
 /// A DC-PSE interpolation stencil from `sources` to `targets` (METHOD §4.4). Each target's

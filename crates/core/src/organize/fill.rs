@@ -7,8 +7,9 @@
 //! with a seeded random phase in 2D, a Fibonacci sphere under a seeded random rotation in 3D); a
 //! candidate `c` inside the box is accepted when every accepted `q` has
 //! `min(|T(c)⁻¹(c − x_q)|, |T_q⁻¹(c − x_q)|) ≥ ζ` (both metrics), and joins the front. The target
-//! `T(x)` at a candidate is the Gaussian-weighted mean of the metrics `T⁻ᵀT⁻¹` of the nearest
-//! particles of the set the targets were computed on (SPD by construction). Accepted particles
+//! `T(x)` at a candidate is the organizer's own target metric ([`TargetMetric`]: the old
+//! particles' metrics averaged in their own windows), so that the fill and the outer iterations
+//! aim at the same density. Accepted particles
 //! sit in a kd-tree rebuilt every [`REBUILD`] insertions plus a list of the most recent ones; the
 //! neighbours tested are those within `ζ · 2 · extent(c)` (the targets of a monitor vary
 //! smoothly: a neighbour's ellipse is assumed at most twice as far-reaching as the candidate's).
@@ -16,10 +17,11 @@
 
 use nalgebra::Const;
 
+use super::target::{TargetMetric, for_each_image};
 use crate::error::{Error, Result};
 use crate::metric::LocalMetric;
 use crate::neighbors::{KdTree, NeighborSearch, PeriodicBox};
-use crate::space::{Matrix, Real, SpaceDim, Vector};
+use crate::space::{Real, SpaceDim, Vector};
 
 /// Insertions between rebuilds of the fill's kd-tree.
 pub const REBUILD: usize = 512;
@@ -38,41 +40,6 @@ pub struct FillOptions {
 impl Default for FillOptions {
     fn default() -> Self {
         FillOptions { zeta: 0.85, candidates: None, seed: 1 }
-    }
-}
-
-/// The target metric at any point: the Gaussian-weighted mean (in the metric of the nearest
-/// source) of the metrics of the `k` nearest sources.
-struct MetricField<'a, const D: usize, M> {
-    tree: KdTree<D>,
-    sources: &'a [[Real; D]],
-    metrics: &'a [M],
-    periodic: Option<&'a PeriodicBox<D>>,
-}
-
-impl<const D: usize, M: LocalMetric<D>> MetricField<'_, D, M>
-where
-    Const<D>: SpaceDim<D>,
-{
-    fn at(&self, x: &[Real; D]) -> Result<M> {
-        let near = self.tree.nearest(x, if D == 2 { 8 } else { 16 });
-        let Some(&(_, first)) = near.first() else {
-            return Err(Error::param("targets", "no particle to take the metric from"));
-        };
-        let reference = self.metrics[first as usize];
-        let mut acc = Matrix::<D>::zeros();
-        let mut wsum = 0.0;
-        for (_, q) in near {
-            let q = q as usize;
-            let mut dx: [Real; D] = std::array::from_fn(|k| x[k] - self.sources[q][k]);
-            if let Some(b) = self.periodic {
-                dx = b.min_image(dx);
-            }
-            let w = (-reference.to_reference(&Vector::<D>::from(dx)).norm_squared()).exp();
-            acc += self.metrics[q].metric() * w;
-            wsum += w;
-        }
-        if wsum > 0.0 { M::from_metric(&(acc / wsum)) } else { Ok(reference) }
     }
 }
 
@@ -109,23 +76,19 @@ where
     }
 }
 
-/// Fills `domain` with particles at about unit spacing in the target metric given at `sources`
-/// by `metrics` (see the module docs), starting from the source nearest the box centre; at most
-/// `max_particles` (more is [`Error::TooManyParticles`]).
-pub fn metric_fill<const D: usize, M: LocalMetric<D>>(
+/// Fills `domain` with particles at about unit spacing in the target metric `target` (see the
+/// module docs), starting from the old particle nearest the box centre; at most `max_particles`
+/// (more is [`Error::TooManyParticles`]).
+pub fn metric_fill<const D: usize, M: LocalMetric<D>, W: LocalMetric<D>>(
     domain: &PeriodicBox<D>,
-    sources: &[[Real; D]],
-    metrics: &[M],
+    target: &TargetMetric<'_, D, M, W>,
     options: &FillOptions,
     max_particles: usize,
 ) -> Result<(Vec<[Real; D]>, Vec<M>)>
 where
     Const<D>: SpaceDim<D>,
 {
-    crate::error::check_len("target metrics (one per source)", sources.len(), metrics.len())?;
-    if sources.is_empty() {
-        return Err(Error::param("sources", "no particle to take the metric from"));
-    }
+    let sources = target.sources();
     if !(options.zeta > 0.0 && options.zeta < 1.0) {
         return Err(Error::param("zeta", format!("must be in (0, 1), got {}", options.zeta)));
     }
@@ -135,17 +98,16 @@ where
     }
     let periodic_axes = domain.periodic();
     let periodic = periodic_axes.iter().any(|&p| p).then_some(domain);
-    let field = MetricField { tree: KdTree::build(sources)?, sources, metrics, periodic };
     let (lo, hi) = (domain.lo(), domain.hi());
     let len: [Real; D] = std::array::from_fn(|k| hi[k] - lo[k]);
     let centre: [Real; D] = std::array::from_fn(|k| 0.5 * (lo[k] + hi[k]));
     let seed_pos = {
-        let near = field.tree.nearest(&centre, 1);
+        let near = KdTree::build(sources)?.nearest(&centre, 1);
         sources[near[0].1 as usize]
     };
     let mut rng = crate::sample::rng(options.seed);
     let mut pos: Vec<[Real; D]> = vec![seed_pos];
-    let mut met: Vec<M> = vec![field.at(&seed_pos)?];
+    let mut met: Vec<M> = vec![target.at(&seed_pos)?];
     let mut tree = KdTree::build(&pos)?;
     let mut indexed = pos.len();
     let zeta2 = options.zeta * options.zeta;
@@ -171,33 +133,12 @@ where
             if !inside(&mut c) {
                 continue;
             }
-            let mc = field.at(&c)?;
+            let mc = target.at(&c)?;
             let reach = 2.0 * options.zeta * mc.extent();
             // Neighbours within reach: the indexed ones (with periodic images of c near faces)
             // and the recent ones.
             near.clear();
-            let mut images: Vec<[Real; D]> = vec![c];
-            for k in 0..D {
-                if periodic_axes[k] {
-                    let mut extra = Vec::new();
-                    for im in &images {
-                        if im[k] - lo[k] < reach {
-                            let mut s = *im;
-                            s[k] += len[k];
-                            extra.push(s);
-                        }
-                        if hi[k] - im[k] < reach {
-                            let mut s = *im;
-                            s[k] -= len[k];
-                            extra.push(s);
-                        }
-                    }
-                    images.extend(extra);
-                }
-            }
-            for im in &images {
-                tree.for_each_within(im, reach * reach, |q, _| near.push(q));
-            }
+            for_each_image(&c, reach, periodic, |im| tree.for_each_within(im, reach * reach, |q, _| near.push(q)));
             near.extend((indexed..pos.len()).map(|q| q as u32));
             let ok = near.iter().all(|&q| {
                 let q = q as usize;

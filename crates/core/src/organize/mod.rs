@@ -6,10 +6,12 @@ pub mod driver;
 pub mod fill;
 pub mod potential;
 pub mod quality;
+pub mod target;
 pub mod tolerance;
 
 pub use driver::{OrganizeOptions, OrganizeTermination, Organized, ParticleLimit, SelfOrganizer, StartRule, Timings};
 pub use fill::{FillOptions, metric_fill};
 pub use potential::{Morse, PairEnergy, PairWeight};
 pub use quality::{DistributionQuality, distribution_quality};
+pub use target::TargetMetric;
 pub use tolerance::{Round, ToleranceOptions, ToleranceOrganizer, ToleranceRun, organize_to_tolerance};
