@@ -245,9 +245,12 @@ pub struct OrganizeArgs {
     /// Most outer iterations.
     #[arg(long, value_name = "K")]
     pub max_outer: Option<usize>,
-    /// Where the new set starts: the start particles coarsened to the target (the paper's), or a
-    /// fill of the box at unit spacing in the target metric (METHOD §10).
-    #[arg(long, value_enum, default_value_t = StartArg::Coarsened)]
+    /// Where the new set starts: a fill of the box at unit spacing in the target metric (METHOD
+    /// §10; the default), or the start particles coarsened to the target (the paper's). On data
+    /// that no test made the fill settles where the coarsened start does not (3 300 clustered
+    /// random points of a circular front, Dmax 0.08: iso, aniso and Hessian Converged from the
+    /// fill, Cycling or short from the coarsened points).
+    #[arg(long, value_enum, default_value_t = StartArg::Fill)]
     pub start: StartArg,
     /// How the pair energy weights a pair: by each particle's cell volume, or by the paper's
     /// directional length (|r|/s)², with which anisotropic runs keep inserting and removing.

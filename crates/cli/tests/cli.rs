@@ -883,6 +883,50 @@ fn organize_from_a_fill() {
     assert!((out[1].1 / out[0].1 - 1.0).abs() < 0.25, "{out:?}");
 }
 
+/// `organize` with its defaults (the fill start) on points nobody organized: 2 500 uniform random
+/// points and two dense clusters of 400, carrying a circular front `tanh((|x − c| − 0.3)/0.05)`.
+/// Every monitor stops by itself, without cycling or reaching the cap, and at most one particle
+/// in a few thousand is left short (measured when this was written: iso `Converged`, aniso and
+/// Hessian one particle short each; from the coarsened points the isotropic run cycles with 14
+/// short).
+#[test]
+fn organize_settles_on_clustered_random_points_by_default() {
+    let d = folder("front");
+    let mut pts = sample::uniform_random::<2>(2500, [0.0; 2], [1.0; 2], 20261219).unwrap();
+    pts.extend(sample::uniform_random::<2>(400, [0.24, 0.64], [0.36, 0.76], 1).unwrap());
+    pts.extend(sample::uniform_random::<2>(400, [0.69, 0.24], [0.81, 0.36], 2).unwrap());
+    let mut t = String::from("x,y,u\n");
+    for p in &pts {
+        let r = ((p[0] - 0.45).powi(2) + (p[1] - 0.55).powi(2)).sqrt();
+        t += &format!("{},{},{}\n", p[0], p[1], ((r - 0.3) / 0.05).tanh());
+    }
+    let input = d.join("front.csv");
+    std::fs::write(&input, t).unwrap();
+    for monitor in ["iso", "aniso", "hessian"] {
+        let r = d.join(format!("{monitor}.json"));
+        let run = tool(&[
+            "organize",
+            "--points",
+            s(&input),
+            "--field",
+            "u",
+            "--box",
+            "0,1,0,1",
+            "--dmax",
+            "0.08",
+            "--monitor",
+            monitor,
+            "--report",
+            s(&r),
+        ]);
+        assert_eq!(run.code, 0, "{monitor}: {}", run.stderr);
+        let j = json(&r);
+        let stop = j["termination"].as_str().unwrap();
+        assert!(stop == "Converged" || stop == "ShortOfNeighbors", "{monitor}: {j}");
+        assert!(j["short"].as_u64().unwrap() * 2000 <= j["n"].as_u64().unwrap(), "{monitor}: {j}");
+    }
+}
+
 /// `organize --metric`: the start tensors from a mesh-world metric file; one source of tensors.
 #[test]
 fn organize_takes_its_start_tensors_from_a_metric_file() {

@@ -12,7 +12,8 @@
 //!    steps of the one before, up to `max_steps_per_outer`, while no particle has moved half
 //!    the lists' skin);
 //! 4. stop when at least `min_steps` descent steps are done, an iteration inserts and removes
-//!    nothing and the energy changed by less than `energy_tolerance` (that check is the last entry
+//!    nothing and the energy per pair in the reference space changed by less than
+//!    `energy_tolerance` per `steps_per_outer` steps (that check is the last entry
 //!    of the history, with no insertion and no removal); or when insertions and removals cycle
 //!    (the count stays within 0.2 % over 10 churning iterations, removals undo at least half of
 //!    what is inserted, and the churn of their last five is more than half that of their first
@@ -85,7 +86,9 @@ pub struct OrganizeOptions<const D: usize> {
     pub max_steps_per_outer: usize,
     /// Descent steps before convergence may be declared.
     pub min_steps: usize,
-    /// Relative energy change per outer iteration below which the energy counts as converged.
+    /// Relative change per outer iteration (of `steps_per_outer` steps) of the energy per pair in
+    /// the reference space ([`PairEnergy::reference_energy`]) below which the energy counts as
+    /// converged.
     pub energy_tolerance: Real,
     /// The largest particle count the run may reach ([`ParticleLimit`]): a monitor whose demand
     /// exceeds it is refused before anything is inserted, and a run that grows past it stops
@@ -520,6 +523,12 @@ where
                 rep = self.minimizer.minimize(&mut energy, &mut x, &opts, observer)?;
                 taken += rep.iterations;
             }
+            // The energy test reads the energy per pair in the reference space: the weighted
+            // energy is dominated by the coarsest particles, a few of which moving between
+            // iterations changed it by ±3 % on 3 300 clustered random points (isotropic, Dmax
+            // 0.08), where the per-pair energy moved by 0.1–1 %; on the ridge sweep the runs
+            // from the fill took 61.5 s with the weighted test and 43.2 s with this one.
+            let e_test = energy.reference_energy(&x);
             let stop_inner = rep.termination == crate::optim::Termination::Stopped;
             steps += taken;
             pos = unflat(&x);
@@ -540,9 +549,8 @@ where
                 termination = OrganizeTermination::Stopped;
                 break;
             }
-            let de =
-                last_energy.map_or(Real::INFINITY, |e: Real| (rep.value - e).abs() / e.abs().max(Real::MIN_POSITIVE));
-            last_energy = Some(rep.value);
+            let de = last_energy.map_or(Real::INFINITY, |e: Real| (e_test - e).abs() / e.abs().max(Real::MIN_POSITIVE));
+            last_energy = Some(e_test);
             let per_step = taken.max(1) as Real / o.steps_per_outer as Real;
             energy_settled = steps >= o.min_steps && de < o.energy_tolerance * per_step.max(1.0);
             steps_now = if inserted + removed == 0 {

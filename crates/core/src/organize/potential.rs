@@ -150,6 +150,33 @@ where
         self.weight
     }
 
+    /// The energy per pair in the reference space, `(1/P) Σ_p Σ_q V(|D_p⁻¹(x_p − x_q)|)` over
+    /// the `P` ordered pairs of the list (unweighted: every pair counts alike, whatever its
+    /// particles' size), at the flat positions `x`. The weighted energy is dominated by the
+    /// coarsest particles (`w_p = (det D_p)^{2/D}`); this one measures the arrangement of all of
+    /// them, and is what the organizer's energy test reads.
+    pub fn reference_energy(&self, x: &[Real]) -> Real {
+        let parts: Vec<(Real, usize)> = (0..self.metrics.len())
+            .into_par_iter()
+            .with_min_len(CHUNK)
+            .map(|p| {
+                let xp = &x[p * D..(p + 1) * D];
+                let mut e = 0.0;
+                for &q in self.pairs.row(p) {
+                    let q = q as usize;
+                    let r = self.displacement(xp, &x[q * D..(q + 1) * D]);
+                    let s = self.metrics[p].to_reference(&r).norm();
+                    if s < self.potential.cutoff() {
+                        e += self.potential.eval(s).0;
+                    }
+                }
+                (e, self.pairs.row(p).len())
+            })
+            .collect();
+        let (e, n) = parts.iter().fold((0.0, 0usize), |a, b| (a.0 + b.0, a.1 + b.1));
+        e / n.max(1) as Real
+    }
+
     fn set_volume_weights(&mut self) {
         self.volume = self
             .metrics

@@ -180,3 +180,39 @@ fn the_directional_weight_pushes_short_axis_pairs_below_the_removal_bound_and_th
     assert!(closed[0] > 0, "directional: no pair below the removal bound");
     assert_eq!(closed[1], 0, "volume: {} pairs below the removal bound", closed[1]);
 }
+
+/// The energy the organizer's convergence test reads: on a uniform isotropic set it is the
+/// volume-weighted energy divided by `h²` and by the number of ordered pairs of the list (every
+/// pair counts alike), and it is unchanged, to rounding, when positions and tensors are mapped by
+/// the same linear map (it lives in the reference space), where the weighted energy scales by
+/// `det A`.
+#[test]
+fn the_reference_energy_is_the_mean_pair_energy_and_affine_invariant() {
+    let n = 400;
+    let pts = random_points::<2>(n, 23);
+    let h = 0.07;
+    let metrics = vec![Tensor::<2>::isotropic(h).unwrap(); n];
+    let list = NeighborList::gather(&ParticleSet::new(pts.clone(), metrics.clone()).unwrap(), 2.6, None)
+        .unwrap()
+        .symmetrized()
+        .unwrap();
+    let x: Vec<f64> = pts.iter().flat_map(|p| p.iter().copied()).collect();
+    let mut e = PairEnergy::new(&metrics, &list, None, Morse::new(2.0).unwrap(), 0.3).unwrap();
+    let mut g = vec![0.0; x.len()];
+    let weighted = e.value_and_gradient(&x, &mut g);
+    let reference = e.reference_energy(&x);
+    let expect = weighted / (h * h * list.nnz() as f64);
+    assert!(reference != 0.0 && (reference - expect).abs() <= 1e-12 * expect.abs(), "{reference} against {expect}");
+    // Map by A = [[0.4, 2], [-1, 1.5]]: positions x ↦ A x, tensors h I ↦ h A.
+    let a = nalgebra::Matrix2::new(0.4, 2.0, -1.0, 1.5);
+    let xm: Vec<f64> =
+        pts.iter().flat_map(|p| (a * nalgebra::Vector2::new(p[0], p[1])).iter().copied().collect::<Vec<_>>()).collect();
+    let aat = (a * a.transpose()).try_inverse().unwrap();
+    let tm = vec![Tensor::<2>::from_metric(aat / (h * h)).unwrap(); n];
+    let mut em = PairEnergy::new(&tm, &list, None, Morse::new(2.0).unwrap(), 0.3).unwrap();
+    let mapped = em.reference_energy(&xm);
+    assert!((mapped - reference).abs() <= 1e-10 * reference.abs(), "mapped {mapped} against {reference}");
+    let wm = em.value_and_gradient(&xm, &mut g);
+    let det = a.determinant();
+    assert!((wm - det * weighted).abs() <= 1e-9 * weighted.abs(), "weighted {wm} against {det} × {weighted}");
+}
