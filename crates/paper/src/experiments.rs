@@ -4,7 +4,7 @@
 //! Particles sit on a distorted Cartesian grid (each coordinate moved by up to a quarter of the
 //! spacing `h`). Isotropic runs use `h_p = h`; anisotropic runs use tensors with random rotations
 //! and axis lengths uniform in `[h/1.5, 1.5h]` (METHOD §7.1). The kernel cut-off encloses about
-//! [`default_support`] neighbours; particles near the boundary whose neighbourhood is too small
+//! [`default_support`](aniso_particles::kernel::default_support) neighbours; particles near the boundary whose neighbourhood is too small
 //! get a widened support (the opt-in [`SupportFallback::Widen`]). Errors are measured over an
 //! interior region where every stencil is a full neighbourhood, relative to the largest exact
 //! value (max norm) and to the RMS of the exact values (RMS norm).

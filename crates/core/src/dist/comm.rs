@@ -13,7 +13,7 @@ use crate::error::{Error, Result};
 use crate::space::Real;
 
 /// The collectives of a distributed run. Implementations: [`Solo`], [`Threads`], and with the
-/// `mpi` feature [`MpiComm`](super::MpiComm).
+/// `mpi` feature `MpiComm`.
 pub trait Comm {
     /// This rank, `0 ≤ rank < size`.
     fn rank(&self) -> usize;

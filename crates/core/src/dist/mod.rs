@@ -23,7 +23,7 @@
 //!    the rank's rows; [`gather`] collects a field on rank 0 in global order for output.
 //!
 //! Transport is the [`Comm`] trait: [`Solo`] (one process), [`threads`] (ranks as threads of one
-//! process: what the library's own tests run on), and with the `mpi` feature [`MpiComm`]
+//! process: what the library's own tests run on), and with the `mpi` feature `MpiComm`
 //! (rsmpi over the system's MPI). A failure on one rank reaches every rank at the same step
 //! ([`Comm::agree`]), as [`Error::OnRank`](crate::Error::OnRank) on the others, so that no rank
 //! is left waiting. The single-process code paths carry no MPI type.
