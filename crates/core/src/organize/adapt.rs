@@ -27,6 +27,7 @@ use nalgebra::Const;
 use rand::Rng;
 use rayon::prelude::*;
 
+use super::target::for_each_image;
 use crate::error::Result;
 use crate::metric::LocalMetric;
 use crate::neighbors::{AutoSearch, CellList, NeighborList, NeighborSearch, PeriodicBox};
@@ -210,16 +211,9 @@ where
                 from = dx;
             }
         };
-        search.for_each_candidate(x, half, r2, &mut visit);
-        for k in 0..D {
-            if domain.periodic()[k] {
-                for shift in [-1.0, 1.0] {
-                    let mut cs = *x;
-                    cs[k] += shift * (domain.hi()[k] - domain.lo()[k]);
-                    search.for_each_candidate(&cs, half, r2, &mut visit);
-                }
-            }
-        }
+        // With the images of x across periodic faces within reach (diagonal ones too, at a
+        // periodic corner).
+        for_each_image(x, half[0], Some(domain), |im| search.for_each_candidate(im, half, r2, &mut visit));
         (c, from)
     };
     // Candidates in parallel against the existing particles: of TRIES seeded points in the

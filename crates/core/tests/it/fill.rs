@@ -161,3 +161,34 @@ fn target_metric_is_the_windowed_mean_of_its_definition() {
         }
     }
 }
+
+/// Insertion's clearance holds across periodic faces and corners: in a periodic unit square
+/// (and a periodic cube), every candidate offered for random particles in a blob around the
+/// corner (wrapped into the box, so that it meets itself across every face and diagonally), each
+/// asking for one more neighbour, is at least 1/2 of a spacing from every particle, by the
+/// minimum image.
+#[test]
+fn insertion_keeps_its_clearance_across_periodic_faces_and_corners() {
+    use aniso_particles::organize::adapt::insertion_candidates;
+    fn check<const D: usize>(h: f64, n: usize)
+    where
+        nalgebra::Const<D>: SpaceDim<D>,
+    {
+        let domain = PeriodicBox::new([0.0; D], [1.0; D], [true; D]).unwrap();
+        let pos: Vec<[f64; D]> = crate::common::random_points::<D>(n, 91)
+            .iter()
+            .map(|x| domain.wrap(std::array::from_fn(|k| (x[k] - 0.5) * 4.0 * h)))
+            .collect();
+        let met = vec![Iso::new(h).unwrap(); n];
+        let (cand, _) = insertion_candidates(&pos, &met, &vec![0; n], &vec![1; n], 2.0, &domain, 3, 1).unwrap();
+        assert!(!cand.is_empty(), "{D}D: no candidate");
+        for c in &cand {
+            for x in &pos {
+                let d = Vector::<D>::from(domain.min_image(std::array::from_fn(|k| c[k] - x[k]))).norm() / h;
+                assert!(d >= 0.5 - 1e-12, "{D}D: candidate {c:?} at {d:.3} spacings from {x:?}");
+            }
+        }
+    }
+    check::<2>(0.05, 40);
+    check::<3>(0.05, 150);
+}
