@@ -15,10 +15,15 @@
 //!   point at scaled distance 1, misses the holes of a near-hexagonal arrangement, which lie at
 //!   1/√3, and left runs with short particles that no attempt could serve.) The new particle
 //!   inherits the mother's tensor.
-//! - **Need at walls**: a particle farther than one resolution length (its longest axis) from
-//!   every wall needs `N*` neighbours; one closer needs `max(⌈N* f_p⌉, N_abs)`, `f_p` the fraction
-//!   of its neighbourhood ellipsoid inside the box (periodic axes count as inside), estimated on a
-//!   fixed quadrature pattern. A wall or corner particle can never reach `N*`.
+//! - **Need at walls**: a particle whose neighbourhood ellipsoid (`r*` times its own) lies inside
+//!   the box needs `N*` neighbours; one whose ellipsoid crosses a wall needs `max(⌈N* f_p⌉,
+//!   N_abs)`, `f_p` the part of the ellipsoid inside the box (periodic axes count as inside), in
+//!   closed form ([`neighbourhood_inside_fraction`]). A wall or corner particle can never reach `N*`. (The
+//!   first rule gave `N*` from one resolution length on, where a sixth of a 3D neighbourhood is
+//!   still outside, and estimated `f_p` on 64 (2D) or 179 (3D) fixed points: in 3D, with
+//!   `N* = 25`, it asked for 16 neighbours at a wall where 13 fit, 21 at 0.6 lengths from it
+//!   where 18 fit, and 25 from one length on where 22 fit; on the 3D column the particles short
+//!   of neighbours sat in that band, and insertion fed it in every outer iteration.)
 //!
 //! Random choices come from a generator seeded by `(seed, iteration, particle, try)`, so they do
 //! not depend on the thread count.
@@ -94,39 +99,53 @@ where
         .collect()
 }
 
-/// Fixed quadrature points in the unit ball (a Vogel spiral in 2D, a lattice in 3D).
-fn ball_pattern<const D: usize>() -> Vec<Vector<D>> {
-    if D == 2 {
-        let n = 64;
-        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
-        (0..n)
-            .map(|i| {
-                let r = ((i as Real + 0.5) / n as Real).sqrt();
-                let t = i as Real * golden;
-                let mut v = Vector::<D>::zeros();
-                v[0] = r * t.cos();
-                v[1] = r * t.sin();
-                v
-            })
-            .collect()
+/// The part of the unit ball (disc) on the inner side of a plane at signed distance `delta`
+/// from its centre (`delta ≥ 1`: all of it; `delta ≤ −1`: none).
+fn inside_fraction<const D: usize>(delta: Real) -> Real {
+    let d = delta.clamp(-1.0, 1.0);
+    // The cap beyond the plane, as a fraction of the ball.
+    let cap = if D == 2 {
+        (d.acos() - d * (1.0 - d * d).sqrt()) / std::f64::consts::PI
     } else {
-        let k = 7;
-        let mut out = Vec::new();
-        for code in 0..k * k * k {
-            let c = [code % k, (code / k) % k, code / (k * k)];
-            let mut v = Vector::<D>::zeros();
-            for j in 0..D {
-                v[j] = (c[j] as Real + 0.5) / k as Real * 2.0 - 1.0;
-            }
-            if v.norm() <= 1.0 {
-                out.push(v);
-            }
-        }
-        out
-    }
+        (1.0 - d) * (1.0 - d) * (2.0 + d) / 4.0
+    };
+    1.0 - cap
 }
 
-/// The number of neighbours each particle needs: `max(⌈N* f_p⌉, N_abs)`.
+/// The part `f_p` of a particle's neighbourhood ellipsoid `{x + r* T z : |z| < 1}` (`T` its
+/// smoothing tensor) inside the box; periodic axes count as inside. For one wall it is the
+/// ball's segment (2D) or cap (3D) on the inner side of the wall's plane seen in the reference
+/// space `z`, at distance `δ = d / (r* |row_k(T)|)` from the centre (`d` the distance to the
+/// wall, the denominator the ellipsoid's reach along the wall's normal): exact for any
+/// ellipsoid. Near an edge or a corner it is the product over the walls the ellipsoid crosses,
+/// which treats their segments as independent: exact on the corner of an axis-aligned ellipsoid
+/// (a quarter in 2D, an eighth in 3D), within 0.02 (2D) and 0.03 (3D) of the exact part near it
+/// (Monte Carlo, in the tests); for a rotated ellipsoid the walls' planes meet at another angle
+/// in the reference space and the product is a coarser approximation. A continuous function of
+/// the position, 1 from `r*` reaches on.
+pub fn neighbourhood_inside_fraction<const D: usize, M: LocalMetric<D>>(
+    x: &[Real; D],
+    metric: &M,
+    r_star: Real,
+    domain: &PeriodicBox<D>,
+) -> Real
+where
+    Const<D>: SpaceDim<D>,
+{
+    let (lo, hi, per) = (domain.lo(), domain.hi(), domain.periodic());
+    let hw = metric.half_widths();
+    let mut f = 1.0;
+    for k in 0..D {
+        if !per[k] {
+            let reach = r_star * hw[k];
+            f *= inside_fraction::<D>((x[k] - lo[k]) / reach) * inside_fraction::<D>((hi[k] - x[k]) / reach);
+        }
+    }
+    f
+}
+
+/// The number of neighbours each particle needs: `N*` where its neighbourhood lies inside the
+/// box, else `max(⌈N* f_p⌉, N_abs)` with `f_p` from [`neighbourhood_inside_fraction`].
 pub fn needed_neighbors<const D: usize, M: LocalMetric<D>>(
     positions: &[[Real; D]],
     metrics: &[M],
@@ -138,26 +157,13 @@ pub fn needed_neighbors<const D: usize, M: LocalMetric<D>>(
 where
     Const<D>: SpaceDim<D>,
 {
-    let pattern = ball_pattern::<D>();
-    let (lo, hi, per) = (domain.lo(), domain.hi(), domain.periodic());
     (0..positions.len())
         .into_par_iter()
         .map(|p| {
-            let t = metrics[p].smoothing_tensor() * r_star;
-            let x = Vector::<D>::from(positions[p]);
-            let inside = pattern
-                .iter()
-                .filter(|y| {
-                    let z = x + t * **y;
-                    (0..D).all(|k| per[k] || (z[k] >= lo[k] && z[k] <= hi[k]))
-                })
-                .count();
-            // One resolution length (the longest axis) or more from every wall: the full N*.
-            let e = metrics[p].extent();
-            if (0..D).all(|k| per[k] || (x[k] - lo[k] > e && hi[k] - x[k] > e)) {
+            let f = neighbourhood_inside_fraction(&positions[p], &metrics[p], r_star, domain);
+            if f >= 1.0 {
                 return n_star;
             }
-            let f = inside as Real / pattern.len() as Real;
             ((n_star as Real * f).ceil() as usize).max(n_abs.min(n_star))
         })
         .collect()

@@ -15,3 +15,4 @@ mod neighbors;
 mod optim;
 mod properties;
 mod quality;
+mod wall_need;

@@ -22,8 +22,8 @@ fn lbfgs() -> Lbfgs<Backtracking> {
     Lbfgs::new(Backtracking::default())
 }
 
-/// Neighbour counts, close pairs and interior deficits of a result.
-fn check_properties(r: &RidgeRun, max_interior_short: f64, label: &str) {
+/// Neighbour counts against each particle's need, close pairs and particles outside the box.
+fn check_properties(r: &RidgeRun, max_short: f64, label: &str) {
     let metrics: Vec<Tensor<2>> = r.tensors.iter().map(|t| Tensor::from_matrix(*t).unwrap()).collect();
     let set = ParticleSet::new(r.positions.clone(), metrics).unwrap();
     let nn = NeighborList::gather(&set, 2.0, None).unwrap();
@@ -35,19 +35,14 @@ fn check_properties(r: &RidgeRun, max_interior_short: f64, label: &str) {
     let domain = PeriodicBox::new([0.0; 2], [1.0; 2], [false; 2]).unwrap();
     let o = OrganizeOptions::new(domain);
     let need = needed_neighbors(set.positions(), set.metrics(), o.r_star, o.n_star, o.n_abs, &domain);
-    let (mut interior, mut short) = (0, 0);
-    for p in 0..set.len() {
-        let e = set.metrics()[p].extent();
-        if set.positions()[p].iter().all(|&c| c > e && c < 1.0 - e) {
-            interior += 1;
-            if nn.row(p).len() < 15.max(need[p]) {
-                short += 1;
-            }
-        }
-    }
+    // Every particle's need: N* where its neighbourhood lies inside the box, its part of N*
+    // (at least N_abs) where it crosses a wall.
+    let short = (0..set.len()).filter(|&p| nn.row(p).len() < need[p]).count();
+    assert!(need.contains(&o.n_star), "{label}: no particle away from the walls");
     assert!(
-        short as f64 <= max_interior_short * interior as f64,
-        "{label}: {short} of {interior} interior particles have fewer than N* = 15 neighbours"
+        short as f64 <= max_short * set.len() as f64,
+        "{label}: {short} of {} particles have fewer neighbours than they need",
+        set.len()
     );
     assert!(r.positions.iter().all(|p| p.iter().all(|c| (0.0..=1.0).contains(c))), "{label}: particle outside the box");
 }
