@@ -26,6 +26,23 @@
 //!   `∂ℓ/∂r = r / (|r| s) − |r| Mᵀ M r / s³`; the paper's Eqs. 29–30 drop the `∂ℓ/∂r` term,
 //!   which is zero only for isotropic tensors.
 //!
+//! **Walls** ([`Walls`]). With [`Walls::Free`] (the paper's) a particle at a wall has neighbours on
+//! one side only, and the potential's attractive tail (`V' > 0` for `1 < s < s_c`) pulls the free
+//! surface inwards like a droplet's: measured on the 3D column (isotropic, Dmax 0.35), 62 of the 72
+//! particles short of neighbours after 15 outer iterations sat within `h/2` of a wall, the wall
+//! layer at 1.15× its neighbour need and the interior at 2.1–2.4×, and insertion refilled the
+//! wall layer in every iteration. With [`Walls::Mirror`] a particle `p` within `s_c` half-widths
+//! of a wall (`|x_p,k − w| < s_c |row_k(D_p)|`, the reach of its potential's ellipse along axis `k`)
+//! also sees the mirror images across that wall (and across every combination of the walls it is
+//! near, for a corner) of itself and of its list neighbours, `x̃_q = R x_q + 2w e_k`, with its
+//! own metric: `W += Σ_p Σ_images Σ_{q ∈ N(p) ∪ {p}} w_p V_c(|D_p⁻¹(x_p − x̃_q)|)`, so that it
+//! feels the interior's pressure from both sides; its own image keeps it about half a spacing
+//! from the wall. The gradient is exact for this energy: `∂/∂x_p` of `p`'s own terms is
+//! `∂V/∂r` (`(I − R) ∂V/∂r` for its own image), and a term of a neighbour `j` in which `p` is the
+//! mirrored particle gives `−R ∂V_j/∂r`, evaluated locally at `p` from `j`'s position and metric.
+//! The images are those of the list's neighbours: a mirrored particle that is not in `p`'s list
+//! is beyond `p`'s reach but for a tilted ellipse, where the skin covers it.
+//!
 //! For isotropic tensors both weights are `h_p²` and the energies agree. Every particle evaluates
 //! both `V_pq` and `V_qp` of its pairs (on the symmetrized list), so its gradient is computed
 //! locally, in parallel, and the value is summed in a fixed order: the result does not depend on
@@ -94,6 +111,18 @@ pub enum PairWeight {
     Directional,
 }
 
+/// How the energy treats the walls of the box (see the [module docs](self)).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Walls {
+    /// No wall term (the paper's): the set's surface at a wall is free, and the potential's
+    /// attractive tail draws it inwards.
+    #[default]
+    Free,
+    /// Particles near a wall also see the mirror images of themselves and their neighbours across
+    /// it, as if the set went on beyond the wall.
+    Mirror,
+}
+
 /// The particle energy `W(x)` for frozen per-particle target tensors, as an [`Objective`] over
 /// the flat positions `[x_0, y_0, (z_0,) x_1, …]`.
 pub struct PairEnergy<'a, const D: usize, M> {
@@ -105,6 +134,11 @@ pub struct PairEnergy<'a, const D: usize, M> {
     /// `w_p` per particle for [`PairWeight::Volume`]; empty for [`PairWeight::Directional`].
     volume: Vec<Real>,
     weight: PairWeight,
+    walls: Walls,
+    /// `s_c |row_k(D_p)|` per particle and axis with [`Walls::Mirror`] (empty otherwise).
+    reach: Vec<[Real; D]>,
+    /// The largest of `reach` per axis.
+    max_reach: [Real; D],
 }
 
 impl<'a, const D: usize, M: LocalMetric<D>> PairEnergy<'a, D, M>
@@ -129,8 +163,18 @@ where
         if !(max_move > 0.0) {
             return Err(Error::param("max_move", format!("must be positive, got {max_move}")));
         }
-        let mut e =
-            PairEnergy { metrics, pairs, domain, potential, max_move, volume: Vec::new(), weight: PairWeight::Volume };
+        let mut e = PairEnergy {
+            metrics,
+            pairs,
+            domain,
+            potential,
+            max_move,
+            volume: Vec::new(),
+            weight: PairWeight::Volume,
+            walls: Walls::Free,
+            reach: Vec::new(),
+            max_reach: [0.0; D],
+        };
         e.set_volume_weights();
         Ok(e)
     }
@@ -150,6 +194,112 @@ where
         self.weight
     }
 
+    /// The energy with the wall rule `walls` ([`Walls::Free`] by default; without a domain, or
+    /// in a fully periodic one, there are no walls and the rule changes nothing).
+    pub fn with_walls(mut self, walls: Walls) -> Self {
+        self.walls = walls;
+        self.reach = Vec::new();
+        self.max_reach = [0.0; D];
+        if walls == Walls::Mirror {
+            let c = self.potential.cutoff();
+            self.reach = self
+                .metrics
+                .iter()
+                .map(|m| {
+                    let hw = m.half_widths();
+                    std::array::from_fn(|k| c * hw[k])
+                })
+                .collect();
+            for r in &self.reach {
+                for k in 0..D {
+                    self.max_reach[k] = self.max_reach[k].max(r[k]);
+                }
+            }
+        }
+        self
+    }
+
+    /// The wall rule in use.
+    pub fn walls(&self) -> Walls {
+        self.walls
+    }
+
+    /// Calls `f(reflected, wall)` for every mirror image of the walls within `p`'s reach at `xp`
+    /// (see the [module docs](self)): `reflected[k]` says whether axis `k` is reflected, across
+    /// the plane `x_k = wall[k]`. Up to `3^D − 1` images (a wall, an edge, a corner; both walls of
+    /// an axis in a box thinner than the reach, never combined with each other).
+    #[inline]
+    fn for_each_wall_image(&self, p: usize, xp: &[Real], f: impl FnMut(&[bool; D], &[Real; D])) {
+        if self.walls == Walls::Mirror {
+            self.images_within(xp, &self.reach[p], f);
+        }
+    }
+
+    /// Whether a particle at `xp` can take part in any mirror term: within the largest reach of
+    /// a wall (a neighbour's image term needs `p` within the neighbour's reach).
+    #[inline]
+    fn near_a_wall(&self, xp: &[Real]) -> bool {
+        let mut any = false;
+        self.images_within(xp, &self.max_reach, |_, _| any = true);
+        any
+    }
+
+    fn images_within(&self, xp: &[Real], reach: &[Real; D], mut f: impl FnMut(&[bool; D], &[Real; D])) {
+        let Some(b) = self.domain else { return };
+        let (lo, hi, per) = (b.lo(), b.hi(), b.periodic());
+        // Per axis: bit 1 the low wall, bit 2 the high wall, set if within reach.
+        let mut near = [0u8; D];
+        let mut any = false;
+        for k in 0..D {
+            if !per[k] {
+                let reach = reach[k];
+                if xp[k] - lo[k] < reach {
+                    near[k] |= 1;
+                }
+                if hi[k] - xp[k] < reach {
+                    near[k] |= 2;
+                }
+                any |= near[k] != 0;
+            }
+        }
+        if !any {
+            return;
+        }
+        let combos = 3usize.pow(D as u32);
+        for code in 1..combos {
+            let mut reflected = [false; D];
+            let mut wall = [0.0; D];
+            let mut ok = true;
+            let mut rest = code;
+            for k in 0..D {
+                let choice = rest % 3;
+                rest /= 3;
+                match choice {
+                    1 if near[k] & 1 != 0 => {
+                        reflected[k] = true;
+                        wall[k] = lo[k];
+                    }
+                    2 if near[k] & 2 != 0 => {
+                        reflected[k] = true;
+                        wall[k] = hi[k];
+                    }
+                    0 => {}
+                    _ => ok = false,
+                }
+            }
+            if ok {
+                f(&reflected, &wall);
+            }
+        }
+    }
+
+    /// `x_p − x̃_q`, `x̃_q` the image of `xq` under `(reflected, wall)`.
+    #[inline]
+    fn mirror_displacement(&self, xp: &[Real], xq: &[Real], reflected: &[bool; D], wall: &[Real; D]) -> Vector<D> {
+        let img: [Real; D] = std::array::from_fn(|k| if reflected[k] { 2.0 * wall[k] - xq[k] } else { xq[k] });
+        self.displacement(xp, &img)
+    }
+
     /// The energy per pair in the reference space, `(1/P) Σ_p Σ_q V(|D_p⁻¹(x_p − x_q)|)` over
     /// the `P` ordered pairs of the list (unweighted: every pair counts alike, whatever its
     /// particles' size), at the flat positions `x`. The weighted energy is dominated by the
@@ -162,15 +312,24 @@ where
             .map(|p| {
                 let xp = &x[p * D..(p + 1) * D];
                 let mut e = 0.0;
+                let value = |r: &Vector<D>| {
+                    let s = self.metrics[p].to_reference(r).norm();
+                    if s < self.potential.cutoff() { self.potential.eval(s).0 } else { 0.0 }
+                };
                 for &q in self.pairs.row(p) {
                     let q = q as usize;
-                    let r = self.displacement(xp, &x[q * D..(q + 1) * D]);
-                    let s = self.metrics[p].to_reference(&r).norm();
-                    if s < self.potential.cutoff() {
-                        e += self.potential.eval(s).0;
-                    }
+                    e += value(&self.displacement(xp, &x[q * D..(q + 1) * D]));
                 }
-                (e, self.pairs.row(p).len())
+                let mut n = self.pairs.row(p).len();
+                self.for_each_wall_image(p, xp, |refl, wall| {
+                    e += value(&self.mirror_displacement(xp, xp, refl, wall));
+                    for &q in self.pairs.row(p) {
+                        let q = q as usize;
+                        e += value(&self.mirror_displacement(xp, &x[q * D..(q + 1) * D], refl, wall));
+                    }
+                    n += 1 + self.pairs.row(p).len();
+                });
+                (e, n)
             })
             .collect();
         let (e, n) = parts.iter().fold((0.0, 0usize), |a, b| (a.0 + b.0, a.1 + b.1));
@@ -251,6 +410,36 @@ where
                         let (_, dv_q) = this.pair(q, &(-r));
                         e += v;
                         acc += dv - dv_q;
+                    }
+                    if this.walls == Walls::Mirror && this.near_a_wall(xp) {
+                        // p's own terms with the images of itself and its neighbours.
+                        this.for_each_wall_image(p, xp, |refl, wall| {
+                            let (v, dv) = this.pair(p, &this.mirror_displacement(xp, xp, refl, wall));
+                            e += v;
+                            for k in 0..D {
+                                if refl[k] {
+                                    acc[k] += 2.0 * dv[k];
+                                }
+                            }
+                            for &q in this.pairs.row(p) {
+                                let q = q as usize;
+                                let (v, dv) =
+                                    this.pair(p, &this.mirror_displacement(xp, &x[q * D..(q + 1) * D], refl, wall));
+                                e += v;
+                                acc += dv;
+                            }
+                        });
+                        // The neighbours' terms in which p is the mirrored particle: −R ∂V_q/∂r.
+                        for &q in this.pairs.row(p) {
+                            let q = q as usize;
+                            let xq = &x[q * D..(q + 1) * D];
+                            this.for_each_wall_image(q, xq, |refl, wall| {
+                                let (_, dv) = this.pair(q, &this.mirror_displacement(xq, xp, refl, wall));
+                                for k in 0..D {
+                                    acc[k] -= if refl[k] { -dv[k] } else { dv[k] };
+                                }
+                            });
+                        }
                     }
                     gp.copy_from_slice(acc.as_slice());
                 }

@@ -5,7 +5,7 @@
 
 use aniso_particles::neighbors::PeriodicBox;
 use aniso_particles::optim::Objective;
-use aniso_particles::organize::{Morse, PairEnergy, PairWeight};
+use aniso_particles::organize::{Morse, PairEnergy, PairWeight, Walls};
 use aniso_particles::prelude::*;
 use nalgebra::Const;
 use rand::Rng;
@@ -15,7 +15,7 @@ where
     Const<D>: SpaceDim<D>,
 {
     for w in [PairWeight::Volume, PairWeight::Directional] {
-        check_weight(set, domain, w, &format!("{label}, {w:?}"));
+        check_weight(set, domain, w, Walls::Free, &format!("{label}, {w:?}"));
     }
 }
 
@@ -23,6 +23,7 @@ fn check_weight<const D: usize, M: LocalMetric<D>>(
     set: &ParticleSet<D, M>,
     domain: Option<&PeriodicBox<D>>,
     weight: PairWeight,
+    walls: Walls,
     label: &str,
 ) where
     Const<D>: SpaceDim<D>,
@@ -30,8 +31,9 @@ fn check_weight<const D: usize, M: LocalMetric<D>>(
     let morse = Morse::new(2.0).unwrap();
     let pairs = NeighborList::gather(set, 2.0 * 1.3, domain).unwrap().symmetrized().unwrap();
     assert!(pairs.is_symmetric() && pairs.nnz() > 4 * set.len(), "{label}: {} pairs", pairs.nnz());
-    let mut e = PairEnergy::new(set.metrics(), &pairs, domain, morse, 0.3).unwrap().with_weight(weight);
-    assert_eq!(e.weight(), weight);
+    let mut e =
+        PairEnergy::new(set.metrics(), &pairs, domain, morse, 0.3).unwrap().with_weight(weight).with_walls(walls);
+    assert_eq!((e.weight(), e.walls()), (weight, walls));
     let x: Vec<f64> = set.positions().iter().flat_map(|p| p.iter().copied()).collect();
     let mut g = vec![0.0; x.len()];
     let w = e.value_and_gradient(&x, &mut g);
@@ -89,6 +91,80 @@ fn gradient_matches_finite_differences_3d() {
     check(&ParticleSet::new(pts.clone(), iso).unwrap(), None, "3D iso");
     let t = sample::random_tensors::<3>(200, 0.13, 5.0, 4).unwrap();
     check(&ParticleSet::new(pts, t).unwrap(), None, "3D aniso");
+}
+
+/// The mirror-wall energy's gradient is exact too: random particles in a box (many within reach of
+/// a wall, some of an edge or a corner), 2D and 3D, isotropic and anisotropic, walls on every axis
+/// and on one.
+#[test]
+fn mirror_wall_gradient_matches_finite_differences() {
+    let pts = random_points::<2>(150, 41);
+    let iso: Vec<Iso> = (0..150).map(|i| Iso::new(0.05 + 0.03 * ((i * 7 % 11) as f64 / 11.0)).unwrap()).collect();
+    let t = sample::random_tensors::<2>(150, 0.06, 6.0, 42).unwrap();
+    let walls = PeriodicBox::new([0.0; 2], [1.0; 2], [false; 2]).unwrap();
+    let strip = PeriodicBox::new([0.0; 2], [1.0; 2], [true, false]).unwrap();
+    for w in [PairWeight::Volume, PairWeight::Directional] {
+        let iso_set = ParticleSet::new(pts.clone(), iso.clone()).unwrap();
+        check_weight(&iso_set, Some(&walls), w, Walls::Mirror, &format!("2D iso box, {w:?}"));
+        let aniso = ParticleSet::new(pts.clone(), t.clone()).unwrap();
+        check_weight(&aniso, Some(&walls), w, Walls::Mirror, &format!("2D aniso box, {w:?}"));
+        check_weight(&aniso, Some(&strip), w, Walls::Mirror, &format!("2D aniso strip, {w:?}"));
+    }
+    let pts = random_points::<3>(200, 43);
+    let t = sample::random_tensors::<3>(200, 0.13, 5.0, 44).unwrap();
+    let walls = PeriodicBox::new([0.0; 3], [1.0; 3], [false; 3]).unwrap();
+    let set = ParticleSet::new(pts, t).unwrap();
+    check_weight(&set, Some(&walls), PairWeight::Volume, Walls::Mirror, "3D aniso box");
+}
+
+/// With mirror walls a cell-centred lattice in a box is the infinite lattice seen from inside:
+/// every particle, at a wall, an edge or a corner as much as in the middle, has zero gradient (to
+/// rounding) and the energy per particle of the periodic lattice. With free walls the wall layer
+/// is out of equilibrium (a force normal to the wall).
+#[test]
+fn mirror_walls_make_a_boxed_lattice_the_periodic_one() {
+    fn run<const D: usize>(n: usize)
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let h = 1.0 / n as f64;
+        let pts: Vec<[f64; D]> = (0..n.pow(D as u32))
+            .map(|i| std::array::from_fn(|k| ((i / n.pow(k as u32)) % n) as f64 * h + 0.5 * h))
+            .collect();
+        // The potential's minimum at the lattice spacing, a little compressed so the lattice is
+        // under pressure (as a set is while insertion fills it).
+        let metrics = vec![Iso::new(1.1 * h).unwrap(); pts.len()];
+        let set = ParticleSet::new(pts.clone(), metrics.clone()).unwrap();
+        let x: Vec<f64> = pts.iter().flat_map(|p| p.iter().copied()).collect();
+        let eval = |b: &PeriodicBox<D>, walls: Walls| {
+            let periodic = b.periodic()[0].then_some(b);
+            let list = NeighborList::gather(&set, 2.0 * 1.1 * 1.3, periodic).unwrap().symmetrized().unwrap();
+            let mut e =
+                PairEnergy::new(&metrics, &list, Some(b), Morse::new(2.0).unwrap(), 0.3).unwrap().with_walls(walls);
+            let mut g = vec![0.0; x.len()];
+            let v = e.value_and_gradient(&x, &mut g);
+            (v, g)
+        };
+        let boxed = PeriodicBox::new([0.0; D], [1.0; D], [false; D]).unwrap();
+        let torus = PeriodicBox::fully_periodic([0.0; D], [1.0; D]).unwrap();
+        let (vp, gp) = eval(&torus, Walls::Free);
+        let (vm, gm) = eval(&boxed, Walls::Mirror);
+        let (_, gf) = eval(&boxed, Walls::Free);
+        let scale = vp.abs() / pts.len() as f64 / h;
+        let gmax = gm.iter().fold(0.0f64, |a, b| a.max(b.abs()));
+        assert!(gp.iter().all(|g| g.abs() <= 1e-10 * scale), "{D}D: the periodic lattice is not in equilibrium");
+        assert!(gmax <= 1e-10 * scale, "{D}D mirror: largest gradient component {gmax:e} (scale {scale:e})");
+        assert!((vm - vp).abs() <= 1e-10 * vp.abs(), "{D}D mirror: energy {vm} against the periodic lattice's {vp}");
+        // Free walls: the layer at x_0 = h/2 feels a force normal to the wall.
+        let layer: Vec<usize> =
+            (0..pts.len()).filter(|&p| pts[p][0] < h && (1..D).all(|k| pts[p][k] > 0.3 && pts[p][k] < 0.7)).collect();
+        assert!(!layer.is_empty());
+        for &p in &layer {
+            assert!(gf[p * D].abs() > 1e-3 * scale, "{D}D free: wall particle {p} has gradient {} along x", gf[p * D]);
+        }
+    }
+    run::<2>(20);
+    run::<3>(10);
 }
 
 /// The two weights give the same energy and gradient on isotropic particles (both `h_p²`), and
