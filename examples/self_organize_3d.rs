@@ -1,49 +1,64 @@
 //! Self-organization in 3D (the paper's Fig. 8): `u = exp(−50 ((x − 0.5)² + (y − 0.5)²))` in
-//! `[0, 1]³`, isotropic against anisotropic (gradient-aligned, cap 5), from a 25³ lattice,
-//! `Dmin = 0.001`, `r* = 2`, order 2, L-BFGS, up to about 40 000 particles. Prints N, max and RMS
-//! gradient error and time; writes a CSV and an error-against-N plot.
+//! `[0, 1]³`, isotropic against anisotropic (gradient-aligned, cap 5), the field given on a 25³
+//! lattice, `Dmin = 0.001`, `r* = 2`, order 2, L-BFGS, Dmax 0.35 … 0.12 (up to about 90 000
+//! particles). The new set starts from a fill in the target metric (METHOD §10; `--lattice`: from
+//! the coarsened lattice, the paper's start). Prints N, max and RMS gradient error, time, how the
+//! run stopped, its outer iterations and the particles left short of neighbours; writes a CSV and
+//! an error-against-N plot.
 //!
 //! ```text
-//! cargo run --release --example self_organize_3d [-- --quick] [--out DIR]
+//! cargo run --release --example self_organize_3d [-- --quick] [--lattice] [--out DIR]
 //! ```
 
 mod support;
 
 use aniso_particles::io::plot::{Series, loglog};
 use aniso_particles::optim::{Backtracking, Lbfgs};
-use paper::experiments::{MonitorKind, column, count_at_error, lattice_start, organize_field};
+use aniso_particles::organize::{FillOptions, StartRule};
+use paper::experiments::{MonitorKind, OrganizedRun, column, count_at_error, lattice_start, organize_field_from};
 
 fn main() {
     let quick = support::flag("quick");
     let dir = support::out_dir("self_organize_3d");
     let start = lattice_start::<3>(25, |x| column(x).0).expect("start");
-    let dmaxes: &[f64] = if quick { &[0.35] } else { &[0.35, 0.25, 0.18] };
-    println!("start: {} particles; N* = 25, N_abs = 12", start.len());
+    let dmaxes: &[f64] = if quick { &[0.35] } else { &[0.35, 0.25, 0.18, 0.12] };
+    let (rule, start_name) = if support::flag("lattice") {
+        (StartRule::Coarsened, "the coarsened lattice")
+    } else {
+        (StartRule::Fill(FillOptions::default()), "a fill in the target metric")
+    };
+    println!("field on {} lattice points; N* = 25, N_abs = 7; new sets start from {start_name}", start.len());
     println!(
-        "\n{:>6} | {:>7} {:>9} {:>9} {:>8} {:>10} | {:>7} {:>9} {:>9} {:>8} {:>10} | {:>8}",
+        "\n{:>6} | {:>7} {:>9} {:>9} {:>8} {:>16} | {:>7} {:>9} {:>9} {:>8} {:>16} | {:>8}",
         "Dmax",
         "iso N",
         "max err",
         "rms err",
         "time s",
-        "stop",
+        "stop (outer)",
         "aniso N",
         "max err",
         "rms err",
         "time s",
-        "stop",
+        "stop (outer)",
         "N@err"
     );
-    let mut csv = String::from("dmax,method,n,max_error,rms_error,seconds,termination\n");
+    let stop = |r: &OrganizedRun<3>| {
+        let short = if r.short > 0 { format!(", {} short", r.short) } else { String::new() };
+        format!("{:?} ({}{short})", r.termination, r.outer)
+    };
+    let t0 = std::time::Instant::now();
+    let mut csv = String::from("dmax,method,n,max_error,rms_error,seconds,termination,outer,short\n");
     let (mut iso_pts, mut s_iso, mut s_aniso) = (Vec::new(), Vec::new(), Vec::new());
     let mut rows = Vec::new();
     for &d in dmaxes {
-        let i = organize_field(&start, column, d, MonitorKind::Iso, Lbfgs::new(Backtracking::default()), 5)
+        let i = organize_field_from(rule, &start, column, d, MonitorKind::Iso, Lbfgs::new(Backtracking::default()), 5)
             .unwrap_or_else(|e| {
                 eprintln!("iso Dmax {d}: {e}");
                 std::process::exit(2)
             });
-        let a = organize_field(&start, column, d, MonitorKind::Aniso(5.0), Lbfgs::new(Backtracking::default()), 5)
+        let aniso = MonitorKind::Aniso(5.0);
+        let a = organize_field_from(rule, &start, column, d, aniso, Lbfgs::new(Backtracking::default()), 5)
             .unwrap_or_else(|e| {
                 eprintln!("aniso Dmax {d}: {e}");
                 std::process::exit(2)
@@ -53,27 +68,31 @@ fn main() {
         s_iso.push((i.n as f64, i.max_error));
         s_aniso.push((a.n as f64, a.max_error));
         for (m, r) in [("iso", &i), ("aniso", &a)] {
-            csv += &format!("{d},{m},{},{},{},{},{:?}\n", r.n, r.max_error, r.rms_error, r.seconds, r.termination);
+            csv += &format!(
+                "{d},{m},{},{},{},{},{:?},{},{}\n",
+                r.n, r.max_error, r.rms_error, r.seconds, r.termination, r.outer, r.short
+            );
         }
         rows.push((d, i, a));
     }
     for (d, i, a) in &rows {
         let ratio = count_at_error(&iso_pts, a.max_error).map_or("-".to_string(), |n| format!("{:.2}", n / a.n as f64));
         println!(
-            "{d:>6} | {:>7} {:>9.3e} {:>9.3e} {:>8.2} {:>10} | {:>7} {:>9.3e} {:>9.3e} {:>8.2} {:>10} | {:>8}",
+            "{d:>6} | {:>7} {:>9.3e} {:>9.3e} {:>8.2} {:>16} | {:>7} {:>9.3e} {:>9.3e} {:>8.2} {:>16} | {:>8}",
             i.n,
             i.max_error,
             i.rms_error,
             i.seconds,
-            format!("{:?}", i.termination),
+            stop(i),
             a.n,
             a.max_error,
             a.rms_error,
             a.seconds,
-            format!("{:?}", a.termination),
+            stop(a),
             ratio
         );
     }
+    println!("whole sweep: {:.1} s", t0.elapsed().as_secs_f64());
     let path = dir.join("self_organize_3d.csv");
     std::fs::write(&path, csv).unwrap_or_else(|e| eprintln!("cannot write {}: {e}", path.display()));
     println!(

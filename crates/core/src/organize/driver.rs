@@ -39,7 +39,7 @@ use std::time::Instant;
 use nalgebra::Const;
 
 use super::adapt::{insertion_candidates, needed_neighbors, removal_mask};
-use super::potential::{Morse, PairEnergy, PairWeight};
+use super::potential::{Morse, PairEnergy, PairWeight, Walls};
 use super::target::TargetMetric;
 use crate::dcpse::{DcPse, Operator, SupportFallback};
 use crate::error::{Error, Result, check_len};
@@ -57,8 +57,17 @@ use crate::space::{Matrix, Real, SpaceDim};
 pub struct OrganizeOptions<const D: usize> {
     /// The box: walls, or periodic along chosen axes.
     pub domain: PeriodicBox<D>,
-    /// Neighbourhood radius in units of the target spacing, `r*` (also the potential's cut-off).
+    /// Neighbourhood radius in units of the target spacing, `r*`.
     pub r_star: Real,
+    /// The pair potential's cut-off `s_c` in units of the target spacing (`1 < s_c ≤ r*`): `r*`
+    /// in 2D (METHOD §6.1), 1.75 in 3D, where the potential's close-packed lattice has unit
+    /// spacing. With `s_c = 2` the attractive tail reaches the third shell of an FCC lattice and
+    /// its equilibrium spacing is 0.85 (0.97 for the hexagonal lattice in 2D), far denser than
+    /// `N* = 25` asks: a set at the fill's spacing is under tension and condenses, voids open at
+    /// random and insertion refills them for a hundred outer iterations (measured on the 3D
+    /// column, isotropic: 130 outer iterations at Dmax 0.35, 150 at 0.25 from a fill 5 % denser;
+    /// see the README, *Stopping*).
+    pub potential_cutoff: Real,
     /// Neighbours every interior particle needs, `N*`.
     pub n_star: usize,
     /// Neighbours every particle needs, even in a corner, `N_abs` (at walls the need is
@@ -105,6 +114,14 @@ pub struct OrganizeOptions<const D: usize> {
     /// How the pair energy weights a pair ([`PairWeight`]; `Volume` by default, the paper's
     /// `Directional` weight makes anisotropic runs cycle, see [`potential`](super::potential)).
     pub pair_weight: PairWeight,
+    /// How the pair energy treats the box's walls ([`Walls`]; `Free` by default, the paper's).
+    /// Measured with `Mirror` (before the closed-form wall need of [`adapt`](super::adapt)) on
+    /// the 2D ridge sweep from the fill: max errors 5–15 % lower (particles keep off the walls),
+    /// but 2 of 18 runs ended one particle short and the outer iterations rose (up to 48 from 36);
+    /// on the 3D column it did not stop the trickle of insertions (isotropic, Dmax 0.18: 150
+    /// outer iterations with mirror walls, 17 with free walls and the fill's 3D spacing). An
+    /// option, not the default.
+    pub walls: Walls,
 }
 
 /// Where the new set of a self-organization starts (METHOD §6.5, §10).
@@ -122,20 +139,23 @@ pub enum StartRule {
 impl<const D: usize> OrganizeOptions<D> {
     /// METHOD §6.5's defaults in `domain`: `r* = 2`, `N* = 15` (2D) or 25 (3D), order 2, 150
     /// outer iterations of 5 steps, at least 60 steps; and, changed from METHOD's 8 or 12,
-    /// `N_abs = 6` (2D) or 10 (3D), one more than the basis size of an order-2 gradient: a corner
-    /// holds a quarter (an eighth) of an interior neighbourhood, about 4 of 15 (3 of 25) at the
-    /// potential's spacing, so 8 (12) asks for twice the interior density there, which the
-    /// potential undoes after every insertion (measured on the 2D ridge: the four corner particles
-    /// short at 6–7 of 8 in every run from Dmax 0.045 down, insertions into the corners in every
-    /// iteration, no run converged). The operators' supports do not depend on it (the organizer's
-    /// stencils widen, `derive` chooses supports by count). The pair energy is weighted by
-    /// [`PairWeight::Volume`].
+    /// `N_abs = 6` (2D) or 7 (3D): a 2D corner holds a quarter of an interior neighbourhood,
+    /// about 4 of 15, so 8 asks for twice the interior density there, which the potential undoes
+    /// after every insertion (measured on the 2D ridge: the four corner particles short at 6–7 of
+    /// 8 in every run from Dmax 0.045 down, insertions into the corners in every iteration, no run
+    /// converged); a 3D edge holds a quarter of 25, 7, and 10 (the basis size of an order-2
+    /// gradient, plus one) kept insertion feeding the twelve edges (on the 3D column, isotropic,
+    /// Dmax 0.35: 33 outer iterations with 10, 19 with 7). The operators' supports do not depend
+    /// on it (the organizer's stencils widen, `derive` chooses supports by count). The pair
+    /// potential is cut off at `r*` in 2D and 1.75 in 3D ([`potential_cutoff`](Self::potential_cutoff)),
+    /// the pair energy weighted by [`PairWeight::Volume`], walls free ([`Walls::Free`]).
     pub fn new(domain: PeriodicBox<D>) -> Self {
         OrganizeOptions {
             domain,
             r_star: 2.0,
+            potential_cutoff: if D == 2 { 2.0 } else { 1.75 },
             n_star: if D == 2 { 15 } else { 25 },
-            n_abs: if D == 2 { 6 } else { 10 },
+            n_abs: if D == 2 { 6 } else { 7 },
             order: 2,
             interpolation_order: 2,
             max_outer: 150,
@@ -149,6 +169,7 @@ impl<const D: usize> OrganizeOptions<D> {
             max_move: 0.3,
             start: StartRule::Coarsened,
             pair_weight: PairWeight::Volume,
+            walls: Walls::Free,
         }
     }
 }
@@ -290,12 +311,12 @@ where
             return Err(Error::param("dmin", format!("need 0 < dmin <= dmax, got dmin = {dmin}, dmax = {dmax}")));
         }
         let m = Operator::<D>::dx().basis(o.order, true)?.len();
-        if o.n_star < m + 2 || o.n_abs < m {
+        if o.n_star < m + 2 || o.n_abs == 0 || o.n_abs > o.n_star {
             return Err(Error::param(
                 "n_star",
                 format!(
-                    "N* = {} and N_abs = {} must be at least the basis size {m} (+2 for N*) of order-{} gradients",
-                    o.n_star, o.n_abs, o.order
+                    "N* = {} must be at least the basis size {m} of order-{} gradients + 2, and N_abs = {} between 1 and N*",
+                    o.n_star, o.order, o.n_abs
                 ),
             ));
         }
@@ -307,6 +328,12 @@ where
         }
         if !(o.r_star > 1.0) || !(o.skin >= 0.0) || !(o.max_move > 0.0) || o.steps_per_outer == 0 {
             return Err(Error::param("options", "need r* > 1, skin ≥ 0, max_move > 0, steps_per_outer ≥ 1"));
+        }
+        if !(o.potential_cutoff > 1.0 && o.potential_cutoff <= o.r_star) {
+            return Err(Error::param(
+                "potential_cutoff",
+                format!("need 1 < s_c ≤ r* = {}, got {}", o.r_star, o.potential_cutoff),
+            ));
         }
         if start.is_empty() {
             return Err(Error::param("particles", "the start set is empty"));
@@ -435,7 +462,7 @@ where
             StartRule::Fill(f) => super::fill::metric_fill(domain, &target, &f, max_particles)?,
         };
         timings.adapt += t.elapsed().as_secs_f64();
-        let morse = Morse::new(o.r_star)?;
+        let morse = Morse::new(o.potential_cutoff)?;
         let mut history: Vec<OuterInfo> = Vec::new();
         let mut steps = 0;
         let mut last_energy: Option<Real> = None;
@@ -506,7 +533,9 @@ where
                 self.minimizer.reset();
                 last_n = pos.len();
             }
-            let mut energy = PairEnergy::new(&met, &pairs, Some(domain), morse, o.max_move)?.with_weight(o.pair_weight);
+            let mut energy = PairEnergy::new(&met, &pairs, Some(domain), morse, o.max_move)?
+                .with_weight(o.pair_weight)
+                .with_walls(o.walls);
             let mut x = flat(&pos);
             let opts =
                 MinimizeOptions { max_iterations: o.steps_per_outer, gradient_tolerance: 1e-12, value_tolerance: 0.0 };

@@ -3,15 +3,16 @@
 //!
 //! An advancing front after Slak & Kosec's variable-density node generation, with distances
 //! measured in the metric: a particle `p` taken from the front (first in, first out) proposes
-//! candidates `x_p + T_p u_i` on the unit sphere of its own metric (`n` directions, evenly spaced
+//! candidates `x_p + σ T_p u_i` on the sphere of radius `σ` (the spacing: 1 in 2D, 0.95 in 3D,
+//! see [`FillOptions::spacing`]) of its own metric (`n` directions, evenly spaced
 //! with a seeded random phase in 2D, a Fibonacci sphere under a seeded random rotation in 3D); a
 //! candidate `c` inside the box is accepted when every accepted `q` has
-//! `min(|T(c)⁻¹(c − x_q)|, |T_q⁻¹(c − x_q)|) ≥ ζ` (both metrics), and joins the front. The target
+//! `min(|T(c)⁻¹(c − x_q)|, |T_q⁻¹(c − x_q)|) ≥ ζσ` (both metrics), and joins the front. The target
 //! `T(x)` at a candidate is the organizer's own target metric ([`TargetMetric`]: the old
 //! particles' metrics averaged in their own windows), so that the fill and the outer iterations
 //! aim at the same density. Accepted particles
 //! sit in a kd-tree rebuilt every [`REBUILD`] insertions plus a list of the most recent ones; the
-//! neighbours tested are those within `ζ · 2 · extent(c)` (the targets of a monitor vary
+//! neighbours tested are those within `ζσ · 2 · extent(c)` (the targets of a monitor vary
 //! smoothly: a neighbour's ellipse is assumed at most twice as far-reaching as the candidate's).
 //! Deterministic for a seed, whatever the thread count (the front is sequential).
 
@@ -29,8 +30,15 @@ pub const REBUILD: usize = 512;
 /// Parameters of [`metric_fill`].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct FillOptions {
-    /// The acceptance distance `ζ` in the metric (candidates sit at distance 1 from their parent).
+    /// The acceptance distance `ζ`, as a fraction of the spacing.
     pub zeta: Real,
+    /// The distance in the metric at which a front particle proposes candidates (`None`: 1 in
+    /// 2D, 0.95 in 3D). Measured on the 3D column (isotropic and gradient-aligned, Dmax 0.35,
+    /// 0.25, 0.18): from a fill at spacing 1 the isotropic runs took 33, 67 and 150 outer
+    /// iterations, insertion refilling the walls and edges in every one; at 0.95 all six ended
+    /// `Converged` in at most 17. (At spacing 1 the fill's density is 0.81 of the potential's
+    /// hexagonal equilibrium lattice in 2D, and 0.77 of its FCC lattice in 3D; at 0.95, 0.90.)
+    pub spacing: Option<Real>,
     /// Candidates per front particle (`None`: 12 in 2D, 40 in 3D).
     pub candidates: Option<usize>,
     /// Seed of the directions.
@@ -39,7 +47,7 @@ pub struct FillOptions {
 
 impl Default for FillOptions {
     fn default() -> Self {
-        FillOptions { zeta: 0.85, candidates: None, seed: 1 }
+        FillOptions { zeta: 0.85, spacing: None, candidates: None, seed: 1 }
     }
 }
 
@@ -110,7 +118,11 @@ where
     let mut met: Vec<M> = vec![target.at(&seed_pos)?];
     let mut tree = KdTree::build(&pos)?;
     let mut indexed = pos.len();
-    let zeta2 = options.zeta * options.zeta;
+    let spacing = options.spacing.unwrap_or(if D == 2 { 1.0 } else { 0.95 });
+    if !(spacing > 0.0 && spacing.is_finite()) {
+        return Err(Error::param("spacing", format!("must be positive, got {spacing}")));
+    }
+    let zeta2 = (options.zeta * spacing).powi(2);
     let inside = |x: &mut [Real; D]| -> bool {
         for k in 0..D {
             if periodic_axes[k] {
@@ -128,13 +140,13 @@ where
         front += 1;
         let (xp, tp) = (pos[p], met[p].smoothing_tensor());
         for u in directions::<D>(n_dir, &mut rng) {
-            let step = tp * u;
+            let step = tp * u * spacing;
             let mut c: [Real; D] = std::array::from_fn(|k| xp[k] + step[k]);
             if !inside(&mut c) {
                 continue;
             }
             let mc = target.at(&c)?;
-            let reach = 2.0 * options.zeta * mc.extent();
+            let reach = 2.0 * options.zeta * spacing * mc.extent();
             // Neighbours within reach: the indexed ones (with periodic images of c near faces)
             // and the recent ones.
             near.clear();

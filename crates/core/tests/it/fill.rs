@@ -87,6 +87,13 @@ fn fill_refuses_bad_parameters_and_honours_the_bound() {
     assert!(fill(&domain, &[[0.5, 0.5]], &met, &bad, 100_000).is_err());
     let few = FillOptions { candidates: Some(2), ..FillOptions::default() };
     assert!(fill(&domain, &[[0.5, 0.5]], &met, &few, 100_000).is_err());
+    for spacing in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+        let bad = FillOptions { spacing: Some(spacing), ..FillOptions::default() };
+        assert!(
+            matches!(fill(&domain, &[[0.5, 0.5]], &met, &bad, 100_000), Err(Error::InvalidParameter { name, .. }) if name == "spacing"),
+            "spacing {spacing}"
+        );
+    }
     assert!(matches!(
         fill(&domain, &[[0.5, 0.5]], &met, &FillOptions::default(), 500),
         Err(Error::TooManyParticles { .. })

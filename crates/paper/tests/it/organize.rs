@@ -15,7 +15,8 @@ use aniso_particles::organize::{
 };
 use aniso_particles::prelude::*;
 use paper::experiments::{
-    MonitorKind, RidgeRun, count_at_error, organize_field_from, organize_ridge, ridge, ridge_start,
+    MonitorKind, RidgeRun, column, count_at_error, lattice_start, organize_field_from, organize_ridge, ridge,
+    ridge_start,
 };
 
 fn lbfgs() -> Lbfgs<Backtracking> {
@@ -92,6 +93,25 @@ fn runs_from_the_fill_converge() {
         assert!(r.outer <= 40, "{label}: {} outer iterations", r.outer);
         assert_eq!(r.churn.last(), Some(&0), "{label}");
         check_properties(&r, 0.0, &label);
+    }
+}
+
+/// The same in 3D, on Fig. 8's column at Dmax 0.35 (a 16³ lattice carrying the field): isotropic
+/// and gradient-aligned runs from the fill end `Converged` with nothing inserted or removed in the
+/// last iteration and no particle short (measured: 12 and 10 outer iterations from a 25³
+/// lattice; before the 3D potential cut-off, fill spacing and wall need, the isotropic run took
+/// 124 and insertion fed the walls in every one of them).
+#[test]
+fn column_runs_from_the_fill_converge_in_3d() {
+    let start = lattice_start::<3>(16, |x| column(x).0).unwrap();
+    for monitor in [MonitorKind::Iso, MonitorKind::Aniso(5.0)] {
+        let rule = StartRule::Fill(FillOptions::default());
+        let r = organize_field_from(rule, &start, column, 0.35, monitor, lbfgs(), 5).unwrap();
+        let label = format!("{monitor:?}");
+        assert_eq!(r.termination, OrganizeTermination::Converged, "{label}: churn {:?}", r.churn);
+        assert!(r.outer <= 30, "{label}: {} outer iterations", r.outer);
+        assert_eq!(r.churn.last(), Some(&0), "{label}");
+        assert_eq!(r.short, 0, "{label}");
     }
 }
 
@@ -227,6 +247,16 @@ fn bad_parameters_and_unreachable_targets() {
     opts.n_star = 4;
     let e = SelfOrganizer::new(Isotropic { resolution: res }, lbfgs(), opts).run(&start, "u", &mut ()).unwrap_err();
     assert!(e.to_string().contains("basis size"), "{e}");
+    for cutoff in [1.0, 2.5, f64::NAN] {
+        let mut opts = OrganizeOptions::new(domain);
+        opts.potential_cutoff = cutoff;
+        let e = SelfOrganizer::new(Isotropic { resolution: res }, lbfgs(), opts).run(&start, "u", &mut ()).unwrap_err();
+        assert!(matches!(&e, Error::InvalidParameter { name, .. } if name == "potential_cutoff"), "{cutoff}: {e}");
+    }
+    let mut opts = OrganizeOptions::new(domain);
+    opts.n_abs = 16;
+    let e = SelfOrganizer::new(Isotropic { resolution: res }, lbfgs(), opts).run(&start, "u", &mut ()).unwrap_err();
+    assert!(e.to_string().contains("N_abs = 16"), "{e}");
     let empty = ParticleSet::<2, Iso>::new(vec![], vec![]).unwrap();
     let opts = OrganizeOptions::new(domain);
     assert!(SelfOrganizer::new(Isotropic { resolution: res }, lbfgs(), opts).run(&empty, "u", &mut ()).is_err());
