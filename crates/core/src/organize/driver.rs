@@ -114,13 +114,16 @@ pub struct OrganizeOptions<const D: usize> {
     /// How the pair energy weights a pair ([`PairWeight`]; `Volume` by default, the paper's
     /// `Directional` weight makes anisotropic runs cycle, see [`potential`](super::potential)).
     pub pair_weight: PairWeight,
-    /// How the pair energy treats the box's walls ([`Walls`]; `Free` by default, the paper's).
-    /// Measured with `Mirror` (before the closed-form wall need of [`adapt`](super::adapt)) on
-    /// the 2D ridge sweep from the fill: max errors 5–15 % lower (particles keep off the walls),
-    /// but 2 of 18 runs ended one particle short and the outer iterations rose (up to 48 from 36);
-    /// on the 3D column it did not stop the trickle of insertions (isotropic, Dmax 0.18: 150
-    /// outer iterations with mirror walls, 17 with free walls and the fill's 3D spacing). An
-    /// option, not the default.
+    /// How the pair energy treats the box's walls ([`Walls`]): `Free` (the paper's) in 2D,
+    /// `Mirror` in 3D. With free walls the potential's attractive tail pulls a free surface
+    /// inwards, most at the edges of a 3D box (a quarter of the neighbours, all on one side): on
+    /// the 3D column (isotropic, Dmax 0.12, from the fill) the edge particles drifted inwards,
+    /// 1–13 particles were inserted into the emptied edges in every outer iteration, and the run
+    /// stopped `Cycling` after 12 (converged after 51 when let run); with mirror walls all eight
+    /// runs of the sweep (Dmax 0.35 … 0.12, iso and gradient-aligned) end `Converged` in at most
+    /// 23, max errors 0–20 % lower. On the 2D ridge sweep mirror walls also lower the max errors
+    /// (up to 20 %) but take longer (51.6 s against 42.3 s for the 18 runs, up to 35 outer
+    /// iterations against 28), so 2D keeps the paper's free walls.
     pub walls: Walls,
 }
 
@@ -148,7 +151,8 @@ impl<const D: usize> OrganizeOptions<D> {
     /// Dmax 0.35: 33 outer iterations with 10, 19 with 7). The operators' supports do not depend
     /// on it (the organizer's stencils widen, `derive` chooses supports by count). The pair
     /// potential is cut off at `r*` in 2D and 1.75 in 3D ([`potential_cutoff`](Self::potential_cutoff)),
-    /// the pair energy weighted by [`PairWeight::Volume`], walls free ([`Walls::Free`]).
+    /// the pair energy weighted by [`PairWeight::Volume`], walls free in 2D and mirrored in 3D
+    /// ([`walls`](Self::walls)).
     pub fn new(domain: PeriodicBox<D>) -> Self {
         OrganizeOptions {
             domain,
@@ -169,7 +173,7 @@ impl<const D: usize> OrganizeOptions<D> {
             max_move: 0.3,
             start: StartRule::Coarsened,
             pair_weight: PairWeight::Volume,
-            walls: Walls::Free,
+            walls: if D == 2 { Walls::Free } else { Walls::Mirror },
         }
     }
 }

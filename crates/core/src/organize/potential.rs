@@ -41,7 +41,9 @@
 //! `∂V/∂r` (`(I − R) ∂V/∂r` for its own image), and a term of a neighbour `j` in which `p` is the
 //! mirrored particle gives `−R ∂V_j/∂r`, evaluated locally at `p` from `j`'s position and metric.
 //! The images are those of the list's neighbours: a mirrored particle that is not in `p`'s list
-//! is beyond `p`'s reach but for a tilted ellipse, where the skin covers it.
+//! is beyond `p`'s reach but for a tilted ellipse, where the skin covers it. The organizer uses
+//! `Mirror` in 3D and `Free` in 2D by default (measured in
+//! [`OrganizeOptions::walls`](super::OrganizeOptions::walls)); the energy's own default is `Free`.
 //!
 //! For isotropic tensors both weights are `h_p²` and the energies agree. Every particle evaluates
 //! both `V_pq` and `V_qp` of its pairs (on the symmetrized list), so its gradient is computed

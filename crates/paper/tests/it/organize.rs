@@ -98,9 +98,9 @@ fn runs_from_the_fill_converge() {
 
 /// The same in 3D, on Fig. 8's column at Dmax 0.35 (a 16³ lattice carrying the field): isotropic
 /// and gradient-aligned runs from the fill end `Converged` with nothing inserted or removed in the
-/// last iteration and no particle short (measured: 12 and 10 outer iterations from a 25³
-/// lattice; before the 3D potential cut-off, fill spacing and wall need, the isotropic run took
-/// 124 and insertion fed the walls in every one of them).
+/// last iteration and no particle short (measured with the field on a 25³ lattice: 14 and 16
+/// outer iterations; before the 3D potential cut-off, fill spacing, wall need and mirror walls
+/// the isotropic run took 124 and insertion fed the walls in every one of them).
 #[test]
 fn column_runs_from_the_fill_converge_in_3d() {
     let start = lattice_start::<3>(16, |x| column(x).0).unwrap();
