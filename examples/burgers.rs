@@ -11,8 +11,11 @@
 //! ```text
 //! cargo run --release --example burgers              # the paper's case (about a minute)
 //! cargo run --release --example burgers -- --quick   # coarser reference and particles
-//!                                                    [--out DIR] [--vtk-every K]
+//!                                                    [--lattice] [--out DIR] [--vtk-every K]
 //! ```
+//!
+//! The first self-organization starts from a fill in the target metric (`--lattice`: from the
+//! coarsened 40 × 40 lattice, the paper's start).
 
 mod support;
 
@@ -20,6 +23,7 @@ use std::time::Instant;
 
 use aniso_particles::monitor::Vicinity;
 use aniso_particles::observe::{Event, Observer};
+use aniso_particles::organize::StartRule;
 use paper::burgers::{self, BurgersCase, BurgersOutput, u0};
 use paper::experiments::MonitorKind;
 use paper::spectral::SpectralBurgers;
@@ -69,6 +73,11 @@ fn main() {
         for c in &mut cases {
             c.reference_n = 128;
             c.dmin = 0.02;
+        }
+    }
+    if support::flag("lattice") {
+        for c in &mut cases {
+            c.start = StartRule::Coarsened;
         }
     }
     let case0 = cases[0];
@@ -133,8 +142,10 @@ fn main() {
     // Reorder the pairs above as (corrected iso, corrected aniso), (paper iso, paper aniso).
     let rows: Vec<_> = rows.into_iter().map(|(_, r)| r).collect();
     let csv = dir.join("burgers.csv");
-    let header: Vec<String> =
-        ["aniso", "n", "steps", "max_error", "rms_error", "seconds"].iter().map(|s| s.to_string()).collect();
+    let header: Vec<String> = ["corrected", "aniso", "n", "steps", "max_error", "rms_error", "seconds"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
     let cols: Vec<Vec<f64>> = vec![
         (0..rows.len()).map(|i| (i < 2) as u8 as f64).collect(),
         rows.iter().map(|r| (r.label == "aniso") as u8 as f64).collect(),

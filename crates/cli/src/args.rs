@@ -339,6 +339,11 @@ pub struct BurgersArgs {
     /// The monitors' neighbourhood rule.
     #[arg(long, value_enum, default_value_t = VicinityArg::Corrected)]
     pub vicinity: VicinityArg,
+    /// Where the first self-organization's new set starts: a fill in the target metric (the
+    /// default), or the 40 × 40 lattice carrying u0, coarsened (the paper's). Later ones start from
+    /// the set they re-organize.
+    #[arg(long, value_enum, default_value_t = StartArg::Fill)]
+    pub start: StartArg,
     /// Most particles the run may create (default: 4 × the monitor's demand + 2 × the start).
     #[arg(long, value_name = "N")]
     pub max_particles: Option<usize>,

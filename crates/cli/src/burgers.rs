@@ -3,12 +3,12 @@
 use aniso_particles::evolve::Scheme;
 use aniso_particles::monitor::Vicinity;
 use aniso_particles::observe::Progress;
-use aniso_particles::organize::ParticleLimit;
+use aniso_particles::organize::{FillOptions, ParticleLimit, StartRule};
 use paper::burgers::{self, BurgersCase, BurgersOutput};
 use paper::experiments::MonitorKind;
 use serde::Serialize;
 
-use crate::args::{BurgersArgs, MonitorArg, SchemeArg, VicinityArg};
+use crate::args::{BurgersArgs, MonitorArg, SchemeArg, StartArg, VicinityArg};
 use crate::budget::{Budget, show};
 use crate::organize::BYTES_PER_PARTICLE;
 use crate::output::Outputs;
@@ -88,6 +88,10 @@ pub fn run(a: &BurgersArgs, budget: &Budget) -> Result<(), String> {
     case.reorganize_every = a.reorganize_every;
     case.reference_n = a.reference_n;
     case.seed = a.seed;
+    case.start = match a.start {
+        StartArg::Fill => StartRule::Fill(FillOptions { seed: a.seed, ..FillOptions::default() }),
+        StartArg::Coarsened => StartRule::Coarsened,
+    };
     case.vicinity = match a.vicinity {
         VicinityArg::Corrected => Vicinity::Corrected,
         VicinityArg::Paper => Vicinity::Provisional,

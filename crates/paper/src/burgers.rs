@@ -1,9 +1,10 @@
 //! The paper's 2D Burgers experiment (METHOD §7.4, paper §5.4, Fig. 9), end to end.
 //!
 //! `∂u/∂t + Re v·∇u = Δu`, `v = (u, u)`, `u₀ = cos(2πx) cos(2πy)`, doubly periodic on `[0, 1]²`.
-//! The particles start on a lattice, self-organize to `u₀` (the field is then sampled exactly on
-//! the organized particles), and are moved by the Lagrangian model [`Burgers`] with an explicit
-//! Runge–Kutta scheme, self-organizing every `k` steps. At the end the particle values are scored
+//! `u₀` is given on a lattice; the first self-organization starts from a fill of the box in the
+//! target metric ([`BurgersCase::start`]; the paper coarsens the lattice) and the field is then
+//! sampled exactly on the organized particles; they are moved by the Lagrangian model
+//! [`Burgers`] with an explicit Runge–Kutta scheme, self-organizing every `k` steps. At the end the particle values are scored
 //! against the pseudo-spectral reference ([`SpectralBurgers`]) evaluated exactly at the particle
 //! positions: max and RMS error relative to the largest reference value.
 
@@ -24,7 +25,7 @@ use aniso_particles::monitor::{GradientAligned, HessianMetric, Isotropic, Monito
 use aniso_particles::neighbors::{NeighborList, PeriodicBox};
 use aniso_particles::observe::Observer;
 use aniso_particles::optim::{Backtracking, Lbfgs};
-use aniso_particles::organize::{OrganizeOptions, SelfOrganizer};
+use aniso_particles::organize::{FillOptions, OrganizeOptions, SelfOrganizer, StartRule};
 use aniso_particles::particles::ParticleSet;
 use aniso_particles::space::{Matrix, Real, SpaceDim};
 
@@ -56,8 +57,12 @@ pub struct BurgersCase {
     /// Outer iterations of each self-organization after the first (10: measured on the paper's
     /// case, 40 took 1.5–3× longer for the same or larger errors).
     pub reorganize_outer: usize,
-    /// Lattice points per axis of the start set (40).
+    /// Lattice points per axis of the set that carries `u₀` to the first self-organization (40).
     pub start_n: usize,
+    /// Where the first self-organization's new set starts: a fill in the target metric (the
+    /// default, METHOD §10), or the coarsened lattice (`StartRule::Coarsened`, the paper's).
+    /// Later ones start from the organized set they re-organize.
+    pub start: StartRule,
     /// Reference grid points per axis (256).
     pub reference_n: usize,
     /// The monitors' vicinity rule ([`Vicinity::Corrected`]; the paper's is
@@ -88,6 +93,7 @@ impl BurgersCase {
             reorganize_every: 5,
             reorganize_outer: 10,
             start_n: 40,
+            start: StartRule::Fill(FillOptions::default()),
             reference_n: 256,
             vicinity: Vicinity::Corrected,
             interpolation_order: 4,
@@ -153,12 +159,14 @@ impl BurgersCase {
         opts.seed = self.seed;
         opts.max_particles = self.max_particles;
         opts.interpolation_order = self.interpolation_order;
+        opts.start = self.start;
         opts
     }
 
     /// Later self-organizations start from an organized set: fewer outer iterations.
     fn later_options(&self, first: OrganizeOptions<2>) -> OrganizeOptions<2> {
         let mut later = first;
+        later.start = StartRule::Coarsened;
         later.max_outer = self.reorganize_outer;
         later.min_steps = later.min_steps.min(self.reorganize_outer * later.steps_per_outer / 2);
         later
