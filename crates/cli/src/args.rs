@@ -161,6 +161,15 @@ pub enum PairWeightArg {
     Directional,
 }
 
+/// How the pair energy treats the box's walls.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum WallsArg {
+    /// No wall term (the paper's; the 2D default).
+    Free,
+    /// Mirror images of the particles near a wall (the 3D default).
+    Mirror,
+}
+
 /// A minimizer.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum MinimizerArg {
@@ -256,6 +265,10 @@ pub struct OrganizeArgs {
     /// directional length (|r|/s)², with which anisotropic runs keep inserting and removing.
     #[arg(long, value_enum, default_value_t = PairWeightArg::Volume)]
     pub pair_weight: PairWeightArg,
+    /// How the pair energy treats non-periodic walls (default: free in 2D, mirror in 3D, where
+    /// free walls let the set's edges contract and insertion refill them).
+    #[arg(long, value_enum)]
+    pub walls: Option<WallsArg>,
     /// Output CSV.
     #[arg(long, value_name = "O.csv")]
     pub out: Option<PathBuf>,

@@ -7,13 +7,13 @@ use aniso_particles::observe::Progress;
 use aniso_particles::optim::{Backtracking, Bfgs, Lbfgs, Minimizer, NonlinearCg, SteepestDescent, StrongWolfe};
 use aniso_particles::organize::{
     FillOptions, OrganizeOptions, Organized, PairWeight, ParticleLimit, Round, SelfOrganizer, StartRule,
-    ToleranceOptions, organize_to_tolerance,
+    ToleranceOptions, Walls, organize_to_tolerance,
 };
 use aniso_particles::prelude::*;
 use nalgebra::Const;
 use serde::Serialize;
 
-use crate::args::{Case, MinimizerArg, MonitorArg, OrganizeArgs, PairWeightArg, StartArg};
+use crate::args::{Case, MinimizerArg, MonitorArg, OrganizeArgs, PairWeightArg, StartArg, WallsArg};
 use crate::budget::{Budget, show};
 use crate::input::{self, AXES, Points};
 use crate::output::Outputs;
@@ -330,6 +330,11 @@ where
             PairWeightArg::Volume => PairWeight::Volume,
             PairWeightArg::Directional => PairWeight::Directional,
         };
+        match a.walls {
+            Some(WallsArg::Free) => opts.walls = Walls::Free,
+            Some(WallsArg::Mirror) => opts.walls = Walls::Mirror,
+            None => {}
+        }
         if let Some(k) = a.max_outer {
             if k == 0 {
                 return Err("--max-outer must be at least 1".into());

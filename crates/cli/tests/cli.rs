@@ -883,6 +883,39 @@ fn organize_from_a_fill() {
     assert!((out[1].1 / out[0].1 - 1.0).abs() < 0.25, "{out:?}");
 }
 
+/// `--walls`: both wall rules organize the ridge and settle, and they differ (mirror images keep
+/// the particles off the walls: no particle of the mirrored set is nearer a wall than the nearest
+/// of the free one); an unknown rule is refused.
+#[test]
+fn organize_with_free_and_mirror_walls() {
+    let d = folder("walls");
+    let mut nearest = Vec::new();
+    for walls in ["free", "mirror"] {
+        let (o, r) = (d.join(format!("{walls}.csv")), d.join(format!("{walls}.json")));
+        let run = tool(&[
+            "organize",
+            "--case",
+            "ridge2d",
+            "--dmax",
+            "0.14",
+            "--walls",
+            walls,
+            "--out",
+            s(&o),
+            "--report",
+            s(&r),
+        ]);
+        assert_eq!(run.code, 0, "{walls}: {}", run.stderr);
+        assert_eq!(json(&r)["termination"], "Converged", "{walls}");
+        let t = csv::read(&o).unwrap();
+        let gap = t.columns[..2].iter().flatten().map(|c| c.min(1.0 - c)).fold(f64::INFINITY, f64::min);
+        nearest.push(gap);
+    }
+    assert!(nearest[1] > nearest[0], "nearest distance to a wall: free {}, mirror {}", nearest[0], nearest[1]);
+    let bad = tool(&["organize", "--case", "ridge2d", "--dmax", "0.14", "--walls", "sticky"]);
+    assert_eq!(bad.code, 2, "{}", bad.stderr);
+}
+
 /// `organize` with its defaults (the fill start) on points nobody organized: 2 500 uniform random
 /// points and two dense clusters of 400, carrying a circular front `tanh((|x − c| − 0.3)/0.05)`.
 /// Every monitor stops by itself, without cycling or reaching the cap, and at most one particle
