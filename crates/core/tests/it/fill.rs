@@ -199,3 +199,50 @@ fn insertion_keeps_its_clearance_across_periodic_faces_and_corners() {
     check::<2>(0.05, 40);
     check::<3>(0.05, 150);
 }
+
+/// The 3D fill (spacing 0.95 by default), isotropic and with a constant rotated 3:2:1 tensor, in
+/// a box and periodic: no pair closer than ζ·σ in either metric, no hole wider than about one
+/// unit of the metric, a count near the face-centred cubic lattice's at the fill's spacing, the
+/// tensor fill the isotropic one's count times `h³ / det T`, and the same result for the same seed
+/// (measured: covering radius 0.81–0.94, 0.77–0.84 × the FCC count, tensor/iso 0.995–1.001).
+#[test]
+fn fill_3d_iso_and_tensor_is_separated_and_covering() {
+    let h = 0.08;
+    let opts = FillOptions::default();
+    let sigma = 0.95;
+    let dirs = {
+        let (a, b) = (0.4f64, 0.7f64);
+        let u = Vector::<3>::new(a.cos() * b.cos(), a.sin() * b.cos(), b.sin());
+        let v = Vector::<3>::new(-a.sin(), a.cos(), 0.0);
+        [u, v, u.cross(&v)]
+    };
+    let t = Tensor::from_axes(dirs, [1.5 * h, h, 0.5 * h]).unwrap();
+    // The face-centred cubic count at spacing σh: √2 / (σh)³ per unit volume.
+    let fcc = 2f64.sqrt() / (sigma * h).powi(3);
+    for periodic in [false, true] {
+        let domain = PeriodicBox::new([0.0; 3], [1.0; 3], [periodic; 3]).unwrap();
+        let (pos, m) = fill(&domain, &[[0.5; 3]], &[Iso::new(h).unwrap()], &opts, 1_000_000).unwrap();
+        let sep = min_pair(&pos, &m, &domain);
+        assert!(sep >= opts.zeta * sigma * (1.0 - 1e-12), "iso, periodic {periodic}: pair at {sep}");
+        let ratio = pos.len() as f64 / fcc;
+        assert!((0.6..1.2).contains(&ratio), "iso, periodic {periodic}: {} particles, {ratio:.2} × FCC", pos.len());
+        let set = ParticleSet::new(pos.clone(), m.clone()).unwrap();
+        let q = distribution_quality(&set, &domain, 2.0, 5).unwrap();
+        assert!(q.covering_radius < 1.0, "iso, periodic {periodic}: hole of {} spacings", q.covering_radius);
+        let (tp, tm) = fill(&domain, &[[0.5; 3]], &[t], &opts, 1_000_000).unwrap();
+        let sep = min_pair(&tp, &tm, &domain);
+        assert!(sep >= opts.zeta * sigma * (1.0 - 1e-12), "tensor, periodic {periodic}: pair at {sep}");
+        let expected = pos.len() as f64 * h.powi(3) / (1.5 * h * h * 0.5 * h);
+        let tr = tp.len() as f64 / expected;
+        let tset = ParticleSet::new(tp.clone(), tm).unwrap();
+        let tq = distribution_quality(&tset, &domain, 2.0, 5).unwrap();
+        assert!(
+            (0.85..1.15).contains(&tr),
+            "tensor, periodic {periodic}: {} particles, {tr:.2} × iso·h³/det T",
+            tp.len()
+        );
+        assert!(tq.covering_radius < 1.0, "tensor, periodic {periodic}: hole of {} units", tq.covering_radius);
+        let (again, _) = fill(&domain, &[[0.5; 3]], &[t], &opts, 1_000_000).unwrap();
+        assert_eq!(tp, again);
+    }
+}
