@@ -1121,3 +1121,54 @@ fn derive_on_ranks_writes_what_one_process_writes() {
     assert!(two.stderr.contains("line 11") && two.stderr.contains("line 6002"), "{}", two.stderr);
     assert_eq!(one.stderr, two.stderr);
 }
+
+/// `derive` computes on the particles reordered along a curve and writes every result back in
+/// the input's order: the same particles given in reverse give, line for line reversed, the same
+/// derivatives and estimated errors (to rounding), the coordinates are written back exactly, and
+/// the report's worst-conditioned particle is where the input has it. 6 000 uniform random points
+/// (above the size where the library reorders for itself too), a cubic field.
+#[test]
+fn derive_results_follow_the_input_order() {
+    let d = folder("order");
+    let pts = sample::uniform_random::<2>(6000, [0.0; 2], [1.0; 2], 77).unwrap();
+    let write = |name: &str, p: &[[f64; 2]]| {
+        let path = d.join(name);
+        let mut text = String::from("x,y,u\n");
+        for x in p {
+            text += &format!("{:?},{:?},{:?}\n", x[0], x[1], x[0].powi(3) + x[0] * x[1] * x[1]);
+        }
+        std::fs::write(&path, text).unwrap();
+        path
+    };
+    let rev: Vec<[f64; 2]> = pts.iter().rev().copied().collect();
+    let (pa, pb) = (write("a.csv", &pts), write("b.csv", &rev));
+    let run = |p: &Path, tag: &str| {
+        let (o, r) = (d.join(format!("{tag}_out.csv")), d.join(format!("{tag}.json")));
+        let args = ["derive", "--points", s(p), "--field", "u", "--op", "dx,lap", "--estimates"];
+        let res = tool(&[&args[..], &["--out", s(&o), "--report", s(&r)]].concat());
+        assert_eq!(res.code, 0, "{}", res.stderr);
+        (csv::read(&o).unwrap(), json(&r))
+    };
+    let ((ta, ja), (tb, _)) = (run(&pa, "a"), run(&pb, "b"));
+    assert_eq!(ta.header, vec!["x", "y", "dx", "lap", "err_dx", "err_lap"]);
+    let n = pts.len();
+    for c in 2..6 {
+        let scale = ta.columns[c].iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        for i in 0..n {
+            let (a, b) = (ta.columns[c][i], tb.columns[c][n - 1 - i]);
+            assert!((a - b).abs() <= 1e-9 * scale, "column {} line {i}: {a} against {b}", ta.header[c]);
+        }
+    }
+    for (i, x) in pts.iter().enumerate() {
+        assert_eq!([ta.columns[0][i], ta.columns[1][i]], *x, "coordinates are written back exactly");
+        let exact = 3.0 * x[0] * x[0] + x[1] * x[1];
+        assert!((ta.columns[2][i] - exact).abs() < 0.05, "line {i}: dx {} against {exact}", ta.columns[2][i]);
+    }
+    let w = &ja["worst_condition"];
+    let p = w["particle"].as_u64().unwrap() as usize;
+    assert_eq!(w["line"].as_u64().unwrap() as usize, p + 2);
+    // (JSON numbers read back to within an ulp.)
+    for k in 0..2 {
+        assert!((w["position"][k].as_f64().unwrap() - pts[p][k]).abs() <= 1e-15, "{w}");
+    }
+}

@@ -119,6 +119,31 @@ where
         Ok(self.fields.remove(i).1)
     }
 
+    /// The set with its particles in another order: particle `i` of the result is particle
+    /// `order[i]` of this one (positions, metrics and fields). Fails unless `order` is a
+    /// permutation of the particles. With [`curve_order`](crate::neighbors::curve_order), the
+    /// order searches and builds use internally: on a set so ordered they skip their own
+    /// reordering and read neighbours from nearby memory.
+    pub fn reordered(&self, order: &[usize]) -> Result<Self> {
+        check_len("order (one index per particle)", self.len(), order.len())?;
+        let mut seen = vec![false; self.len()];
+        for (i, &p) in order.iter().enumerate() {
+            match seen.get_mut(p) {
+                Some(s) if !*s => *s = true,
+                Some(_) => return Err(Error::param("order", format!("place {i}: particle {p} appears twice"))),
+                None => {
+                    return Err(Error::param("order", format!("place {i}: particle {p} of a set of {}", self.len())));
+                }
+            }
+        }
+        let pick = |v: &[Real]| order.iter().map(|&p| v[p]).collect::<Vec<Real>>();
+        Ok(ParticleSet {
+            positions: order.iter().map(|&p| self.positions[p]).collect(),
+            metrics: order.iter().map(|&p| self.metrics[p]).collect(),
+            fields: self.fields.iter().map(|(n, v)| (n.clone(), pick(v))).collect(),
+        })
+    }
+
     /// Bytes of heap memory held per particle by positions and metrics (fields excluded).
     pub fn bytes_per_particle() -> usize {
         std::mem::size_of::<[Real; D]>() + std::mem::size_of::<M>()

@@ -362,8 +362,11 @@ impl<W: Window> DcPse<W> {
         // nearby particles (measured: the build of 10⁶ random points 2× faster than in their
         // given order); every row is the same whatever the order. An error is that of the
         // lowest particle: where the curve's order meets one, the build runs in the given order.
-        if n >= SPATIAL_MIN && supports.list.n_sources() == n && supports.radius.len() == n {
-            let order = spatial_order(set.positions());
+        if n >= SPATIAL_MIN
+            && supports.list.n_sources() == n
+            && supports.radius.len() == n
+            && let Some(order) = spatial_order(set.positions())
+        {
             let permuted = CountedList {
                 list: supports.list.rows_in(&order),
                 radius: order.iter().map(|&p| supports.radius[p]).collect(),
@@ -609,9 +612,14 @@ impl<W: Window> DcPse<W> {
         }
         let m = self.largest_basis(ops, Form::WithinSet)?;
         // Built along a space-filling curve (as in [`DcPse::stencils_from`]), rows put back after.
-        if targets.len() >= SPATIAL_MIN {
-            let at: Vec<[Real; D]> = targets.iter().map(|&p| set.positions()[p]).collect();
-            let seq = spatial_order(&at);
+        let at: Vec<[Real; D]> = if targets.len() >= SPATIAL_MIN {
+            targets.iter().map(|&p| set.positions()[p]).collect()
+        } else {
+            Vec::new()
+        };
+        if targets.len() >= SPATIAL_MIN
+            && let Some(seq) = spatial_order(&at)
+        {
             let ordered: Vec<usize> = seq.iter().map(|&i| targets[i]).collect();
             if let Ok(st) = self.rows_of_targets(set, &ordered, m, ops, periodic) {
                 return Ok(st.rows_permuted(&seq));

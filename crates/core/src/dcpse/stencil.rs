@@ -236,6 +236,57 @@ pub struct DiagnosticsSummary {
 }
 
 impl Diagnostics {
+    /// The diagnostics with their rows in another order: row `i` of the result is row
+    /// `order[i]` of these (support, condition, moments, radius), and the rows named in
+    /// `widened` and `lowered` renamed. What a caller that built its stencils on a reordered set
+    /// ([`ParticleSet::reordered`](crate::particles::ParticleSet::reordered)) does to report
+    /// them in its own order. Fails unless `order` is a permutation of the rows.
+    pub fn reordered(&self, order: &[usize]) -> Result<Self> {
+        let n = self.support.len();
+        check_len("order (one index per row)", n, order.len())?;
+        let mut to = vec![usize::MAX; n];
+        for (i, &p) in order.iter().enumerate() {
+            match to.get_mut(p) {
+                Some(t) if *t == usize::MAX => *t = i,
+                _ => return Err(Error::param("order", format!("place {i}: row {p} is out of range or repeated"))),
+            }
+        }
+        let src: Vec<u32> = order.iter().map(|&p| p as u32).collect();
+        Ok(self.rows_moved(&src, &to))
+    }
+
+    /// Row `r` from row `src[r]`, row `s` named `to[s]` (inverse permutations).
+    fn rows_moved(&self, src: &[u32], to: &[usize]) -> Self {
+        let n = src.len();
+        let by_row = |v: &[Real]| -> Vec<Real> { src.par_iter().map(|&s| v[s as usize]).collect() };
+        let per_row = |v: &[Real]| -> Vec<Real> {
+            match v.len().checked_div(n) {
+                Some(w) if w > 0 => {
+                    let mut out = vec![0.0; v.len()];
+                    out.par_chunks_mut(w)
+                        .zip(src.par_iter())
+                        .for_each(|(o, &s)| o.copy_from_slice(&v[s as usize * w..(s as usize + 1) * w]));
+                    out
+                }
+                _ => v.to_vec(),
+            }
+        };
+        let mut widened: Vec<(usize, Real)> = self.widened.iter().map(|&(s, f)| (to[s], f)).collect();
+        widened.sort_by_key(|w| w.0);
+        let mut lowered: Vec<(usize, usize)> = self.lowered.iter().map(|&(s, o)| (to[s], o)).collect();
+        lowered.sort_by_key(|l| l.0);
+        Diagnostics {
+            support: src.par_iter().map(|&s| self.support[s as usize]).collect(),
+            condition: by_row(&self.condition),
+            moments: self.moments.iter().map(|m| per_row(m)).collect(),
+            moment_degree: self.moment_degree.clone(),
+            radius: if self.radius.len() == n { by_row(&self.radius) } else { self.radius.clone() },
+            basis_sizes: self.basis_sizes.clone(),
+            widened,
+            lowered,
+        }
+    }
+
     /// Support statistics, condition extremes and the `k` worst-conditioned particles.
     pub fn summary(&self, k: usize) -> DiagnosticsSummary {
         let n = self.support.len();
@@ -248,15 +299,28 @@ impl Diagnostics {
                 max: *self.support.iter().max().unwrap() as usize,
             }
         };
+        // Largest condition first, ties by particle. Selections, not a sort: the median and
+        // the `k` worst (a full sort of 10⁶ estimates took a tenth of a second, serially).
+        let cmp = |a: &usize, b: &usize| self.condition[*b].total_cmp(&self.condition[*a]).then(a.cmp(b));
         let mut order: Vec<usize> = (0..n).collect();
-        order.sort_by(|&a, &b| self.condition[b].total_cmp(&self.condition[a]).then(a.cmp(&b)));
-        let cond_max = order.first().map_or(0.0, |&i| self.condition[i]);
-        let cond_median = if n == 0 { 0.0 } else { self.condition[order[n / 2]] };
+        let cond_median = if n == 0 {
+            0.0
+        } else {
+            let (_, mid, _) = order.select_nth_unstable_by(n / 2, cmp);
+            self.condition[*mid]
+        };
+        let k = k.min(n);
+        if k > 0 && k < n {
+            order.select_nth_unstable_by(k - 1, cmp);
+        }
+        let mut worst: Vec<usize> = order[..k].to_vec();
+        worst.sort_unstable_by(cmp);
+        let cond_max = (0..n).min_by(cmp).map_or(0.0, |i| self.condition[i]);
         DiagnosticsSummary {
             support,
             cond_max,
             cond_median,
-            worst: order.iter().take(k).map(|&i| (i, self.condition[i])).collect(),
+            worst: worst.iter().map(|&i| (i, self.condition[i])).collect(),
         }
     }
 }
@@ -338,67 +402,57 @@ impl StencilSet {
     /// The same stencils with row `s` moved to row `to[s]` (a permutation), diagnostics
     /// included; a row-to-particle map that becomes the identity is dropped.
     pub(crate) fn rows_permuted(&self, to: &[usize]) -> Self {
-        let n = to.len();
-        let mut from = vec![0usize; n];
+        let mut src = vec![0u32; to.len()];
         for (s, &t) in to.iter().enumerate() {
-            from[t] = s;
+            src[t] = s as u32;
         }
-        let mut lists: Vec<(*const NeighborList, Arc<NeighborList>)> = Vec::new();
-        let stencils = self
-            .stencils
-            .iter()
-            .map(|st| {
-                let key = Arc::as_ptr(&st.list);
-                let old = st.list.offsets();
-                let list = match lists.iter().find(|(k, _)| *k == key) {
-                    Some((_, l)) => Arc::clone(l),
-                    None => {
-                        let mut offsets = Vec::with_capacity(n + 1);
-                        offsets.push(0);
-                        let mut indices = Vec::with_capacity(st.list.nnz());
-                        for &s in &from {
-                            indices.extend_from_slice(st.list.row(s));
-                            offsets.push(indices.len());
-                        }
-                        let l = Arc::new(NeighborList::from_parts(offsets, indices, st.list.n_sources()));
-                        lists.push((key, Arc::clone(&l)));
-                        l
-                    }
-                };
-                let mut weights = Vec::with_capacity(st.weights.len());
-                for &s in &from {
-                    weights.extend_from_slice(&st.weights[old[s]..old[s + 1]]);
-                }
-                let diag = st.diag.as_ref().map(|d| from.iter().map(|&s| d[s]).collect());
-                let rows_of: Option<Arc<[u32]>> = st.rows_of.as_ref().and_then(|r| {
-                    let moved: Vec<u32> = from.iter().map(|&s| r[s]).collect();
+        self.relabeled(&src, None)
+    }
+
+    /// The same stencils relabelled: row `r` is row `src[r]` (a permutation of the rows) and
+    /// column `q` becomes column `map[q]` (a permutation of the columns; `None`: kept), every row
+    /// sorted again with its weights; the per-row diagnostics move with their rows, the rows
+    /// named in `widened` and `lowered` are renamed, and a row-to-particle map that becomes the
+    /// identity is dropped. In parallel over fixed chunks of rows.
+    pub(crate) fn relabeled(&self, src: &[u32], map: Option<&[u32]>) -> Self {
+        let n = src.len();
+        let mut to = vec![0usize; n];
+        for (r, &s) in src.iter().enumerate() {
+            to[s as usize] = r;
+        }
+        let by_row = |v: &[Real]| -> Vec<Real> { src.par_iter().map(|&s| v[s as usize]).collect() };
+        // The stencils sharing a list are relabelled together, their weights with its entries.
+        let mut stencils: Vec<Option<Stencil>> = vec![None; self.stencils.len()];
+        for (i, st) in self.stencils.iter().enumerate() {
+            if stencils[i].is_some() {
+                continue;
+            }
+            let members: Vec<usize> =
+                (i..self.stencils.len()).filter(|&j| Arc::ptr_eq(&self.stencils[j].list, &st.list)).collect();
+            let values: Vec<&[Real]> = members.iter().map(|&j| self.stencils[j].weights.as_slice()).collect();
+            let (list, weights) = st.list.relabeled(src, map, st.list.n_sources(), &values);
+            let list = Arc::new(list);
+            for (&j, w) in members.iter().zip(weights) {
+                let old = &self.stencils[j];
+                let rows_of: Option<Arc<[u32]>> = old.rows_of.as_ref().and_then(|r| {
+                    let moved: Vec<u32> =
+                        src.iter().map(|&s| r[s as usize]).map(|p| map.map_or(p, |m| m[p as usize])).collect();
                     (!moved.iter().enumerate().all(|(i, &p)| p as usize == i)).then(|| moved.into())
                 });
-                Stencil { name: st.name.clone(), list, weights, diag, rows_of }
-            })
-            .collect();
-        let d = &self.diagnostics;
-        let per_row = |v: &[Real]| -> Vec<Real> {
-            match v.len().checked_div(n) {
-                Some(w) if w > 0 => from.iter().flat_map(|&s| v[s * w..(s + 1) * w].iter().copied()).collect(),
-                _ => v.to_vec(),
+                stencils[j] = Some(Stencil {
+                    name: old.name.clone(),
+                    list: Arc::clone(&list),
+                    weights: w,
+                    diag: old.diag.as_deref().map(by_row),
+                    rows_of,
+                });
             }
-        };
-        let mut widened: Vec<(usize, Real)> = d.widened.iter().map(|&(s, f)| (to[s], f)).collect();
-        widened.sort_by_key(|w| w.0);
-        let mut lowered: Vec<(usize, usize)> = d.lowered.iter().map(|&(s, o)| (to[s], o)).collect();
-        lowered.sort_by_key(|l| l.0);
-        let diagnostics = Diagnostics {
-            support: from.iter().map(|&s| d.support[s]).collect(),
-            condition: from.iter().map(|&s| d.condition[s]).collect(),
-            moments: d.moments.iter().map(|m| per_row(m)).collect(),
-            moment_degree: d.moment_degree.clone(),
-            radius: if d.radius.len() == n { from.iter().map(|&s| d.radius[s]).collect() } else { d.radius.clone() },
-            basis_sizes: d.basis_sizes.clone(),
-            widened,
-            lowered,
-        };
-        StencilSet { stencils, diagnostics }
+        }
+        let diagnostics = self.diagnostics.rows_moved(src, &to);
+        StencilSet {
+            stencils: stencils.into_iter().map(|s| s.expect("every stencil relabelled")).collect(),
+            diagnostics,
+        }
     }
 
     /// The same stencils with the rows `rows` (sorted) replaced by the rows of `sub` (built for

@@ -24,7 +24,7 @@ mod kdtree;
 
 pub use brute::BruteForce;
 pub use cells::CellList;
-pub use count::{CountRule, CountedList};
+pub use count::{CountRule, CountedList, curve_order};
 pub(crate) use count::{SPATIAL_MIN, spatial_order};
 pub use kdtree::KdTree;
 
@@ -562,22 +562,83 @@ impl NeighborList {
         Ok(NeighborList { offsets, indices, n_sources })
     }
 
-    /// A list from its CSR arrays (rows sorted, indices below `n_sources`: the caller's word).
-    pub(crate) fn from_parts(offsets: Vec<usize>, indices: Vec<u32>, n_sources: usize) -> Self {
-        debug_assert_eq!(offsets.last().copied(), Some(indices.len()));
-        NeighborList { offsets, indices, n_sources }
+    /// The list whose row `r` is row `src[r]` of this one with every column `q` renamed
+    /// `map[q]` (`None`: kept), each row sorted again; every array of `values` (one entry per
+    /// entry of this list, e.g. stencil weights) follows its entries. In parallel over fixed
+    /// chunks of rows, so the result does not depend on the thread count.
+    pub(crate) fn relabeled(
+        &self,
+        src: &[u32],
+        map: Option<&[u32]>,
+        n_sources: usize,
+        values: &[&[Real]],
+    ) -> (Self, Vec<Vec<Real>>) {
+        const ROWS: usize = 2048;
+        let n = src.len();
+        let mut offsets = Vec::with_capacity(n + 1);
+        offsets.push(0);
+        let mut at = 0;
+        for &s in src {
+            at += self.offsets[s as usize + 1] - self.offsets[s as usize];
+            offsets.push(at);
+        }
+        let mut indices = vec![0u32; at];
+        let mut vals: Vec<Vec<Real>> = values.iter().map(|_| vec![0.0; at]).collect();
+        // One disjoint slice of every output per chunk of rows.
+        type Part<'a> = (usize, &'a mut [u32], Vec<&'a mut [Real]>);
+        let mut parts: Vec<Part<'_>> = Vec::with_capacity(n.div_ceil(ROWS));
+        {
+            let mut i_rest = indices.as_mut_slice();
+            let mut v_rest: Vec<&mut [Real]> = vals.iter_mut().map(|v| v.as_mut_slice()).collect();
+            for c in 0..n.div_ceil(ROWS) {
+                let (lo, hi) = (c * ROWS, ((c + 1) * ROWS).min(n));
+                let len = offsets[hi] - offsets[lo];
+                let (head, tail) = std::mem::take(&mut i_rest).split_at_mut(len);
+                i_rest = tail;
+                let mut vs = Vec::with_capacity(v_rest.len());
+                for r in v_rest.iter_mut() {
+                    let (h, t) = std::mem::take(r).split_at_mut(len);
+                    vs.push(h);
+                    *r = t;
+                }
+                parts.push((lo, head, vs));
+            }
+        }
+        parts.into_par_iter().for_each(|(lo, idx, mut vs)| {
+            let mut pairs: Vec<(u32, u32)> = Vec::new();
+            let mut e = 0;
+            for &s in &src[lo..(lo + ROWS).min(n)] {
+                let (a, b) = (self.offsets[s as usize], self.offsets[s as usize + 1]);
+                let row = &self.indices[a..b];
+                match map {
+                    Some(map) => {
+                        pairs.clear();
+                        pairs.extend(row.iter().enumerate().map(|(k, &q)| (map[q as usize], k as u32)));
+                        pairs.sort_unstable();
+                        for (j, &(q, k)) in pairs.iter().enumerate() {
+                            idx[e + j] = q;
+                            for (out, v) in vs.iter_mut().zip(values) {
+                                out[e + j] = v[a + k as usize];
+                            }
+                        }
+                    }
+                    None => {
+                        idx[e..e + row.len()].copy_from_slice(row);
+                        for (out, v) in vs.iter_mut().zip(values) {
+                            out[e..e + row.len()].copy_from_slice(&v[a..b]);
+                        }
+                    }
+                }
+                e += row.len();
+            }
+        });
+        (NeighborList { offsets, indices, n_sources }, vals)
     }
 
-    /// The list whose row `i` is row `order[i]` of this one.
+    /// The list whose row `i` is row `order[i]` of this one (in parallel, [`Self::relabeled`]).
     pub(crate) fn rows_in(&self, order: &[usize]) -> Self {
-        let mut offsets = Vec::with_capacity(order.len() + 1);
-        offsets.push(0);
-        let mut indices = Vec::with_capacity(self.nnz());
-        for &p in order {
-            indices.extend_from_slice(self.row(p));
-            offsets.push(indices.len());
-        }
-        NeighborList { offsets, indices, n_sources: self.n_sources }
+        let src: Vec<u32> = order.iter().map(|&p| p as u32).collect();
+        self.relabeled(&src, None, self.n_sources, &[]).0
     }
 
     /// Number of rows (targets).

@@ -36,3 +36,78 @@ fn one_and_two_threads_agree_bitwise() {
     assert!(a.2 == b.2, "condition estimates differ");
     assert!(a.3 == b.3, "applied derivatives differ");
 }
+
+/// The same particles in another order give the same stencils, row for row and weight for
+/// weight (to 1e-12 of the row's largest weight): the build relabels large sets along a
+/// space-filling curve and puts rows and columns back, which must not depend on the order given.
+/// Random points with random tensors (2D, 12 000: above the size where the curve is used) and
+/// uniform random points (isotropic).
+#[test]
+fn stencils_do_not_depend_on_the_order_of_the_particles() {
+    let n = 12_000;
+    let pts = sample::uniform_random::<2>(n, [0.0; 2], [1.0; 2], 41).unwrap();
+    let h = 1.0 / (n as f64).sqrt();
+    let perm = sample::shuffled((0..n).collect::<Vec<usize>>(), 42);
+    let check = |a: &StencilSet, b: &StencilSet| {
+        // Row p of `a` is row `at[p]` of `b` (b's particle i is a's particle perm[i]).
+        let mut at = vec![0usize; n];
+        for (i, &p) in perm.iter().enumerate() {
+            at[p] = i;
+        }
+        for (sa, sb) in a.stencils.iter().zip(&b.stencils) {
+            for p in 0..n {
+                let ra = sa.neighbors().row(p);
+                let rb = sb.neighbors().row(at[p]);
+                assert_eq!(ra.len(), rb.len(), "row {p}: support sizes differ");
+                let wa = &sa.weights()[sa.neighbors().offsets()[p]..sa.neighbors().offsets()[p + 1]];
+                let wb = &sb.weights()[sb.neighbors().offsets()[at[p]]..sb.neighbors().offsets()[at[p] + 1]];
+                let scale = wa.iter().fold(0.0f64, |m, w| m.max(w.abs()));
+                let mut mapped: Vec<(usize, f64)> = rb.iter().zip(wb).map(|(&q, &w)| (perm[q as usize], w)).collect();
+                mapped.sort_by_key(|e| e.0);
+                for ((&qa, &w1), &(qb, w2)) in ra.iter().zip(wa).zip(&mapped) {
+                    assert_eq!(qa as usize, qb, "row {p}: neighbours differ");
+                    assert!((w1 - w2).abs() <= 1e-12 * scale, "row {p}, neighbour {qa}: {w1} against {w2}");
+                }
+                let (da, db) = (sa.diagonal().unwrap()[p], sb.diagonal().unwrap()[at[p]]);
+                assert!((da - db).abs() <= 1e-12 * scale, "row {p}: diagonal {da} against {db}");
+            }
+        }
+        for p in 0..n {
+            assert_eq!(a.diagnostics.support[p], b.diagnostics.support[at[p]]);
+            let (ca, cb) = (a.diagnostics.condition[p], b.diagnostics.condition[at[p]]);
+            assert!((ca - cb).abs() <= 1e-9 * ca, "row {p}: condition {ca} against {cb}");
+        }
+    };
+    let mut ops = Operator::<2>::gradient();
+    ops.push(Operator::laplacian());
+    let dcpse = DcPse::new(2).unwrap();
+    let t = sample::random_tensors::<2>(n, 1.2 * h, 3.0, 43).unwrap();
+    let a = dcpse.stencils(&ParticleSet::new(pts.clone(), t.clone()).unwrap(), &ops, None).unwrap();
+    let b = ParticleSet::new(perm.iter().map(|&p| pts[p]).collect(), perm.iter().map(|&p| t[p]).collect()).unwrap();
+    check(&a, &dcpse.stencils(&b, &ops, None).unwrap());
+    let iso = |p: Vec<[f64; 2]>| ParticleSet::with_uniform_metric(p, Iso::new(h).unwrap()).unwrap();
+    let a = dcpse.stencils(&iso(pts.clone()), &ops, None).unwrap();
+    check(&a, &dcpse.stencils(&iso(perm.iter().map(|&p| pts[p]).collect()), &ops, None).unwrap());
+}
+
+/// The summary's median, maximum and worst particles are those of a full sort (largest first,
+/// ties by particle), on conditions with many ties.
+#[test]
+fn diagnostics_summary_matches_a_sort() {
+    let (pts, h) = sample::distorted_grid::<2>(40, 0.0, 1.0, 0.3, 5).unwrap();
+    let set = ParticleSet::with_uniform_metric(pts, Iso::new(h).unwrap()).unwrap();
+    let mut st = DcPse::new(2).unwrap().stencils(&set, &Operator::<2>::gradient(), None).unwrap();
+    let n = set.len();
+    // Conditions from few values (ties), in a scrambled order.
+    st.diagnostics.condition = (0..n).map(|i| ((i * 7919) % 13) as f64).collect();
+    let c = &st.diagnostics.condition;
+    let mut order: Vec<usize> = (0..n).collect();
+    order.sort_by(|&a, &b| c[b].total_cmp(&c[a]).then(a.cmp(&b)));
+    for k in [0, 1, 5, n, n + 3] {
+        let s = st.diagnostics.summary(k);
+        assert_eq!(s.cond_max, c[order[0]]);
+        assert_eq!(s.cond_median, c[order[n / 2]]);
+        let want: Vec<(usize, f64)> = order.iter().take(k).map(|&i| (i, c[i])).collect();
+        assert_eq!(s.worst, want, "k = {k}");
+    }
+}
