@@ -236,6 +236,30 @@ where
 /// Targets below which searches and builds run in their given order.
 pub(crate) const SPATIAL_MIN: usize = 4096;
 
+/// The 16 low bits of `q` spread so that bit `b` lands on bit `b·D` (the Morton interleave of
+/// one axis): by masks in 2D and 3D (five shifts instead of sixteen bit moves; the keys were
+/// 6 % of a 10⁶-particle `derive`), bit by bit otherwise.
+#[inline(always)]
+fn spread<const D: usize>(q: u64) -> u64 {
+    let mut x = q & 0xFFFF;
+    match D {
+        2 => {
+            x = (x | (x << 8)) & 0x00FF_00FF;
+            x = (x | (x << 4)) & 0x0F0F_0F0F;
+            x = (x | (x << 2)) & 0x3333_3333;
+            (x | (x << 1)) & 0x5555_5555
+        }
+        3 => {
+            x = (x | (x << 32)) & 0x001F_0000_0000_FFFF;
+            x = (x | (x << 16)) & 0x001F_0000_FF00_00FF;
+            x = (x | (x << 8)) & 0x100F_00F0_0F00_F00F;
+            x = (x | (x << 4)) & 0x10C3_0C30_C30C_30C3;
+            (x | (x << 2)) & 0x1249_2492_4924_9249
+        }
+        _ => (0..16).fold(0, |c, b| c | (((q >> b) & 1) << (b * D))),
+    }
+}
+
 /// The indices of `points` along a Morton (Z-order) curve over their bounding box, 16 bits per
 /// axis; ties by index. `None` when the points are in that order already (nothing to reorder).
 pub(crate) fn spatial_order<const D: usize>(points: &[[Real; D]]) -> Option<Vec<usize>> {
@@ -245,9 +269,7 @@ pub(crate) fn spatial_order<const D: usize>(points: &[[Real; D]]) -> Option<Vec<
         let mut code = 0u64;
         for k in 0..D {
             let q = ((p[k] - lo[k]) * scale[k]).clamp(0.0, 65535.0) as u64;
-            for b in 0..16 {
-                code |= ((q >> b) & 1) << (b * D + k);
-            }
+            code |= spread::<D>(q) << k;
         }
         code
     };
@@ -480,15 +502,24 @@ where
     let mut offsets = Vec::with_capacity(n + 1);
     offsets.push(0);
     let Some(order) = order else {
-        let mut indices = Vec::new();
+        // The chunks' rows one after another: offsets and radii in one pass, the indices copied
+        // in parallel into their places (a serial copy was 15 % of the search of 10⁶ particles).
         let mut radius = Vec::with_capacity(n);
-        for (counts, idx, radii) in chunks {
-            for c in counts {
+        for (counts, _, radii) in &chunks {
+            for &c in counts {
                 offsets.push(offsets.last().unwrap() + c);
             }
-            indices.extend_from_slice(&idx);
-            radius.extend_from_slice(&radii);
+            radius.extend_from_slice(radii);
         }
+        let mut indices = vec![0u32; offsets[n]];
+        let mut rest = indices.as_mut_slice();
+        let mut parts = Vec::with_capacity(chunks.len());
+        for (_, idx, _) in &chunks {
+            let (head, tail) = std::mem::take(&mut rest).split_at_mut(idx.len());
+            parts.push(head);
+            rest = tail;
+        }
+        parts.into_par_iter().zip(chunks.par_iter()).for_each(|(dst, c)| dst.copy_from_slice(&c.1));
         return Ok(CountedList { list: NeighborList { offsets, indices, n_sources: sources.len() }, radius });
     };
     // Rows back in the targets' order: lengths and radii first, then every row to its place.
@@ -518,7 +549,17 @@ where
 
 #[cfg(test)]
 mod tests {
-    use super::kth_distance;
+    use super::{kth_distance, spread};
+
+    /// The masked interleave equals the bit-by-bit one, 2D and 3D, on every 16-bit value.
+    #[test]
+    fn spread_matches_bit_by_bit() {
+        let slow = |q: u64, d: usize| (0..16).fold(0u64, |c, b| c | (((q >> b) & 1) << (b * d)));
+        for q in 0..=0xFFFFu64 {
+            assert_eq!(spread::<2>(q), slow(q, 2), "2D, {q:#x}");
+            assert_eq!(spread::<3>(q), slow(q, 3), "3D, {q:#x}");
+        }
+    }
 
     /// Every path of the selection (networks of 4, 8 and 16 slots, the heap) against a sort, on
     /// keys with many ties (drawn from a few values) and on distinct keys.
