@@ -521,7 +521,7 @@ struct Built {
 /// ([`curve_order`](aniso_particles::neighbors::curve_order)), the results put back in the
 /// input's order. On that order neighbours sit in nearby memory and the library skips its own
 /// reordering of every search and build (measured on 10⁶ randomly ordered points, 2D gradient:
-/// search and build together 1.8× faster); only per-particle results move back, never the
+/// search + build + apply 1.7× faster); only per-particle results move back, never the
 /// stencils. One process and `K` ranks compute on the same order, so their outputs stay the
 /// same bitwise. Where an error arises, the run repeats in the input's order, so that the error
 /// names the lowest particle of the input, as the library reports it.

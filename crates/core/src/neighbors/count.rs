@@ -285,8 +285,8 @@ pub(crate) fn spatial_order<const D: usize>(points: &[[Real; D]]) -> Option<Vec<
 /// and builds use internally: `order[i]` is the particle to put at place `i`. A caller that
 /// reorders its data so once ([`ParticleSet::reordered`](crate::particles::ParticleSet::reordered))
 /// saves the library the reordering of every search and build and reads neighbours from nearby
-/// memory (measured on 10⁶ randomly ordered points, 2D gradient: search and build together 1.8×
-/// faster). The identity for points in that order already.
+/// memory (`aniso-particles derive`, which does so, on 10⁶ randomly ordered points, 2D ∂x order 2:
+/// search + build + apply 1.7× faster). The identity for points in that order already.
 pub fn curve_order<const D: usize>(points: &[[Real; D]]) -> Vec<usize> {
     spatial_order(points).unwrap_or_else(|| (0..points.len()).collect())
 }
