@@ -400,28 +400,15 @@ impl StencilSet {
     }
 
     /// The same stencils with row `s` moved to row `to[s]` (a permutation), diagnostics
-    /// included; a row-to-particle map that becomes the identity is dropped.
+    /// included; a row-to-particle map that becomes the identity is dropped. In parallel over
+    /// fixed chunks of rows.
     pub(crate) fn rows_permuted(&self, to: &[usize]) -> Self {
         let mut src = vec![0u32; to.len()];
         for (s, &t) in to.iter().enumerate() {
             src[t] = s as u32;
         }
-        self.relabeled(&src, None)
-    }
-
-    /// The same stencils relabelled: row `r` is row `src[r]` (a permutation of the rows) and
-    /// column `q` becomes column `map[q]` (a permutation of the columns; `None`: kept), every row
-    /// sorted again with its weights; the per-row diagnostics move with their rows, the rows
-    /// named in `widened` and `lowered` are renamed, and a row-to-particle map that becomes the
-    /// identity is dropped. In parallel over fixed chunks of rows.
-    pub(crate) fn relabeled(&self, src: &[u32], map: Option<&[u32]>) -> Self {
-        let n = src.len();
-        let mut to = vec![0usize; n];
-        for (r, &s) in src.iter().enumerate() {
-            to[s as usize] = r;
-        }
         let by_row = |v: &[Real]| -> Vec<Real> { src.par_iter().map(|&s| v[s as usize]).collect() };
-        // The stencils sharing a list are relabelled together, their weights with its entries.
+        // The stencils sharing a list are moved together, their weights with its rows.
         let mut stencils: Vec<Option<Stencil>> = vec![None; self.stencils.len()];
         for (i, st) in self.stencils.iter().enumerate() {
             if stencils[i].is_some() {
@@ -430,13 +417,12 @@ impl StencilSet {
             let members: Vec<usize> =
                 (i..self.stencils.len()).filter(|&j| Arc::ptr_eq(&self.stencils[j].list, &st.list)).collect();
             let values: Vec<&[Real]> = members.iter().map(|&j| self.stencils[j].weights.as_slice()).collect();
-            let (list, weights) = st.list.relabeled(src, map, st.list.n_sources(), &values);
+            let (list, weights) = st.list.rows_from(&src, &values);
             let list = Arc::new(list);
             for (&j, w) in members.iter().zip(weights) {
                 let old = &self.stencils[j];
                 let rows_of: Option<Arc<[u32]>> = old.rows_of.as_ref().and_then(|r| {
-                    let moved: Vec<u32> =
-                        src.iter().map(|&s| r[s as usize]).map(|p| map.map_or(p, |m| m[p as usize])).collect();
+                    let moved: Vec<u32> = src.iter().map(|&s| r[s as usize]).collect();
                     (!moved.iter().enumerate().all(|(i, &p)| p as usize == i)).then(|| moved.into())
                 });
                 stencils[j] = Some(Stencil {
@@ -448,11 +434,8 @@ impl StencilSet {
                 });
             }
         }
-        let diagnostics = self.diagnostics.rows_moved(src, &to);
-        StencilSet {
-            stencils: stencils.into_iter().map(|s| s.expect("every stencil relabelled")).collect(),
-            diagnostics,
-        }
+        let diagnostics = self.diagnostics.rows_moved(&src, to);
+        StencilSet { stencils: stencils.into_iter().map(|s| s.expect("every stencil moved")).collect(), diagnostics }
     }
 
     /// The same stencils with the rows `rows` (sorted) replaced by the rows of `sub` (built for

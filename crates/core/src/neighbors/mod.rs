@@ -562,17 +562,10 @@ impl NeighborList {
         Ok(NeighborList { offsets, indices, n_sources })
     }
 
-    /// The list whose row `r` is row `src[r]` of this one with every column `q` renamed
-    /// `map[q]` (`None`: kept), each row sorted again; every array of `values` (one entry per
-    /// entry of this list, e.g. stencil weights) follows its entries. In parallel over fixed
+    /// The list whose row `r` is row `src[r]` of this one; every array of `values` (one entry
+    /// per entry of this list, e.g. stencil weights) follows its rows. In parallel over fixed
     /// chunks of rows, so the result does not depend on the thread count.
-    pub(crate) fn relabeled(
-        &self,
-        src: &[u32],
-        map: Option<&[u32]>,
-        n_sources: usize,
-        values: &[&[Real]],
-    ) -> (Self, Vec<Vec<Real>>) {
+    pub(crate) fn rows_from(&self, src: &[u32], values: &[&[Real]]) -> (Self, Vec<Vec<Real>>) {
         const ROWS: usize = 2048;
         let n = src.len();
         let mut offsets = Vec::with_capacity(n + 1);
@@ -605,40 +598,23 @@ impl NeighborList {
             }
         }
         parts.into_par_iter().for_each(|(lo, idx, mut vs)| {
-            let mut pairs: Vec<(u32, u32)> = Vec::new();
             let mut e = 0;
             for &s in &src[lo..(lo + ROWS).min(n)] {
                 let (a, b) = (self.offsets[s as usize], self.offsets[s as usize + 1]);
-                let row = &self.indices[a..b];
-                match map {
-                    Some(map) => {
-                        pairs.clear();
-                        pairs.extend(row.iter().enumerate().map(|(k, &q)| (map[q as usize], k as u32)));
-                        pairs.sort_unstable();
-                        for (j, &(q, k)) in pairs.iter().enumerate() {
-                            idx[e + j] = q;
-                            for (out, v) in vs.iter_mut().zip(values) {
-                                out[e + j] = v[a + k as usize];
-                            }
-                        }
-                    }
-                    None => {
-                        idx[e..e + row.len()].copy_from_slice(row);
-                        for (out, v) in vs.iter_mut().zip(values) {
-                            out[e..e + row.len()].copy_from_slice(&v[a..b]);
-                        }
-                    }
+                idx[e..e + b - a].copy_from_slice(&self.indices[a..b]);
+                for (out, v) in vs.iter_mut().zip(values) {
+                    out[e..e + b - a].copy_from_slice(&v[a..b]);
                 }
-                e += row.len();
+                e += b - a;
             }
         });
-        (NeighborList { offsets, indices, n_sources }, vals)
+        (NeighborList { offsets, indices, n_sources: self.n_sources }, vals)
     }
 
-    /// The list whose row `i` is row `order[i]` of this one (in parallel, [`Self::relabeled`]).
+    /// The list whose row `i` is row `order[i]` of this one (in parallel, [`Self::rows_from`]).
     pub(crate) fn rows_in(&self, order: &[usize]) -> Self {
         let src: Vec<u32> = order.iter().map(|&p| p as u32).collect();
-        self.relabeled(&src, None, self.n_sources, &[]).0
+        self.rows_from(&src, &[]).0
     }
 
     /// Number of rows (targets).
