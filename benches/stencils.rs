@@ -20,10 +20,10 @@ fn dcpse<const D: usize>() -> DcPse
 where
     Const<D>: SpaceDim<D>,
 {
-    dcpse_for::<D>(2, &Operator::<D>::gradient())
+    dcpse_for::<D>(2, &Derivative::<D>::gradient())
 }
 
-fn dcpse_for<const D: usize>(order: usize, ops: &[Operator<D>]) -> DcPse
+fn dcpse_for<const D: usize>(order: usize, ops: &[Derivative<D>]) -> DcPse
 where
     Const<D>: SpaceDim<D>,
 {
@@ -39,13 +39,13 @@ where
 {
     let n = set.len();
     let d = dcpse::<D>();
-    let ops = Operator::<D>::gradient();
+    let ops = Derivative::<D>::gradient();
     let mut g = c.benchmark_group(format!("{D}D/{label}"));
     g.throughput(Throughput::Elements(n as u64));
     g.sample_size(10);
     // Supports by count (the default) against the radius search at the same N and the same mean
     // support: the radius that encloses, on average, as many neighbours as the count rule gives.
-    let m = Operator::<D>::dx().basis(2, true).expect("basis").len();
+    let m = Derivative::<D>::dx().basis(2, true).expect("basis").len();
     let rule = CountRule { k: default_count(D, m), tie: Support::TIE };
     let counted = NeighborList::by_count(set, rule, None).expect("count");
     let mean = counted.list.support_stats().mean;
@@ -73,9 +73,9 @@ where
     });
     for order in 1..=3 {
         for (name, family) in [
-            ("gradient", Operator::<D>::gradient()),
-            ("laplacian", vec![Operator::laplacian()]),
-            ("hessian", Operator::hessian()),
+            ("gradient", Derivative::<D>::gradient()),
+            ("laplacian", vec![Derivative::laplacian()]),
+            ("hessian", Derivative::hessian()),
         ] {
             let dd = dcpse_for::<D>(order, &family);
             g.bench_with_input(BenchmarkId::new(format!("build/{name}/r{order}"), n), set, |b, s| {

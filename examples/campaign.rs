@@ -157,7 +157,7 @@ fn main() {
                 let order = r.random_range(0..4);
                 let cutoff = value(&mut r) * 4.0;
                 let widen = r.random_range(0..2) == 0;
-                let op = Operator::derivative(MultiIndex([r.random_range(0..3), r.random_range(0..3)]));
+                let op = Derivative::of(MultiIndex([r.random_range(0..3), r.random_range(0..3)]));
                 let periodic = r.random_range(0..3) == 0;
                 let u: Vec<f64> =
                     (0..n).map(|_| if r.random_range(0..20) == 0 { value(&mut r) } else { r.random() }).collect();

@@ -51,7 +51,7 @@ where
         let uu: Vec<f64> = share.iter().map(|&i| u[i]).collect();
         let dec = Decomposition::balanced(c, &pos, None).expect("decomposition");
         let owned = dist::migrate(c, &dec, &pos, &met, &ids, &[&uu]).expect("migration");
-        let (local, st) = dist::stencils(c, &dcpse, &dec, &owned.local, &[Operator::dx()]).expect("stencils");
+        let (local, st) = dist::stencils(c, &dcpse, &dec, &owned.local, &[Derivative::dx()]).expect("stencils");
         let v = dist::apply(c, &local, &st.stencils[0], &owned.fields[0]).expect("apply");
         let own = local.owned_ids();
         let err = own.iter().zip(&v).map(|(&g, d)| (d - exact[g as usize]).abs()).fold(0.0, f64::max);

@@ -13,7 +13,7 @@ fn main() -> Result<()> {
     // get a wider support (an opt-in fallback, reported in the diagnostics).
     let mut dcpse = DcPse::with_kernel(2, Kernel::with_expected_support(2, 24.0)?)?;
     dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
-    let grad = dcpse.stencils(&set, &Operator::gradient(), None)?;
+    let grad = dcpse.stencils(&set, &Derivative::gradient(), None)?;
 
     // Differentiate u = sin(2πx) cos(2πy); compare with the exact ∂u/∂x.
     let tau = std::f64::consts::TAU;

@@ -74,7 +74,7 @@ fn reset_peak() -> bool {
     std::fs::write("/proc/self/clear_refs", "5").is_ok()
 }
 
-fn dcpse<const D: usize>(order: usize, ops: &[Operator<D>]) -> DcPse
+fn dcpse<const D: usize>(order: usize, ops: &[Derivative<D>]) -> DcPse
 where
     Const<D>: SpaceDim<D>,
 {
@@ -98,9 +98,9 @@ fn phases<const D: usize, M: LocalMetric<D>>(set: &ParticleSet<D, M>, reps: usiz
 where
     Const<D>: SpaceDim<D>,
 {
-    let ops = Operator::<D>::gradient();
+    let ops = Derivative::<D>::gradient();
     let d = dcpse::<D>(2, &ops);
-    let grad = Operator::<D>::gradient();
+    let grad = Derivative::<D>::gradient();
     let (list, _) = support::time(reps, || d.supports(set, &grad, None).expect("supports"));
     let (all, st) = support::time(reps, || d.stencils(set, &ops, None).expect("stencils"));
     let u: Vec<f64> = set.positions().iter().map(|p| p[0].sin() + p[1]).collect();
@@ -152,7 +152,7 @@ fn main() {
         let before = status("VmRSS:");
         let (pts, h) = sample::distorted_grid::<2>(n_mem, 0.0, 1.0, 0.25, 1).expect("grid");
         let n = pts.len() as f64;
-        let ops = Operator::<2>::gradient();
+        let ops = Derivative::<2>::gradient();
         let d = dcpse::<2>(2, &ops);
         // Only the set measured is built: an isotropic run never allocates a tensor.
         let (bytes_set, st, kept) = if aniso {

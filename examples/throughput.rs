@@ -30,7 +30,7 @@ fn case<const D: usize, M: LocalMetric<D>>(set: &ParticleSet<D, M>, metric: &'st
 where
     Const<D>: SpaceDim<D>,
 {
-    let ops = Operator::<D>::gradient();
+    let ops = Derivative::<D>::gradient();
     let mut dcpse = DcPse::new(2).expect("dcpse");
     dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
     // Search alone (supports by count), then search + build; the build time is the difference.

@@ -100,7 +100,7 @@ where
 {
     let x = positions::<D>(pts);
     let n = x.len();
-    let ops = Operator::<D>::parse_list(ops)?;
+    let ops = Derivative::<D>::parse_list(ops)?;
     let d = method(order, support)?;
     match metrics {
         Some((flat, is_metric)) => {

@@ -211,7 +211,7 @@ where
     if AXES[..D].contains(&a.field.as_str()) {
         return Err(format!("--field {} is a coordinate column", a.field));
     }
-    let ops = Operator::<D>::parse_list(&a.op).map_err(|e| e.to_string())?;
+    let ops = Derivative::<D>::parse_list(&a.op).map_err(|e| e.to_string())?;
     let order = a.order as usize;
     let m = ops
         .iter()
@@ -530,7 +530,7 @@ fn build<const D: usize, M: LocalMetric<D> + Pack>(
     ranks: &Ranks,
     dcpse: &DcPse,
     set: &ParticleSet<D, M>,
-    ops: &[Operator<D>],
+    ops: &[Derivative<D>],
     pts: &Points<D>,
     u: &[f64],
     estimate: bool,
@@ -644,7 +644,7 @@ fn build_in<const D: usize, M: LocalMetric<D> + Pack>(
     ranks: &Ranks,
     dcpse: &DcPse,
     set: &ParticleSet<D, M>,
-    ops: &[Operator<D>],
+    ops: &[Derivative<D>],
     pts: &Points<D>,
     u: &[f64],
     estimate: bool,

@@ -133,7 +133,7 @@ pub struct Job<'a, const D: usize, M> {
     /// Every particle.
     pub set: &'a ParticleSet<D, M>,
     /// The operators.
-    pub ops: &'a [Operator<D>],
+    pub ops: &'a [Derivative<D>],
     /// The field.
     pub u: &'a [f64],
     /// The operators' column names.

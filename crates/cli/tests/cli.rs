@@ -614,7 +614,7 @@ fn suspects_and_estimates_track_the_true_errors() {
         j["suspect"]["first"].as_array().unwrap().iter().map(|v| v["particle"].as_u64().unwrap()).collect();
     let count = j["suspect"]["count"].as_u64().unwrap() as usize;
     let set = ParticleSet::new(pts.clone(), tensors.clone()).unwrap();
-    let list = DcPse::new(2).unwrap().supports(&set, &[Operator::laplacian()], None).unwrap().list;
+    let list = DcPse::new(2).unwrap().supports(&set, &[Derivative::laplacian()], None).unwrap().list;
     let emax = err.iter().fold(0.0_f64, |a, e| a.max(e.abs()));
     let mut outliers = Vec::new();
     for i in 0..pts.len() {

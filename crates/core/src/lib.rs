@@ -23,7 +23,7 @@
 //! let set = ParticleSet::with_uniform_metric(points, Iso::new(h)?)?;
 //! // Order-2 gradient; the cut-off encloses about 20 neighbours.
 //! let dcpse = DcPse::with_kernel(2, Kernel::with_expected_support(2, 20.0)?)?;
-//! let grad = dcpse.stencils(&set, &Operator::gradient(), None)?;
+//! let grad = dcpse.stencils(&set, &Derivative::gradient(), None)?;
 //! // u = x² + 3y is differentiated exactly by an order-2 operator.
 //! let u: Vec<f64> = set.positions().iter().map(|p| p[0] * p[0] + 3.0 * p[1]).collect();
 //! let dudy = grad.stencils[1].apply_vec(&u)?;
@@ -53,7 +53,7 @@ pub use error::{Error, Result};
 
 /// The items most programs need.
 pub mod prelude {
-    pub use crate::dcpse::{DcPse, MultiIndex, Operator, Stencil, StencilSet};
+    pub use crate::dcpse::{DcPse, Derivative, MultiIndex, Operator, Stencil, StencilSet};
     pub use crate::error::{Error, Result};
     pub use crate::kernel::{Gaussian, Kernel, Window};
     pub use crate::metric::{Iso, LocalMetric, Tensor};

@@ -13,7 +13,7 @@ use std::time::Instant;
 
 use nalgebra::Const;
 
-use aniso_particles::dcpse::{DcPse, Operator, SupportFallback};
+use aniso_particles::dcpse::{DcPse, Derivative, SupportFallback};
 use aniso_particles::error::Result;
 use aniso_particles::kernel::Kernel;
 use aniso_particles::metric::{Iso, LocalMetric};
@@ -116,7 +116,7 @@ fn run<const D: usize, M: LocalMetric<D>>(
 where
     Const<D>: SpaceDim<D>,
 {
-    let ops = [Operator::dx(), Operator::dxx()];
+    let ops = [Derivative::dx(), Derivative::dxx()];
     let mut dcpse = DcPse::new(order)?;
     dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 20 };
     let vals: Vec<(Real, Real, Real)> = set.positions().iter().map(|x| function.eval(x)).collect();
@@ -237,7 +237,7 @@ where
 {
     let mut dcpse = DcPse::with_kernel(order, Kernel::gaussian(cutoff)?)?;
     dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 20 };
-    let st = dcpse.stencils(set, &Operator::<D>::gradient(), periodic)?;
+    let st = dcpse.stencils(set, &Derivative::<D>::gradient(), periodic)?;
     let vals: Vec<(Real, [Real; D])> = set.positions().iter().map(&exact).collect();
     let u: Vec<Real> = vals.iter().map(|v| v.0).collect();
     let g = st.apply_all(&u)?;
@@ -608,7 +608,7 @@ where
         seconds: 0.0,
     };
     let t0 = Instant::now();
-    for (first, ops) in [(0usize, vec![Operator::dx()]), (1, vec![Operator::dxx(), Operator::laplacian()])] {
+    for (first, ops) in [(0usize, vec![Derivative::dx()]), (1, vec![Derivative::dxx(), Derivative::laplacian()])] {
         let m = ops.iter().map(|o| o.basis(order, true).map(|b| b.len())).collect::<Result<Vec<_>>>()?;
         let d = method(m.into_iter().max().unwrap_or(1))?;
         let st = d.stencils(set, &ops, None)?;
@@ -788,12 +788,12 @@ where
     let u: Vec<Real> = set.positions().iter().map(|x| exact(x).0).collect();
     let mut d2 = scoring_operator()?;
     d2.quality = Quality::Moments;
-    let st2 = d2.stencils(set, &Operator::<D>::gradient(), None)?;
+    let st2 = d2.stencils(set, &Derivative::<D>::gradient(), None)?;
     let g2 = st2.apply_all(&u)?;
     let lead = aniso_particles::dcpse::estimate::leading_term(set, &st2, &u, None)?;
     let mut d3 = scoring_operator()?;
     d3.order = 3;
-    let g3 = d3.stencils(set, &Operator::<D>::gradient(), None)?.apply_all(&u)?;
+    let g3 = d3.stencils(set, &Derivative::<D>::gradient(), None)?.apply_all(&u)?;
     let n = set.len();
     let norm = |f: &dyn Fn(usize) -> Real| -> Real { (0..D).map(|k| f(k).powi(2)).sum::<Real>().sqrt() };
     let mut err = Vec::with_capacity(n);

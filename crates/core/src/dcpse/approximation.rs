@@ -2,7 +2,7 @@
 //!
 //! For particle `p` with neighbours `q ∈ N(p)`, scaled reference coordinates
 //! `ẑ_q = G_p (x_p − x_q) / r_c` (so `|ẑ| < 1`), window weights `w_q = φ(|z_q|²)^{1/2}` and the
-//! graded basis `B` of [`Operator::basis`], the weighted Vandermonde matrix is
+//! graded basis `B` of [`Derivative::basis`](super::Derivative::basis), the weighted Vandermonde matrix is
 //! `B_{qγ} = w_q ẑ_q^γ`. The moment conditions `Bᵀ y = b` are solved for their minimum-norm
 //! solution `y = Q R⁻ᵀ b` by a Householder QR of `B` (never the normal equations; METHOD §4.2),
 //! and the stencil weights are `K_pq = w_q y_q`. Within one set the difference form
@@ -21,7 +21,7 @@ use nalgebra::Const;
 use rayon::prelude::*;
 
 use super::multi_index::Basis;
-use super::operator::{CompiledOperator, Operator};
+use super::operator::{CompiledOperator, Operator, basis_for, compile};
 use super::qr;
 use super::stencil::{Diagnostics, Stencil, StencilSet};
 use crate::error::{Error, Result, check_len};
@@ -225,7 +225,7 @@ impl<W: Window> DcPse<W> {
     }
 
     /// The largest basis size of `ops` at this order (within one set or across two).
-    fn largest_basis<const D: usize>(&self, ops: &[Operator<D>], form: Form) -> Result<usize>
+    fn largest_basis<const D: usize, O: Operator<D>>(&self, ops: &[O], form: Form) -> Result<usize>
     where
         Const<D>: SpaceDim<D>,
     {
@@ -234,13 +234,13 @@ impl<W: Window> DcPse<W> {
         }
         let mut m = 0;
         for o in ops {
-            m = m.max(o.basis(self.order, form == Form::WithinSet)?.len());
+            m = m.max(basis_for::<D>(o.name(), o.degree(), self.order, form == Form::WithinSet)?.len());
         }
         Ok(m)
     }
 
     /// The neighbour count `k` of count-based supports for `ops` (`None` in the radius rule).
-    pub(crate) fn support_count<const D: usize>(&self, ops: &[Operator<D>]) -> Result<Option<usize>>
+    pub(crate) fn support_count<const D: usize, O: Operator<D>>(&self, ops: &[O]) -> Result<Option<usize>>
     where
         Const<D>: SpaceDim<D>,
     {
@@ -309,10 +309,10 @@ impl<W: Window> DcPse<W> {
     /// particle's neighbour list and the radius `R_p` (in its reference units) on which its
     /// kernel's cut-off sits. A stage of its own: for users who need only the neighbourhoods, and
     /// for timing the search apart from the build ([`DcPse::stencils_from`]).
-    pub fn supports<const D: usize, M: LocalMetric<D>>(
+    pub fn supports<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
         &self,
         set: &ParticleSet<D, M>,
-        ops: &[Operator<D>],
+        ops: &[O],
         periodic: Option<&PeriodicBox<D>>,
     ) -> Result<CountedList>
     where
@@ -331,10 +331,10 @@ impl<W: Window> DcPse<W> {
 
     /// Builds every particle's support by the support rule, and the stencils of `ops`
     /// ([`DcPse::supports`], then [`DcPse::stencils_from`]).
-    pub fn stencils<const D: usize, M: LocalMetric<D>>(
+    pub fn stencils<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
         &self,
         set: &ParticleSet<D, M>,
-        ops: &[Operator<D>],
+        ops: &[O],
         periodic: Option<&PeriodicBox<D>>,
     ) -> Result<StencilSet>
     where
@@ -346,11 +346,11 @@ impl<W: Window> DcPse<W> {
 
     /// The stencils of `ops` on given supports (from [`DcPse::supports`], or any list with the
     /// radius of every row), with the fallback policy for particles whose system cannot be solved.
-    pub fn stencils_from<const D: usize, M: LocalMetric<D>>(
+    pub fn stencils_from<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
         &self,
         set: &ParticleSet<D, M>,
         supports: CountedList,
-        ops: &[Operator<D>],
+        ops: &[O],
         periodic: Option<&PeriodicBox<D>>,
     ) -> Result<StencilSet>
     where
@@ -381,12 +381,12 @@ impl<W: Window> DcPse<W> {
     /// The stencils of the particles `targets` of `set` (row `i` is particle `targets[i]`; `None`:
     /// every particle) on their given supports (columns: the whole set), with the fallback
     /// policy.
-    fn rows_from<const D: usize, M: LocalMetric<D>>(
+    fn rows_from<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
         &self,
         set: &ParticleSet<D, M>,
         targets: Option<&[usize]>,
         supports: CountedList,
-        ops: &[Operator<D>],
+        ops: &[O],
         periodic: Option<&PeriodicBox<D>>,
     ) -> Result<StencilSet>
     where
@@ -563,11 +563,11 @@ impl<W: Window> DcPse<W> {
     /// Stencils of `ops` within one set on a given neighbour list (one row per particle). In the
     /// radius rule the kernel is the metric's; with supports by count each row's kernel is scaled
     /// to the row: `R_p = (1 + δ) max_q |G_p (x_p − x_q)|`.
-    pub fn stencils_on<const D: usize, M: LocalMetric<D>>(
+    pub fn stencils_on<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
         &self,
         set: &ParticleSet<D, M>,
         list: Arc<NeighborList>,
-        ops: &[Operator<D>],
+        ops: &[O],
         periodic: Option<&PeriodicBox<D>>,
     ) -> Result<StencilSet>
     where
@@ -594,11 +594,11 @@ impl<W: Window> DcPse<W> {
     /// supports searched among all of `set` as well: a caller that holds only the particles
     /// near its rows checks every row's radius ([`Diagnostics::radius`]) against what it holds,
     /// as [`dist::stencils`](crate::dist::stencils) does. Diagnostics are by row.
-    pub fn stencils_of<const D: usize, M: LocalMetric<D>>(
+    pub fn stencils_of<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
         &self,
         set: &ParticleSet<D, M>,
         targets: &[usize],
-        ops: &[Operator<D>],
+        ops: &[O],
         periodic: Option<&PeriodicBox<D>>,
     ) -> Result<StencilSet>
     where
@@ -629,12 +629,12 @@ impl<W: Window> DcPse<W> {
     }
 
     /// [`DcPse::stencils_of`] for targets in any order (distinct), row `i` for `targets[i]`.
-    fn rows_of_targets<const D: usize, M: LocalMetric<D>>(
+    fn rows_of_targets<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
         &self,
         set: &ParticleSet<D, M>,
         targets: &[usize],
         m: usize,
-        ops: &[Operator<D>],
+        ops: &[O],
         periodic: Option<&PeriodicBox<D>>,
     ) -> Result<StencilSet>
     where
@@ -691,15 +691,15 @@ impl<W: Window> DcPse<W> {
     }
 
     /// Rectangular stencils evaluating `ops` at target points (with their own metrics) from the
-    /// values on `sources`; with [`Operator::interpolation`] this is DC-PSE interpolation
+    /// values on `sources`; with [`Derivative::interpolation`](super::Derivative::interpolation) this is DC-PSE interpolation
     /// (METHOD §4.4). The supports follow the support rule (by count: the nearest sources in each
     /// target's metric).
-    pub fn cross_stencils<const D: usize, M: LocalMetric<D>>(
+    pub fn cross_stencils<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
         &self,
         targets: &[[Real; D]],
         target_metrics: &[M],
         sources: &[[Real; D]],
-        ops: &[Operator<D>],
+        ops: &[O],
         periodic: Option<&PeriodicBox<D>>,
     ) -> Result<StencilSet>
     where
@@ -725,13 +725,13 @@ impl<W: Window> DcPse<W> {
     }
 
     /// Rectangular stencils on a given cross-set list (kernel radii as in [`DcPse::stencils_on`]).
-    pub fn cross_stencils_on<const D: usize, M: LocalMetric<D>>(
+    pub fn cross_stencils_on<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
         &self,
         targets: &[[Real; D]],
         target_metrics: &[M],
         sources: &[[Real; D]],
         list: Arc<NeighborList>,
-        ops: &[Operator<D>],
+        ops: &[O],
         periodic: Option<&PeriodicBox<D>>,
     ) -> Result<StencilSet>
     where
@@ -752,12 +752,12 @@ impl<W: Window> DcPse<W> {
     /// with [`OnFailure::Collect`], the (local, sorted) indices of the targets whose system could
     /// not be solved (their rows are zero).
     #[allow(clippy::too_many_arguments)]
-    fn assemble<const D: usize, M: LocalMetric<D>>(
+    fn assemble<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
         &self,
         targets: &Targets<'_, D, M>,
         sup: &Supports,
         sources: &[[Real; D]],
-        ops: &[Operator<D>],
+        ops: &[O],
         form: Form,
         periodic: Option<&PeriodicBox<D>>,
         on_failure: OnFailure,
@@ -781,15 +781,36 @@ impl<W: Window> DcPse<W> {
         let mut groups = Vec::new();
         for &deg in &degrees {
             let members: Vec<usize> = (0..ops.len()).filter(|&i| ops[i].degree() == deg).collect();
-            let basis = ops[members[0]].basis(self.order, within_set)?;
-            let compiled: Vec<CompiledOperator> =
-                members.iter().map(|&i| ops[i].compile(&basis, within_set)).collect::<Result<_>>()?;
+            let basis = basis_for::<D>(ops[members[0]].name(), deg, self.order, within_set)?;
+            let compiled: Vec<CompiledOperator> = members
+                .iter()
+                .map(|&i| {
+                    compile(&ops[i].multi_indices(), &basis, within_set)
+                        .map_err(|e| Error::param("operator", format!("{}: {e}", ops[i].name())))
+                })
+                .collect::<Result<_>>()?;
             // The first degree the stencils do not reproduce: its moments are the leading error
             // term (METHOD §9).
             let residual = Basis::<D>::graded(basis.max_degree() + 1, basis.max_degree() + 1)?;
             let k_res = basis.max_degree() + 1;
             groups.push((basis, members, compiled, residual, k_res, deg));
         }
+        // The coefficients of constant operators, asked for once; variable ones per particle.
+        let n_coef: Vec<usize> = ops.iter().map(|o| o.multi_indices().len()).collect();
+        let mut constant: Vec<Option<Vec<Real>>> = Vec::with_capacity(ops.len());
+        for (i, o) in ops.iter().enumerate() {
+            constant.push(if o.is_constant() {
+                let mut c = vec![0.0; n_coef[i]];
+                o.coefficients(&[0.0; D], &mut c);
+                if let Some(v) = c.iter().find(|v| !v.is_finite()) {
+                    return Err(Error::param("operator", format!("{}: coefficient {v} is not finite", o.name())));
+                }
+                Some(c)
+            } else {
+                None
+            });
+        }
+        let coef_max = n_coef.iter().copied().max().unwrap_or(0);
         let check = self.quality == Quality::Moments;
         let mr_max = groups.iter().map(|g| g.3.len()).max().unwrap_or(0);
         let basis_sizes: Vec<usize> = groups.iter().map(|g| g.0.len()).collect();
@@ -903,6 +924,8 @@ impl<W: Window> DcPse<W> {
                 let mut res_mono: Vec<Real> = Vec::new();
                 let mut dxs: Vec<[Real; D]> = Vec::new();
                 let mut one = vec![0.0; mr_max];
+                let mut coef = vec![0.0; coef_max];
+                let mut ident: Vec<Real> = Vec::new();
                 let mut failed: Vec<usize> = Vec::new();
                 'particles: for p in range.clone() {
                     // A particle before this one failed: nothing here can be the first error.
@@ -1006,15 +1029,38 @@ impl<W: Window> DcPse<W> {
                         rhs.resize(m * nr, 0.0);
                         cbuf.resize(m * nr, 0.0);
                         y.resize(nq * nr, 0.0);
-                        for (r, cop) in compiled.iter().enumerate() {
+                        ident.resize(nr, 0.0);
+                        for (r, (&op_i, cop)) in members.iter().zip(compiled).enumerate() {
+                            let c: &[Real] = match &constant[op_i] {
+                                Some(c) => c,
+                                None => {
+                                    let c = &mut coef[..cop.n_coef()];
+                                    ops[op_i].coefficients(&xp, c);
+                                    if let Some(v) = c.iter().find(|v| !v.is_finite()) {
+                                        return fail(
+                                            p,
+                                            Error::param(
+                                                "operator",
+                                                format!(
+                                                    "{}: coefficient {v} at particle {} is not finite",
+                                                    ops[op_i].name(),
+                                                    global(p)
+                                                ),
+                                            ),
+                                        );
+                                    }
+                                    c
+                                }
+                            };
+                            ident[r] = cop.identity(c);
                             if M::ISOTROPIC {
-                                cop.rhs_iso(g_iso, &mut rhs[r * m..(r + 1) * m]);
+                                cop.rhs_iso(g_iso, c, &mut rhs[r * m..(r + 1) * m]);
                             } else {
-                                cop.rhs_tensor(&g_hat, &mut rhs[r * m..(r + 1) * m]);
+                                cop.rhs_tensor(&g_hat, c, &mut rhs[r * m..(r + 1) * m]);
                             }
                         }
                         qr::min_norm_solve_many(&bmat, nq, m, &tau, &rdiag, &rhs, nr, &mut cbuf, &mut y);
-                        for (r, (&op_i, cop)) in members.iter().zip(compiled).enumerate() {
+                        for (r, &op_i) in members.iter().enumerate() {
                             let yr = &y[r * nq..(r + 1) * nq];
                             let wout = &mut out.weights[op_i][r0 - base..r1 - base];
                             let mut sum = 0.0;
@@ -1023,7 +1069,7 @@ impl<W: Window> DcPse<W> {
                                 sum += *w;
                             }
                             if within_set {
-                                out.diag[op_i][p - range.start] = cop.identity - sum;
+                                out.diag[op_i][p - range.start] = ident[r] - sum;
                             }
                             if check {
                                 // M_α = Σ_q K_pq (x_q − x_p)^α for |α| = K (METHOD §9).

@@ -14,7 +14,7 @@ use nalgebra::Const;
 
 use super::approximation::{DcPse, Quality};
 use super::multi_index::{MultiIndex, of_degree};
-use super::operator::Operator;
+use super::operator::Derivative;
 use super::stencil::{Diagnostics, StencilSet};
 use crate::error::{Error, Result, check_len};
 use crate::metric::LocalMetric;
@@ -70,7 +70,7 @@ pub(crate) fn check_moments(stencils: &StencilSet, rows: usize) -> Result<()> {
 pub(crate) fn combine<const D: usize>(
     diag: &Diagnostics,
     rows: usize,
-    mut derive: impl FnMut(&[Operator<D>]) -> Result<Vec<Vec<Real>>>,
+    mut derive: impl FnMut(&[Derivative<D>]) -> Result<Vec<Vec<Real>>>,
 ) -> Result<Vec<Vec<Real>>> {
     // The K-th derivatives for every distinct K, estimated once each.
     let mut degrees: Vec<usize> = diag.moment_degree.clone();
@@ -79,7 +79,7 @@ pub(crate) fn combine<const D: usize>(
     let mut derivs: Vec<(usize, Vec<MultiIndex<D>>, Vec<Vec<Real>>)> = Vec::new();
     for &k in &degrees {
         let alphas = of_degree::<D>(k);
-        let ops: Vec<Operator<D>> = alphas.iter().map(|a| Operator::derivative(*a)).collect();
+        let ops: Vec<Derivative<D>> = alphas.iter().map(|a| Derivative::of(*a)).collect();
         derivs.push((k, alphas, derive(&ops)?));
     }
     Ok(diag

@@ -10,5 +10,5 @@ mod stencil;
 
 pub use approximation::{DcPse, Quality, Support, SupportFallback};
 pub use multi_index::{Basis, MAX_DEGREE, MultiIndex, of_degree};
-pub use operator::Operator;
+pub use operator::{Derivative, Operator};
 pub use stencil::{CsrMatrix, Diagnostics, DiagnosticsSummary, Stencil, StencilSet};

@@ -1,5 +1,11 @@
-//! Operators: *what* to approximate, as linear combinations `Σ_t c_t ∂^{β_t}` (METHOD §4).
+//! Operators: *what* to approximate (METHOD §4). The [`Operator`] trait is the contract a
+//! builder needs, `L u(x) = Σ_t c_t(x) ∂^{β_t} u(x)`: the multi-indices `β_t` and the
+//! coefficients at a target point; [`Derivative`] is the constant-coefficient implementation
+//! (`∂^β`, the Laplacian, the gradient and Hessian families, linear combinations).
 //!
+//! Because the moment conditions are linear in the right-hand side, a particle's stencil of
+//! `Σ_t c_t(x_p) ∂^{β_t}` is `Σ_t c_t(x_p)` times the stencils of the `∂^{β_t}` on the same
+//! support: the coefficients enter the right-hand side and cost nothing in the factorization.
 //! An operator knows how to write the right-hand side of the moment system for a particle with
 //! inverse smoothing tensor `G` (METHOD Eq. 16 folded in). With reference coordinates
 //! `ẑ = Ĝ (x_p − x_q)` the chain rule gives
@@ -15,17 +21,124 @@ use super::multi_index::{Basis, MultiIndex};
 use crate::error::{Error, Result};
 use crate::space::{Matrix, Real};
 
-/// A linear differential operator `Σ_t c_t ∂^{β_t}` (a `β = 0` term is the identity).
+/// A linear differential operator `L u(x) = Σ_t c_t(x) ∂^{β_t} u(x)` that DC-PSE approximates
+/// (METHOD §4): [`DcPse`](super::DcPse) builds stencils for any implementation.
+///
+/// The multi-indices are fixed; the coefficients may vary from point to point (a
+/// variable-coefficient operator such as `v(x) · ∇`). All operators of one degree `max |β_t|`
+/// share one factorization per particle. A `β = 0` term is the identity (within one set it goes
+/// to the stencil's diagonal). References and boxes of operators are operators, so a mixed list
+/// is a `&[&dyn Operator<D>]`.
+///
+/// ```
+/// use aniso_particles::prelude::*;
+///
+/// /// `x ∂u/∂y`: a coefficient that depends on the point.
+/// struct XDy;
+/// impl Operator<2> for XDy {
+///     fn name(&self) -> &str { "x_dy" }
+///     fn multi_indices(&self) -> Vec<MultiIndex<2>> { vec![MultiIndex([0, 1])] }
+///     fn coefficients(&self, x: &[f64; 2], c: &mut [f64]) { c[0] = x[0]; }
+/// }
+/// let (points, h) = sample::distorted_grid::<2>(24, 0.0, 1.0, 0.3, 1)?;
+/// let set = ParticleSet::new(points, vec![Iso::new(h)?; 24 * 24])?;
+/// let u: Vec<f64> = set.positions().iter().map(|x| x[1] * x[1]).collect();
+/// let st = DcPse::new(2)?.stencils(&set, &[XDy], None)?;
+/// let v = st.apply_all(&u)?;
+/// for (x, v) in set.positions().iter().zip(&v[0]) {
+///     assert!((v - 2.0 * x[0] * x[1]).abs() < 1e-8); // exact on quadratics at order 2
+/// }
+/// # Ok::<(), aniso_particles::Error>(())
+/// ```
+pub trait Operator<const D: usize>: Sync {
+    /// The name that labels the operator's stencil (an output column).
+    fn name(&self) -> &str;
+    /// The multi-indices `β_t` of the terms, in the order of [`Operator::coefficients`].
+    fn multi_indices(&self) -> Vec<MultiIndex<D>>;
+    /// Writes the coefficients `c_t(x)` at the target point `x` into `c` (one per multi-index).
+    /// A non-finite coefficient is refused with an error naming the particle.
+    fn coefficients(&self, x: &[Real; D], c: &mut [Real]);
+    /// `true` when the coefficients are the same at every point: the builder then asks for them
+    /// once instead of once per particle.
+    fn is_constant(&self) -> bool {
+        false
+    }
+    /// The degree `max |β_t|`: it sets the basis (degrees up to `degree + r − 1`).
+    fn degree(&self) -> usize {
+        self.multi_indices().iter().map(|b| b.degree()).max().unwrap_or(0)
+    }
+}
+
+impl<const D: usize, T: Operator<D> + ?Sized> Operator<D> for &T {
+    fn name(&self) -> &str {
+        (**self).name()
+    }
+    fn multi_indices(&self) -> Vec<MultiIndex<D>> {
+        (**self).multi_indices()
+    }
+    fn coefficients(&self, x: &[Real; D], c: &mut [Real]) {
+        (**self).coefficients(x, c)
+    }
+    fn is_constant(&self) -> bool {
+        (**self).is_constant()
+    }
+    fn degree(&self) -> usize {
+        (**self).degree()
+    }
+}
+
+impl<const D: usize, T: Operator<D> + ?Sized + Send> Operator<D> for Box<T> {
+    fn name(&self) -> &str {
+        (**self).name()
+    }
+    fn multi_indices(&self) -> Vec<MultiIndex<D>> {
+        (**self).multi_indices()
+    }
+    fn coefficients(&self, x: &[Real; D], c: &mut [Real]) {
+        (**self).coefficients(x, c)
+    }
+    fn is_constant(&self) -> bool {
+        (**self).is_constant()
+    }
+    fn degree(&self) -> usize {
+        (**self).degree()
+    }
+}
+
+/// The basis of an operator of degree `degree` at order `r` (METHOD §4.1): degrees
+/// `min ..= degree + r − 1`, where the lowest degree is 1 for stencils within one set
+/// (difference form `u_q − u_p`) and 0 across two sets.
+pub(crate) fn basis_for<const D: usize>(name: &str, degree: usize, order: usize, within_set: bool) -> Result<Basis<D>> {
+    if order == 0 {
+        return Err(Error::param("order", "the order of accuracy must be at least 1"));
+    }
+    let hi = degree + order - 1;
+    if hi > super::multi_index::MAX_DEGREE {
+        return Err(Error::param(
+            "order",
+            format!(
+                "{name} at order {order} needs a basis of degree {hi}, beyond the largest degree {} whose monomial \
+                 moment system double precision resolves",
+                super::multi_index::MAX_DEGREE
+            ),
+        ));
+    }
+    let lo = if within_set { 1 } else { 0 };
+    Basis::graded(lo.min(hi), hi)
+}
+
+/// A constant-coefficient linear differential operator `Σ_t c_t ∂^{β_t}` (a `β = 0` term is the
+/// identity): the built-in [`Operator`].
 #[derive(Clone, Debug, PartialEq)]
-pub struct Operator<const D: usize> {
+pub struct Derivative<const D: usize> {
     terms: Vec<(Real, MultiIndex<D>)>,
     name: String,
 }
 
-impl<const D: usize> Operator<D> {
+impl<const D: usize> Derivative<D> {
     /// `∂^β`.
-    pub fn derivative(beta: MultiIndex<D>) -> Self {
-        Operator { terms: vec![(1.0, beta)], name: beta.to_string() }
+    pub fn of(beta: MultiIndex<D>) -> Self {
+        Derivative { terms: vec![(1.0, beta)], name: beta.to_string() }
     }
     /// Parses a comma-separated operator list, as the command line and the Python binding take
     /// it: `dx dy dz` (first partials), `dxx dyy dxy …` (second), `lap`, `grad` (all first
@@ -80,7 +193,7 @@ impl<const D: usize> Operator<D> {
                 }
                 // A comma-free name (a CSV column, a dict key): d[2,1] → d_2_1.
                 let name = format!("d_{}", v.iter().map(|b| b.to_string()).collect::<Vec<_>>().join("_"));
-                ops.push(Self::derivative(MultiIndex(std::array::from_fn(|k| v[k]))).named(&name));
+                ops.push(Self::of(MultiIndex(std::array::from_fn(|k| v[k]))).named(&name));
             } else if let Some(ax) = p.strip_prefix('d') {
                 let chars: Vec<char> = ax.chars().collect();
                 match chars.as_slice() {
@@ -104,7 +217,7 @@ impl<const D: usize> Operator<D> {
     }
     /// `∂^k / ∂x_axis^k`.
     pub fn partial(axis: usize, order: u8) -> Result<Self> {
-        let mut op = Self::derivative(MultiIndex::axis(axis, order)?);
+        let mut op = Self::of(MultiIndex::axis(axis, order)?);
         let ax = ["x", "y", "z"][axis];
         op.name = format!("d{}", ax.repeat(order as usize));
         Ok(op)
@@ -126,18 +239,18 @@ impl<const D: usize> Operator<D> {
         let mut b = MultiIndex::axis(i, 1)?;
         b = b.plus(&MultiIndex::axis(j, 1)?);
         let ax = ["x", "y", "z"];
-        let mut op = Self::derivative(b);
+        let mut op = Self::of(b);
         op.name = format!("d{}{}", ax[i.min(j)], ax[i.max(j)]);
         Ok(op)
     }
     /// The Laplacian `Σ_i ∂²/∂x_i²`.
     pub fn laplacian() -> Self {
         let terms = (0..D).map(|k| (1.0, MultiIndex::axis(k, 2).expect("axis exists"))).collect();
-        Operator { terms, name: "lap".into() }
+        Derivative { terms, name: "lap".into() }
     }
     /// The identity (`β = 0`): interpolation when used across two particle sets.
     pub fn interpolation() -> Self {
-        Operator { terms: vec![(1.0, MultiIndex::ZERO)], name: "interp".into() }
+        Derivative { terms: vec![(1.0, MultiIndex::ZERO)], name: "interp".into() }
     }
     /// The gradient family `(∂/∂x_1, …, ∂/∂x_D)`: `D` operators of one degree, so one
     /// factorization per particle serves them all.
@@ -163,7 +276,7 @@ impl<const D: usize> Operator<D> {
             return Err(Error::param("operator", format!("coefficient {c} is not finite")));
         }
         let name = terms.iter().map(|(c, b)| format!("{c}*{b}")).collect::<Vec<_>>().join("+");
-        Ok(Operator { terms, name })
+        Ok(Derivative { terms, name })
     }
     /// `self + other`.
     pub fn plus(mut self, other: &Self) -> Self {
@@ -199,75 +312,79 @@ impl<const D: usize> Operator<D> {
     /// The basis for order `r` (METHOD §4.1): degrees `min ..= degree + r − 1`, where the lowest
     /// degree is 1 for stencils within one set (difference form `u_q − u_p`) and 0 across two sets.
     pub fn basis(&self, order: usize, within_set: bool) -> Result<Basis<D>> {
-        if order == 0 {
-            return Err(Error::param("order", "the order of accuracy must be at least 1"));
-        }
-        let hi = self.degree() + order - 1;
-        if hi > super::multi_index::MAX_DEGREE {
-            return Err(Error::param(
-                "order",
-                format!(
-                    "{} at order {order} needs a basis of degree {hi}, beyond the largest degree {} whose monomial \
-                     moment system double precision resolves",
-                    self.name(),
-                    super::multi_index::MAX_DEGREE
-                ),
-            ));
-        }
-        let lo = if within_set { 1 } else { 0 };
-        Basis::graded(lo.min(hi), hi)
-    }
-
-    /// Precomputes the right-hand-side program of this operator on `basis`.
-    pub(crate) fn compile(&self, basis: &Basis<D>, within_set: bool) -> Result<CompiledOperator> {
-        let mut identity = 0.0;
-        let mut terms = Vec::new();
-        for &(c, beta) in &self.terms {
-            let k = beta.degree();
-            if k == 0 && within_set {
-                identity += c;
-                continue;
-            }
-            let axes = beta.axes();
-            let sign = if k % 2 == 0 { 1.0 } else { -1.0 };
-            let iso_pos = basis.position(&beta).ok_or_else(|| {
-                Error::param(
-                    "operator",
-                    format!("{beta} is not in the basis of degrees {}..={}", basis.min_degree(), basis.max_degree()),
-                )
-            })?;
-            // Every sequence (m_1 … m_k) ∈ {0…D−1}^k with its target monomial α.
-            let count = D.pow(k as u32);
-            let mut seqs = Vec::with_capacity(count);
-            let mut flat = Vec::with_capacity(count * k);
-            for code in 0..count {
-                let mut rem = code;
-                let mut alpha = [0u8; D];
-                for _ in 0..k {
-                    let m = rem % D;
-                    rem /= D;
-                    alpha[m] += 1;
-                    flat.push(m as u8);
-                }
-                let a = MultiIndex(alpha);
-                let pos = basis.position(&a).expect("same degree as beta");
-                seqs.push((pos, a.factorial()));
-            }
-            terms.push(CompiledTerm {
-                scale: c * sign,
-                degree: k,
-                axes,
-                seqs,
-                flat,
-                iso_pos,
-                iso_fact: beta.factorial(),
-            });
-        }
-        Ok(CompiledOperator { identity, terms })
+        basis_for(&self.name, self.degree(), order, within_set)
     }
 }
 
-impl<const D: usize> fmt::Display for Operator<D> {
+impl<const D: usize> Operator<D> for Derivative<D> {
+    fn name(&self) -> &str {
+        &self.name
+    }
+    fn multi_indices(&self) -> Vec<MultiIndex<D>> {
+        self.terms.iter().map(|t| t.1).collect()
+    }
+    fn coefficients(&self, _x: &[Real; D], c: &mut [Real]) {
+        for (c, t) in c.iter_mut().zip(&self.terms) {
+            *c = t.0;
+        }
+    }
+    fn is_constant(&self) -> bool {
+        true
+    }
+    fn degree(&self) -> usize {
+        Derivative::degree(self)
+    }
+}
+
+/// Precomputes the right-hand-side program of the operator with multi-indices `betas` on `basis`
+/// (coefficients are supplied per particle).
+pub(crate) fn compile<const D: usize>(
+    betas: &[MultiIndex<D>],
+    basis: &Basis<D>,
+    within_set: bool,
+) -> Result<CompiledOperator> {
+    if betas.is_empty() {
+        return Err(Error::param("operator", "an operator needs at least one term"));
+    }
+    let mut identity = Vec::new();
+    let mut terms = Vec::new();
+    for (coef, &beta) in betas.iter().enumerate() {
+        let k = beta.degree();
+        if k == 0 && within_set {
+            identity.push(coef);
+            continue;
+        }
+        let axes = beta.axes();
+        let sign = if k % 2 == 0 { 1.0 } else { -1.0 };
+        let iso_pos = basis.position(&beta).ok_or_else(|| {
+            Error::param(
+                "operator",
+                format!("{beta} is not in the basis of degrees {}..={}", basis.min_degree(), basis.max_degree()),
+            )
+        })?;
+        // Every sequence (m_1 … m_k) ∈ {0…D−1}^k with its target monomial α.
+        let count = D.pow(k as u32);
+        let mut seqs = Vec::with_capacity(count);
+        let mut flat = Vec::with_capacity(count * k);
+        for code in 0..count {
+            let mut rem = code;
+            let mut alpha = [0u8; D];
+            for _ in 0..k {
+                let m = rem % D;
+                rem /= D;
+                alpha[m] += 1;
+                flat.push(m as u8);
+            }
+            let a = MultiIndex(alpha);
+            let pos = basis.position(&a).expect("same degree as beta");
+            seqs.push((pos, a.factorial()));
+        }
+        terms.push(CompiledTerm { coef, sign, degree: k, axes, seqs, flat, iso_pos, iso_fact: beta.factorial() });
+    }
+    Ok(CompiledOperator { identity, terms, n_coef: betas.len() })
+}
+
+impl<const D: usize> fmt::Display for Derivative<D> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(&self.name)
     }
@@ -275,7 +392,9 @@ impl<const D: usize> fmt::Display for Operator<D> {
 
 #[derive(Clone, Debug)]
 pub(crate) struct CompiledTerm {
-    scale: Real,
+    /// Index of the term's coefficient.
+    coef: usize,
+    sign: Real,
     degree: usize,
     axes: Vec<u8>,
     seqs: Vec<(usize, Real)>,
@@ -287,27 +406,38 @@ pub(crate) struct CompiledTerm {
 /// The right-hand-side program of an operator on a fixed basis.
 #[derive(Clone, Debug)]
 pub(crate) struct CompiledOperator {
-    /// Coefficient of the identity (β = 0 terms within one set): added to the diagonal.
-    pub identity: Real,
+    /// The coefficients of the identity (β = 0 terms within one set): they go to the diagonal.
+    identity: Vec<usize>,
     terms: Vec<CompiledTerm>,
+    n_coef: usize,
 }
 
 impl CompiledOperator {
-    /// Writes `b` for a particle whose scaled frame is `Ĝ = s I`.
-    pub fn rhs_iso(&self, s: Real, b: &mut [Real]) {
+    /// The number of coefficients the operator takes.
+    pub fn n_coef(&self) -> usize {
+        self.n_coef
+    }
+    /// The identity's coefficient for the coefficients `c`.
+    pub fn identity(&self, c: &[Real]) -> Real {
+        self.identity.iter().fold(0.0, |a, &t| a + c[t])
+    }
+    /// Writes `b` for a particle whose scaled frame is `Ĝ = s I`, with coefficients `c`.
+    pub fn rhs_iso(&self, s: Real, c: &[Real], b: &mut [Real]) {
         b.fill(0.0);
         for t in &self.terms {
-            b[t.iso_pos] += t.scale * t.iso_fact * s.powi(t.degree as i32);
+            b[t.iso_pos] += c[t.coef] * t.sign * t.iso_fact * s.powi(t.degree as i32);
         }
     }
-    /// Writes `b` for a particle with scaled frame `Ĝ` (METHOD Eq. 16 folded in).
-    pub fn rhs_tensor<const D: usize>(&self, g: &Matrix<D>, b: &mut [Real]) {
+    /// Writes `b` for a particle with scaled frame `Ĝ` (METHOD Eq. 16 folded in), with
+    /// coefficients `c`.
+    pub fn rhs_tensor<const D: usize>(&self, g: &Matrix<D>, c: &[Real], b: &mut [Real]) {
         b.fill(0.0);
         for t in &self.terms {
             let k = t.degree;
+            let scale = c[t.coef] * t.sign;
             for (s, &(pos, afact)) in t.seqs.iter().enumerate() {
                 let ms = &t.flat[s * k..(s + 1) * k];
-                let mut prod = t.scale * afact;
+                let mut prod = scale * afact;
                 for (m, i) in ms.iter().zip(&t.axes) {
                     prod *= g[(*m as usize, *i as usize)];
                 }

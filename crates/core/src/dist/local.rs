@@ -380,12 +380,12 @@ const WIDTH_MARGIN: Real = 1.25;
 /// in their order; columns: all local particles). Errors name particles by their global
 /// numbers; the diagnostics are by row. The fallback policy applies (its widened supports are
 /// checked against the ghosts like the others).
-pub fn stencils<C: Comm, const D: usize, M: LocalMetric<D> + Pack, W: Window>(
+pub fn stencils<C: Comm, const D: usize, M: LocalMetric<D> + Pack, W: Window, O: Operator<D>>(
     comm: &C,
     dcpse: &DcPse<W>,
     dec: &Decomposition<D>,
     owned: &LocalSet<D, M>,
-    ops: &[Operator<D>],
+    ops: &[O],
 ) -> Result<(LocalSet<D, M>, StencilSet)>
 where
     Const<D>: SpaceDim<D>,

@@ -35,12 +35,13 @@ use nalgebra::Const;
 
 use super::rk::{RungeKutta, Scheme};
 use crate::error::{Error, Result, check_len};
+use crate::kernel::Window;
 use crate::metric::{LocalMetric, Tensor};
 use crate::monitor::Monitor;
 use crate::neighbors::PeriodicBox;
 use crate::observe::{Event, Observer, StepInfo, StepLimit};
 use crate::optim::Minimizer;
-use crate::organize::{SelfOrganizer, ToleranceOrganizer};
+use crate::organize::{PairPotential, SelfOrganizer, ToleranceOrganizer};
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim};
 
@@ -103,7 +104,8 @@ where
     }
 }
 
-impl<const D: usize, Mon: Monitor<D>, Min: Minimizer> Reorganizer<D, Mon::Metric> for SelfOrganizer<D, Mon, Min>
+impl<const D: usize, Mon: Monitor<D>, Min: Minimizer, P: PairPotential, W: Window> Reorganizer<D, Mon::Metric>
+    for SelfOrganizer<D, Mon, Min, P, W>
 where
     Const<D>: SpaceDim<D>,
 {

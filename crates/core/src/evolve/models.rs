@@ -14,7 +14,7 @@
 use nalgebra::Const;
 
 use super::lagrangian::{LagrangianModel, RateInfo, check_rate_lengths};
-use crate::dcpse::{DcPse, Operator, Stencil, SupportFallback};
+use crate::dcpse::{DcPse, Derivative, Stencil, SupportFallback};
 use crate::error::{Error, Result};
 use crate::metric::LocalMetric;
 use crate::neighbors::PeriodicBox;
@@ -54,7 +54,7 @@ fn diffusion<const D: usize, M: LocalMetric<D>>(
 where
     Const<D>: SpaceDim<D>,
 {
-    let st = dcpse.stencils(set, &[Operator::laplacian()], periodic)?;
+    let st = dcpse.stencils(set, &[Derivative::laplacian()], periodic)?;
     st.stencils[0].apply(u, out)?;
     for v in out.iter_mut() {
         *v *= kappa;

@@ -24,7 +24,7 @@ use nalgebra::Const;
 
 use super::{FieldSample, Monitor, Resolution, cap_lengths, check_sample, corrected};
 use crate::dcpse::estimate::DERIVATIVE_ORDER;
-use crate::dcpse::{DcPse, MultiIndex, Operator, of_degree};
+use crate::dcpse::{DcPse, Derivative, MultiIndex, of_degree};
 use crate::error::{Error, Result};
 use crate::kernel::Window;
 use crate::metric::{Iso, Tensor};
@@ -87,7 +87,7 @@ impl ErrorTarget {
         Const<D>: SpaceDim<D>,
     {
         let alphas = of_degree::<D>(self.order + 1);
-        let ops: Vec<Operator<D>> = alphas.iter().map(|a| Operator::derivative(*a)).collect();
+        let ops: Vec<Derivative<D>> = alphas.iter().map(|a| Derivative::of(*a)).collect();
         let dcpse = DcPse::new(DERIVATIVE_ORDER)?;
         // Supports by count, shaped by the particles' own kernels where the sample has them
         // (else round: the metric gives only their shape, so a unit length serves).
@@ -195,7 +195,7 @@ where
     let set = ParticleSet::with_uniform_metric(pts, Iso::new(h)?)?;
     let mut d = *dcpse;
     d.quality = crate::dcpse::Quality::ConditionOnly;
-    let st = d.stencils(&set, &[Operator::derivative(MultiIndex::axis(0, 1)?)], None)?;
+    let st = d.stencils(&set, &[Derivative::of(MultiIndex::axis(0, 1)?)], None)?;
     let kf: Real = (1..=k).map(|i| i as Real).product();
     let u: Vec<Real> = set.positions().iter().map(|x| (x[0] - 0.5).powi(k as i32) / kf).collect();
     let du = st.stencils[0].apply_vec(&u)?;

@@ -39,11 +39,11 @@ use std::time::Instant;
 use nalgebra::Const;
 
 use super::adapt::{insertion_candidates, needed_neighbors, removal_mask};
-use super::potential::{Morse, PairEnergy, PairWeight, Walls};
+use super::potential::{Morse, PairEnergy, PairPotential, PairWeight, Walls};
 use super::target::TargetMetric;
-use crate::dcpse::{DcPse, Operator, SupportFallback};
+use crate::dcpse::{DcPse, Derivative, Support, SupportFallback};
 use crate::error::{Error, Result, check_len};
-use crate::kernel::Kernel;
+use crate::kernel::{DEFAULT_CUTOFF, Gaussian, Kernel, Window};
 use crate::metric::LocalMetric;
 use crate::monitor::{FieldSample, Monitor};
 use crate::neighbors::{NeighborList, PeriodicBox};
@@ -281,14 +281,21 @@ pub struct Organized<const D: usize, M> {
     pub timings: Timings,
 }
 
-/// Algorithm 1, composed at compile time from a monitor and a minimizer.
-pub struct SelfOrganizer<const D: usize, Mon, Min> {
+/// Algorithm 1, composed at compile time from a monitor, a minimizer, a pair potential (the
+/// generalized [`Morse`] by default) and the window of its DC-PSE kernels ([`Gaussian`] by
+/// default: the derivatives the monitor reads and the interpolation of the fields).
+pub struct SelfOrganizer<const D: usize, Mon, Min, P = Morse, W = Gaussian> {
     /// The monitor.
     pub monitor: Mon,
     /// The minimizer.
     pub minimizer: Min,
     /// The parameters.
     pub options: OrganizeOptions<D>,
+    /// The pair potential; the run truncates it at
+    /// [`OrganizeOptions::potential_cutoff`] ([`PairPotential::truncated`]).
+    pub potential: P,
+    /// The window of the DC-PSE kernels (cut-off [`DEFAULT_CUTOFF`] at each support's edge).
+    pub window: W,
 }
 
 fn flat<const D: usize>(p: &[[Real; D]]) -> Vec<Real> {
@@ -303,9 +310,33 @@ impl<const D: usize, Mon: Monitor<D>, Min: Minimizer> SelfOrganizer<D, Mon, Min>
 where
     Const<D>: SpaceDim<D>,
 {
-    /// A self-organizer.
+    /// A self-organizer with the Morse potential and the Gaussian window.
     pub fn new(monitor: Mon, minimizer: Min, options: OrganizeOptions<D>) -> Self {
-        SelfOrganizer { monitor, minimizer, options }
+        let potential = Morse::new(2.0).expect("2 exceeds the minimum at 1");
+        SelfOrganizer { monitor, minimizer, options, potential, window: Gaussian }
+    }
+}
+
+impl<const D: usize, Mon: Monitor<D>, Min: Minimizer, P: PairPotential, W: Window> SelfOrganizer<D, Mon, Min, P, W>
+where
+    Const<D>: SpaceDim<D>,
+{
+    /// The same organizer with another pair potential (see [`PairPotential`] for its contract).
+    pub fn with_potential<P2: PairPotential>(self, potential: P2) -> SelfOrganizer<D, Mon, Min, P2, W> {
+        let SelfOrganizer { monitor, minimizer, options, window, .. } = self;
+        SelfOrganizer { monitor, minimizer, options, potential, window }
+    }
+
+    /// The same organizer with another window for its DC-PSE kernels.
+    pub fn with_window<W2: Window>(self, window: W2) -> SelfOrganizer<D, Mon, Min, P, W2> {
+        let SelfOrganizer { monitor, minimizer, options, potential, .. } = self;
+        SelfOrganizer { monitor, minimizer, options, potential, window }
+    }
+
+    /// The DC-PSE of order `order` on this organizer's window: supports by count, cut-off
+    /// [`DEFAULT_CUTOFF`] (with the Gaussian, [`DcPse::new`]).
+    fn dcpse(&self, order: usize) -> Result<DcPse<W>> {
+        DcPse::with_kernel(order, Kernel::new(self.window, DEFAULT_CUTOFF)?).map(|d| d.with_support(Support::count()))
     }
 
     fn validate<M0: LocalMetric<D>>(&self, start: &ParticleSet<D, M0>, field: &str) -> Result<()> {
@@ -314,7 +345,7 @@ where
         if !(dmin > 0.0 && dmin <= dmax) {
             return Err(Error::param("dmin", format!("need 0 < dmin <= dmax, got dmin = {dmin}, dmax = {dmax}")));
         }
-        let m = Operator::<D>::dx().basis(o.order, true)?.len();
+        let m = Derivative::<D>::dx().basis(o.order, true)?.len();
         if o.n_star < m + 2 || o.n_abs == 0 || o.n_abs > o.n_star {
             return Err(Error::param(
                 "n_star",
@@ -384,12 +415,12 @@ where
         // 1. Derivatives on the old set.
         let t = Instant::now();
         let u = start.field(field)?;
-        let mut ops = Operator::<D>::gradient();
+        let mut ops = Derivative::<D>::gradient();
         let needs_h = self.monitor.needs_hessian();
         if needs_h {
-            ops.extend(Operator::<D>::hessian());
+            ops.extend(Derivative::<D>::hessian());
         }
-        let mut dcpse = DcPse::new(o.order)?;
+        let mut dcpse = self.dcpse(o.order)?;
         dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 20 };
         let st = dcpse.stencils(start, &ops, periodic)?;
         let d = st.apply_all(u)?;
@@ -466,7 +497,7 @@ where
             StartRule::Fill(f) => super::fill::metric_fill(domain, &target, &f, max_particles)?,
         };
         timings.adapt += t.elapsed().as_secs_f64();
-        let morse = Morse::new(o.potential_cutoff)?;
+        let potential = self.potential.truncated(o.potential_cutoff)?;
         let mut history: Vec<OuterInfo> = Vec::new();
         let mut steps = 0;
         let mut last_energy: Option<Real> = None;
@@ -537,7 +568,7 @@ where
                 self.minimizer.reset();
                 last_n = pos.len();
             }
-            let mut energy = PairEnergy::new(&met, &pairs, Some(domain), morse, o.max_move)?
+            let mut energy = PairEnergy::new(&met, &pairs, Some(domain), potential, o.max_move)?
                 .with_weight(o.pair_weight)
                 .with_walls(o.walls);
             let mut x = flat(&pos);
@@ -643,7 +674,8 @@ where
         let mut set = ParticleSet::new(pos, met)?;
         let fields: Vec<String> = start.field_names().map(|s| s.to_string()).collect();
         if !fields.is_empty() {
-            let interp = interpolation_stencil(
+            let interp = interpolation_stencil_with(
+                self.window,
                 set.positions(),
                 set.metrics(),
                 old_pos,
@@ -767,8 +799,24 @@ pub fn interpolation_stencil<const D: usize, M: LocalMetric<D>>(
 where
     Const<D>: SpaceDim<D>,
 {
+    interpolation_stencil_with(Gaussian, targets, metrics, sources, order, cutoff, periodic)
+}
+
+/// [`interpolation_stencil`] with the kernel window `window` instead of the Gaussian.
+pub fn interpolation_stencil_with<const D: usize, M: LocalMetric<D>, W: Window>(
+    window: W,
+    targets: &[[Real; D]],
+    metrics: &[M],
+    sources: &[[Real; D]],
+    order: usize,
+    cutoff: Real,
+    periodic: Option<&PeriodicBox<D>>,
+) -> Result<crate::dcpse::Stencil>
+where
+    Const<D>: SpaceDim<D>,
+{
     use crate::neighbors::local_spacing;
-    let op = Operator::<D>::interpolation();
+    let op = Derivative::<D>::interpolation();
     let m = op.basis(order, false)?.len();
     let need = (3 * m).min(sources.len());
     // Widen by the spacing of the nearest sources (those in reach of the unwidened ellipse, else
@@ -807,7 +855,7 @@ where
         }
         list = widen(&list, &mut metrics, &short, 1.25)?;
     }
-    let dcpse = DcPse::with_kernel(order, Kernel::gaussian(cutoff)?)?;
+    let dcpse = DcPse::with_kernel(order, Kernel::new(window, cutoff)?)?;
     for _ in 0..64 {
         match dcpse.cross_stencils_on(
             targets,

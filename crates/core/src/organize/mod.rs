@@ -11,7 +11,7 @@ pub mod tolerance;
 
 pub use driver::{OrganizeOptions, OrganizeTermination, Organized, ParticleLimit, SelfOrganizer, StartRule, Timings};
 pub use fill::{FillOptions, metric_fill};
-pub use potential::{Morse, PairEnergy, PairWeight, Walls};
+pub use potential::{Morse, PairEnergy, PairPotential, PairWeight, Walls};
 pub use quality::{DistributionQuality, distribution_quality};
 pub use target::TargetMetric;
 pub use tolerance::{Round, ToleranceOptions, ToleranceOrganizer, ToleranceRun, organize_to_tolerance};

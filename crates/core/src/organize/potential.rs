@@ -59,6 +59,39 @@ use crate::neighbors::{NeighborList, PeriodicBox};
 use crate::optim::Objective;
 use crate::space::{Real, SpaceDim, Vector};
 
+/// A pair potential `V(s)` of the reference distance `s` (METHOD §6.1), truncated at its
+/// cut-off `s_c`: what the particle energy ([`PairEnergy`]) and the organizer sum over pairs.
+///
+/// The contract, which the organizer's insertion and removal rules rely on: the minimum (the
+/// equilibrium spacing of a pair) is at `s = 1`; `V` and `V'` are continuous and vanish at
+/// and beyond `s_c` (a shifted-force truncation does this), so the energy is C¹ as pairs cross
+/// the cut-off; `V` is finite at `s = 0`. [`Morse`] is the built-in one; the organizer takes
+/// another through
+/// [`SelfOrganizer::with_potential`](super::SelfOrganizer::with_potential).
+pub trait PairPotential: Copy + Send + Sync + std::fmt::Debug + 'static {
+    /// The same potential truncated at `cutoff` (`s_c > 1`); the organizer calls it with
+    /// [`OrganizeOptions::potential_cutoff`](super::OrganizeOptions::potential_cutoff).
+    fn truncated(&self, cutoff: Real) -> Result<Self>;
+    /// The cut-off `s_c`.
+    fn cutoff(&self) -> Real;
+    /// `(V(s), V'(s))`; zero beyond the cut-off.
+    fn eval(&self, s: Real) -> (Real, Real);
+}
+
+impl PairPotential for Morse {
+    fn truncated(&self, cutoff: Real) -> Result<Self> {
+        Morse::new(cutoff)
+    }
+    #[inline]
+    fn cutoff(&self) -> Real {
+        self.cutoff
+    }
+    #[inline]
+    fn eval(&self, s: Real) -> (Real, Real) {
+        Morse::eval(self, s)
+    }
+}
+
 /// The truncated, shifted-force generalized Morse potential.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Morse {
@@ -127,11 +160,11 @@ pub enum Walls {
 
 /// The particle energy `W(x)` for frozen per-particle target tensors, as an [`Objective`] over
 /// the flat positions `[x_0, y_0, (z_0,) x_1, …]`.
-pub struct PairEnergy<'a, const D: usize, M> {
+pub struct PairEnergy<'a, const D: usize, M, P = Morse> {
     metrics: &'a [M],
     pairs: &'a NeighborList,
     domain: Option<&'a PeriodicBox<D>>,
-    potential: Morse,
+    potential: P,
     max_move: Real,
     /// `w_p` per particle for [`PairWeight::Volume`]; empty for [`PairWeight::Directional`].
     volume: Vec<Real>,
@@ -143,7 +176,7 @@ pub struct PairEnergy<'a, const D: usize, M> {
     max_reach: [Real; D],
 }
 
-impl<'a, const D: usize, M: LocalMetric<D>> PairEnergy<'a, D, M>
+impl<'a, const D: usize, M: LocalMetric<D>, P: PairPotential> PairEnergy<'a, D, M, P>
 where
     Const<D>: SpaceDim<D>,
 {
@@ -157,7 +190,7 @@ where
         metrics: &'a [M],
         pairs: &'a NeighborList,
         domain: Option<&'a PeriodicBox<D>>,
-        potential: Morse,
+        potential: P,
         max_move: Real,
     ) -> Result<Self> {
         check_len("pair list rows", metrics.len(), pairs.len())?;
@@ -385,7 +418,7 @@ where
 
 const CHUNK: usize = 512;
 
-impl<const D: usize, M: LocalMetric<D>> Objective for PairEnergy<'_, D, M>
+impl<const D: usize, M: LocalMetric<D>, P: PairPotential> Objective for PairEnergy<'_, D, M, P>
 where
     Const<D>: SpaceDim<D>,
 {

@@ -17,7 +17,7 @@ use nalgebra::Const;
 
 use super::driver::{OrganizeOptions, OrganizeTermination, Organized, SelfOrganizer};
 use crate::dcpse::estimate::leading_term;
-use crate::dcpse::{DcPse, Operator, Quality};
+use crate::dcpse::{DcPse, Derivative, Quality};
 use crate::error::{Error, Result};
 use crate::metric::{LocalMetric, Tensor};
 use crate::monitor::{ErrorTarget, lattice_constant};
@@ -113,7 +113,7 @@ where
     let mut d = *estimator;
     d.quality = Quality::Moments;
     let u = set.field(field)?;
-    let st = d.stencils(set, &Operator::<D>::gradient(), periodic)?;
+    let st = d.stencils(set, &Derivative::<D>::gradient(), periodic)?;
     let g = st.apply_all(u)?;
     let e = leading_term(set, &st, u, periodic)?;
     let norm = |v: &[Vec<Real>], p: usize| v.iter().map(|c| c[p] * c[p]).sum::<Real>().sqrt();

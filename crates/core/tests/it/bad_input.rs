@@ -57,7 +57,7 @@ fn mismatched_lengths() {
     assert!(matches!(e, Error::LengthMismatch { expected: 3, found: 2, .. }));
     let mut set = grid_set(10);
     assert!(matches!(set.add_field("u", vec![0.0; 99]), Err(Error::LengthMismatch { .. })));
-    let st = dcpse().stencils(&set, &[Operator::dx()], None).unwrap();
+    let st = dcpse().stencils(&set, &[Derivative::dx()], None).unwrap();
     assert!(matches!(st.stencils[0].apply_vec(&[1.0; 7]), Err(Error::LengthMismatch { expected: 100, found: 7, .. })));
 }
 
@@ -66,12 +66,12 @@ fn too_few_neighbours_names_the_particle() {
     let mut pts = grid_set(12).positions().to_vec();
     pts.push([5.0, 5.0]); // far away from everyone
     let set = ParticleSet::with_uniform_metric(pts, Iso::new(1.0 / 12.0).unwrap()).unwrap();
-    let e = dcpse().stencils(&set, &Operator::gradient(), None).unwrap_err();
+    let e = dcpse().stencils(&set, &Derivative::gradient(), None).unwrap_err();
     assert_eq!(e, Error::TooFewNeighbors { particle: 144, found: 0, needed: 5 });
     // The opt-in fallback widens that particle's support until it has enough neighbours.
     let mut d = dcpse();
     d.fallback = aniso_particles::dcpse::SupportFallback::Widen { factor: 2.0, max_rounds: 12 };
-    let st = d.stencils(&set, &Operator::gradient(), None).unwrap();
+    let st = d.stencils(&set, &Derivative::gradient(), None).unwrap();
     assert!(st.diagnostics.widened.iter().any(|&(p, f)| p == 144 && f > 1.0));
     assert!(st.diagnostics.support[144] >= 7);
     let u: Vec<f64> = set.positions().iter().map(|p| 2.0 * p[0] - p[1]).collect();
@@ -86,7 +86,7 @@ fn duplicate_particles() {
     let mut pts = grid_set(10).positions().to_vec();
     pts.push(pts[37]);
     let set = ParticleSet::with_uniform_metric(pts, Iso::new(0.1).unwrap()).unwrap();
-    let e = dcpse().stencils(&set, &[Operator::dx()], None).unwrap_err();
+    let e = dcpse().stencils(&set, &[Derivative::dx()], None).unwrap_err();
     assert_eq!(e, Error::DuplicateParticles { first: 37, second: 100 });
 }
 
@@ -94,7 +94,7 @@ fn duplicate_particles() {
 fn collinear_neighbourhood_is_rank_deficient() {
     let pts: Vec<[f64; 2]> = (0..40).map(|i| [i as f64 * 0.01, 0.5]).collect();
     let set = ParticleSet::with_uniform_metric(pts, Iso::new(0.05).unwrap()).unwrap();
-    let e = dcpse().stencils(&set, &Operator::gradient(), None).unwrap_err();
+    let e = dcpse().stencils(&set, &Derivative::gradient(), None).unwrap_err();
     assert!(matches!(e, Error::RankDeficient { particle: 0, .. }), "{e}");
 }
 
@@ -104,7 +104,7 @@ fn non_finite_fields() {
     let mut u = vec![1.0; 100];
     u[42] = f64::NAN;
     assert!(matches!(set.add_field("u", u.clone()), Err(Error::NonFinite { index: 42, .. })));
-    let st = dcpse().stencils(&set, &[Operator::dx()], None).unwrap();
+    let st = dcpse().stencils(&set, &[Derivative::dx()], None).unwrap();
     let e = st.stencils[0].apply_vec(&u).unwrap_err();
     assert!(matches!(e, Error::NonFinite { index: 42, .. }), "{e}");
 }
@@ -112,11 +112,11 @@ fn non_finite_fields() {
 #[test]
 fn empty_and_single_particle_sets() {
     let empty = ParticleSet::<2, Iso>::new(vec![], vec![]).unwrap();
-    let st = dcpse().stencils(&empty, &[Operator::dx()], None).unwrap();
+    let st = dcpse().stencils(&empty, &[Derivative::dx()], None).unwrap();
     assert_eq!(st.stencils[0].apply_vec(&[]).unwrap(), Vec::<f64>::new());
     let one = ParticleSet::with_uniform_metric(vec![[0.5, 0.5]], Iso::new(0.1).unwrap()).unwrap();
     assert!(matches!(
-        dcpse().stencils(&one, &[Operator::dx()], None),
+        dcpse().stencils(&one, &[Derivative::dx()], None),
         Err(Error::TooFewNeighbors { particle: 0, found: 0, .. })
     ));
 }
@@ -126,9 +126,9 @@ fn bad_parameters() {
     assert!(matches!(DcPse::with_radius(0, 1.0), Err(Error::InvalidParameter { .. })));
     assert!(matches!(DcPse::with_radius(2, -1.0), Err(Error::InvalidParameter { .. })));
     assert!(matches!(Kernel::gaussian(f64::NAN), Err(Error::InvalidParameter { .. })));
-    assert!(Operator::<2>::partial(2, 1).is_err());
-    assert!(Operator::<2>::linear(vec![(f64::INFINITY, MultiIndex([1, 0]))]).is_err());
-    assert!(dcpse().stencils(&grid_set(5), &[], None).is_err());
+    assert!(Derivative::<2>::partial(2, 1).is_err());
+    assert!(Derivative::<2>::linear(vec![(f64::INFINITY, MultiIndex([1, 0]))]).is_err());
+    assert!(dcpse().stencils(&grid_set(5), &[] as &[Derivative<2>], None).is_err());
 }
 
 /// A user's window that is negative inside the cut-off gets a typed error naming the window and
@@ -145,7 +145,7 @@ fn a_negative_window_is_named() {
     let (pts, h) = sample::distorted_grid::<2>(12, 0.0, 1.0, 0.2, 3).unwrap();
     let set = ParticleSet::with_uniform_metric(pts, Iso::new(h).unwrap()).unwrap();
     let d = DcPse::with_kernel(2, Kernel::new(Tent, 2.0).unwrap()).unwrap();
-    match d.stencils(&set, &Operator::gradient(), None) {
+    match d.stencils(&set, &Derivative::gradient(), None) {
         Err(Error::InvalidParameter { name, reason }) => {
             assert_eq!(name, "window");
             assert!(reason.contains("particle"), "{reason}");

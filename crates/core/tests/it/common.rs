@@ -44,7 +44,7 @@ impl<const D: usize> Poly<D> {
         s
     }
     /// `Σ_t c_t ∂^{β_t} p (x)` for an operator.
-    pub fn apply_op(&self, op: &Operator<D>, x: &[f64; D]) -> f64 {
+    pub fn apply_op(&self, op: &Derivative<D>, x: &[f64; D]) -> f64 {
         op.terms().iter().map(|(c, b)| c * self.derivative(b, x)).sum()
     }
 }

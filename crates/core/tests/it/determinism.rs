@@ -11,8 +11,8 @@ fn run(threads: usize) -> (Vec<u32>, Vec<u64>, Vec<u64>, Vec<u64>) {
         let set = ParticleSet::new(pts, t).unwrap();
         let mut dcpse = DcPse::with_kernel(2, Kernel::with_expected_support(3, 50.0).unwrap()).unwrap();
         dcpse.fallback = aniso_particles::dcpse::SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
-        let mut ops = Operator::<3>::gradient();
-        ops.push(Operator::laplacian());
+        let mut ops = Derivative::<3>::gradient();
+        ops.push(Derivative::laplacian());
         let st = dcpse.stencils(&set, &ops, None).unwrap();
         let u: Vec<f64> = set.positions().iter().map(|p| (p[0] * 3.0).sin() * p[1] + p[2]).collect();
         let out: Vec<u64> = st.apply_all(&u).unwrap().concat().iter().map(|v| v.to_bits()).collect();
@@ -78,8 +78,8 @@ fn stencils_do_not_depend_on_the_order_of_the_particles() {
             assert!((ca - cb).abs() <= 1e-9 * ca, "row {p}: condition {ca} against {cb}");
         }
     };
-    let mut ops = Operator::<2>::gradient();
-    ops.push(Operator::laplacian());
+    let mut ops = Derivative::<2>::gradient();
+    ops.push(Derivative::laplacian());
     let dcpse = DcPse::new(2).unwrap();
     let t = sample::random_tensors::<2>(n, 1.2 * h, 3.0, 43).unwrap();
     let a = dcpse.stencils(&ParticleSet::new(pts.clone(), t.clone()).unwrap(), &ops, None).unwrap();
@@ -96,7 +96,7 @@ fn stencils_do_not_depend_on_the_order_of_the_particles() {
 fn diagnostics_summary_matches_a_sort() {
     let (pts, h) = sample::distorted_grid::<2>(40, 0.0, 1.0, 0.3, 5).unwrap();
     let set = ParticleSet::with_uniform_metric(pts, Iso::new(h).unwrap()).unwrap();
-    let mut st = DcPse::new(2).unwrap().stencils(&set, &Operator::<2>::gradient(), None).unwrap();
+    let mut st = DcPse::new(2).unwrap().stencils(&set, &Derivative::<2>::gradient(), None).unwrap();
     let n = set.len();
     // Conditions from few values (ties), in a scrambled order.
     st.diagnostics.condition = (0..n).map(|i| ((i * 7919) % 13) as f64).collect();

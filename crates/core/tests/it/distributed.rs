@@ -55,7 +55,7 @@ fn a_failure_on_one_rank_stops_every_rank_with_the_global_number() {
         let ids: Vec<u64> = share.iter().map(|&i| i as u64).collect();
         let dec = Decomposition::balanced(c, &pos, None).unwrap();
         let owned = dist::migrate(c, &dec, &pos, &met, &ids, &[]).unwrap();
-        dist::stencils(c, &dcpse, &dec, &owned.local, &[Operator::dx()]).map(|_| ())
+        dist::stencils(c, &dcpse, &dec, &owned.local, &[Derivative::dx()]).map(|_| ())
     });
     let texts: Vec<String> = out.iter().map(|r| r.as_ref().unwrap_err().to_string()).collect();
     assert!(texts.iter().any(|t| t.contains("77") || t.contains("1234")), "{texts:?}");
@@ -67,7 +67,7 @@ fn stencils_of_some_particles_are_those_rows_of_the_whole_set() {
     let pts = random_points::<2>(2000, 61);
     let set = ParticleSet::new(pts.clone(), sample::random_tensors::<2>(2000, 0.03, 3.0, 62).unwrap()).unwrap();
     let dcpse = DcPse::new(2).unwrap();
-    let ops = [Operator::dx(), Operator::laplacian()];
+    let ops = [Derivative::dx(), Derivative::laplacian()];
     let all = dcpse.stencils(&set, &ops, None).unwrap();
     let some: Vec<usize> = (0..2000).filter(|i| i % 7 == 3).collect();
     let st = dcpse.stencils_of(&set, &some, &ops, None).unwrap();

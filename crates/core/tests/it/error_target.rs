@@ -2,7 +2,7 @@
 //! exactly on a field whose `K`-th derivatives are constant, its axes follow the direction of
 //! variation, and the lattice constant predicts the error of a finer lattice.
 
-use aniso_particles::dcpse::{DcPse, MultiIndex, Operator};
+use aniso_particles::dcpse::{DcPse, Derivative, MultiIndex};
 use aniso_particles::monitor::{ErrorTarget, FieldSample, Monitor, Resolution, lattice_constant};
 use aniso_particles::prelude::*;
 
@@ -83,7 +83,7 @@ fn lattice_constant_predicts_the_error_of_a_finer_lattice() {
         assert!(c > 0.0 && c.is_finite());
         let (pts, h) = sample::distorted_grid::<2>(41, 0.0, 1.0, 0.25, 5).unwrap();
         let set = ParticleSet::with_uniform_metric(pts, Iso::new(h).unwrap()).unwrap();
-        let st = d.stencils(&set, &[Operator::derivative(MultiIndex::axis(0, 1).unwrap())], None).unwrap();
+        let st = d.stencils(&set, &[Derivative::of(MultiIndex::axis(0, 1).unwrap())], None).unwrap();
         let k = order + 1;
         let kf: f64 = (1..=k).map(|i| i as f64).product();
         let u: Vec<f64> = set.positions().iter().map(|x| (x[0] - 0.5).powi(k as i32) / kf).collect();

@@ -11,8 +11,12 @@ use crate::common::{Poly, rel_max_error};
 
 const TOL: f64 = 1e-9;
 
-fn check_ops<const D: usize, M: LocalMetric<D>>(set: &ParticleSet<D, M>, ops: &[Operator<D>], order: usize, label: &str)
-where
+fn check_ops<const D: usize, M: LocalMetric<D>>(
+    set: &ParticleSet<D, M>,
+    ops: &[Derivative<D>],
+    order: usize,
+    label: &str,
+) where
     Const<D>: SpaceDim<D>,
 {
     let m = ops.iter().map(|o| o.basis(order, true).unwrap().len()).max().unwrap();
@@ -32,22 +36,22 @@ where
     }
 }
 
-fn ops_2d() -> Vec<Operator<2>> {
-    let mut v = Operator::<2>::gradient();
-    v.extend(Operator::<2>::hessian());
-    v.push(Operator::laplacian());
-    v.push(Operator::derivative(MultiIndex([2, 1])));
+fn ops_2d() -> Vec<Derivative<2>> {
+    let mut v = Derivative::<2>::gradient();
+    v.extend(Derivative::<2>::hessian());
+    v.push(Derivative::laplacian());
+    v.push(Derivative::of(MultiIndex([2, 1])));
     v.push(
-        Operator::linear(vec![(2.0, MultiIndex([1, 0])), (-0.5, MultiIndex([0, 2])), (3.0, MultiIndex([0, 0]))])
+        Derivative::linear(vec![(2.0, MultiIndex([1, 0])), (-0.5, MultiIndex([0, 2])), (3.0, MultiIndex([0, 0]))])
             .unwrap(),
     );
     v
 }
 
-fn ops_3d() -> Vec<Operator<3>> {
-    let mut v = Operator::<3>::gradient();
-    v.extend(Operator::<3>::hessian());
-    v.push(Operator::laplacian());
+fn ops_3d() -> Vec<Derivative<3>> {
+    let mut v = Derivative::<3>::gradient();
+    v.extend(Derivative::<3>::hessian());
+    v.push(Derivative::laplacian());
     v
 }
 
@@ -89,7 +93,7 @@ fn exact_3d_anisotropic_hessian_ratio_10() {
         check_ops(&set, &ops_3d(), order, "3D aniso");
     }
     // A third-order mixed derivative as well.
-    check_ops(&set, &[Operator::derivative(MultiIndex([1, 1, 1]))], 2, "3D aniso d[1,1,1]");
+    check_ops(&set, &[Derivative::of(MultiIndex([1, 1, 1]))], 2, "3D aniso d[1,1,1]");
 }
 
 /// Rectangular stencils: interpolation (β = 0) reproduces polynomials of degree ≤ r − 1 and a
@@ -100,7 +104,7 @@ fn exact_cross_set_interpolation_and_derivative() {
     let (tgt, _) = sample::distorted_grid::<2>(9, 0.2, 0.8, 0.45, 8).unwrap();
     let tmetrics = sample::random_tensors::<2>(tgt.len(), 1.3 * h, 4.0, 9).unwrap();
     for order in 1..=3 {
-        let ops = [Operator::interpolation(), Operator::dx(), Operator::second(0, 1).unwrap()];
+        let ops = [Derivative::interpolation(), Derivative::dx(), Derivative::second(0, 1).unwrap()];
         let dcpse = DcPse::with_kernel(order, Kernel::with_expected_support(2, 40.0).unwrap()).unwrap();
         let st = dcpse.cross_stencils(&tgt, &tmetrics, &src, &ops, None).unwrap();
         let all: Vec<usize> = (0..tgt.len()).collect();
@@ -123,7 +127,7 @@ fn csr_export_matches_apply() {
     let set = ParticleSet::with_uniform_metric(pts, Iso::new(h).unwrap()).unwrap();
     let mut dcpse = DcPse::with_kernel(2, Kernel::with_expected_support(2, 24.0).unwrap()).unwrap();
     dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
-    let st = dcpse.stencils(&set, &[Operator::laplacian()], None).unwrap();
+    let st = dcpse.stencils(&set, &[Derivative::laplacian()], None).unwrap();
     let u: Vec<f64> = set.positions().iter().map(|p| (3.0 * p[0]).sin() + p[1] * p[1]).collect();
     let a = st.stencils[0].apply_vec(&u).unwrap();
     let csr = st.stencils[0].to_csr();
@@ -149,7 +153,7 @@ fn diagnostics_are_reported() {
     let (pts, h) = sample::distorted_grid::<2>(20, 0.0, 1.0, 0.25, 13).unwrap();
     let set = ParticleSet::with_uniform_metric(pts, Iso::new(h).unwrap()).unwrap();
     let dcpse = DcPse::with_kernel(2, Kernel::with_expected_support(2, 20.0).unwrap()).unwrap();
-    let st = dcpse.stencils(&set, &Operator::gradient(), None).unwrap();
+    let st = dcpse.stencils(&set, &Derivative::gradient(), None).unwrap();
     let list = st.stencils[0].neighbors();
     let sizes: Vec<u32> = list.support_sizes().map(|s| s as u32).collect();
     assert_eq!(st.diagnostics.support, sizes);

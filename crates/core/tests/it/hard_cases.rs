@@ -16,7 +16,7 @@ fn gradient_exactness<M: LocalMetric<2>>(set: &ParticleSet<2, M>, support: f64, 
     if widen {
         d.fallback = SupportFallback::Widen { factor: 1.5, max_rounds: 30 };
     }
-    let st = d.stencils(set, &Operator::gradient(), None)?;
+    let st = d.stencils(set, &Derivative::gradient(), None)?;
     let (a, b, c, e) = (0.7, -1.3, 0.4, 2.1);
     let u: Vec<f64> =
         set.positions().iter().map(|p| a * p[0] * p[0] + b * p[0] * p[1] + c * p[1] * p[1] + e * p[0]).collect();
@@ -74,7 +74,7 @@ fn exactly_the_basis_size_of_neighbours() {
             })
             .collect();
     let list = std::sync::Arc::new(NeighborList::from_rows(&rows, set.len()).unwrap());
-    let st = d.stencils_on(&set, list, &Operator::gradient(), None).unwrap();
+    let st = d.stencils_on(&set, list, &Derivative::gradient(), None).unwrap();
     let u: Vec<f64> = set.positions().iter().map(|p| 3.0 * p[0] - p[1] + p[0] * p[1] + 0.5 * p[1] * p[1]).collect();
     let g = st.apply_all(&u).unwrap();
     assert!((g[0][0] - 3.0).abs() < 1e-10 && (g[1][0] + 1.0).abs() < 1e-10, "{} {}", g[0][0], g[1][0]);
@@ -89,7 +89,7 @@ fn large_offsets() {
     let set = ParticleSet::with_uniform_metric(shifted.clone(), Iso::new(h).unwrap()).unwrap();
     let mut d = DcPse::with_kernel(2, Kernel::with_expected_support(2, 20.0).unwrap()).unwrap();
     d.fallback = SupportFallback::Widen { factor: 1.5, max_rounds: 20 };
-    let st = d.stencils(&set, &Operator::gradient(), None).unwrap();
+    let st = d.stencils(&set, &Derivative::gradient(), None).unwrap();
     // u = (x − 10⁶)² + 3 (y + 10⁶) evaluated in local coordinates, as a user with offset data would.
     let u: Vec<f64> = pts.iter().map(|p| p[0] * p[0] + 3.0 * p[1]).collect();
     let g = st.apply_all(&u).unwrap();
@@ -108,7 +108,7 @@ fn extreme_spacings_are_scale_invariant() {
     let mut d = DcPse::with_kernel(2, Kernel::with_expected_support(2, 24.0).unwrap()).unwrap();
     d.fallback = SupportFallback::Widen { factor: 1.5, max_rounds: 20 };
     let parts = |set: &ParticleSet<2, Tensor<2>>, u: &[f64]| {
-        let st = d.stencils(set, &[Operator::laplacian(), Operator::dx()], None).unwrap();
+        let st = d.stencils(set, &[Derivative::laplacian(), Derivative::dx()], None).unwrap();
         (st.stencils[0].apply_vec(u).unwrap(), st.stencils[1].apply_vec(u).unwrap())
     };
     let set = ParticleSet::new(pts.clone(), t.clone()).unwrap();
@@ -188,12 +188,12 @@ fn widen_then_lower_the_order_then_fail() {
 
     // No widening allowed and no lowering: the typed error of the first particle.
     d.fallback = SupportFallback::Widen { factor: 1.5, max_rounds: 0 };
-    let e = d.stencils(&set, &Operator::gradient(), None).unwrap_err();
+    let e = d.stencils(&set, &Derivative::gradient(), None).unwrap_err();
     assert!(matches!(e, Error::TooFewNeighbors { particle: 0, found: 2, needed: 5 }), "{e}");
 
     // No widening, lowering to order 1: every particle lowered, exact on linear fields.
     d.fallback = SupportFallback::WidenThenLower { factor: 1.5, max_rounds: 0, min_order: 1 };
-    let st = d.stencils(&set, &Operator::gradient(), None).unwrap();
+    let st = d.stencils(&set, &Derivative::gradient(), None).unwrap();
     assert_eq!(st.diagnostics.lowered.len(), set.len());
     assert!(st.diagnostics.lowered.iter().all(|&(_, o)| o == 1));
     let g = st.apply_all(&linear).unwrap();
@@ -201,7 +201,7 @@ fn widen_then_lower_the_order_then_fail() {
 
     // Widening first: nothing needs lowering, and the stencils are order 2 (exact on quadratics).
     d.fallback = SupportFallback::WidenThenLower { factor: 1.5, max_rounds: 4, min_order: 1 };
-    let st = d.stencils(&set, &Operator::gradient(), None).unwrap();
+    let st = d.stencils(&set, &Derivative::gradient(), None).unwrap();
     assert!(st.diagnostics.lowered.is_empty() && !st.diagnostics.widened.is_empty());
     let gx = st.stencils[0].apply_vec(&quad).unwrap();
     for (p, v) in set.positions().iter().zip(&gx) {
@@ -211,11 +211,11 @@ fn widen_then_lower_the_order_then_fail() {
     // A Laplacian (degree 2) cannot be lowered below what 4 neighbours support at order 1 (the 5
     // monomials of degrees 1–2): the error names the lowest particle after lowering fails.
     d.fallback = SupportFallback::WidenThenLower { factor: 1.5, max_rounds: 0, min_order: 1 };
-    let e = d.stencils(&set, &[Operator::laplacian()], None).unwrap_err();
+    let e = d.stencils(&set, &[Derivative::laplacian()], None).unwrap_err();
     assert!(matches!(e, Error::TooFewNeighbors { particle: 0, .. }), "{e}");
     // A bad min_order is a parameter error.
     d.fallback = SupportFallback::WidenThenLower { factor: 1.5, max_rounds: 0, min_order: 3 };
-    assert!(matches!(d.stencils(&set, &Operator::gradient(), None), Err(Error::InvalidParameter { .. })));
+    assert!(matches!(d.stencils(&set, &Derivative::gradient(), None), Err(Error::InvalidParameter { .. })));
 }
 
 /// Nearly collinear neighbourhoods (a line with random transverse jitter ε times the spacing):
@@ -230,7 +230,7 @@ fn nearly_collinear_neighbourhoods() {
         let pts: Vec<[f64; 2]> = (0..60).map(|i| [i as f64 * 0.01, 0.5 + 0.01 * eps * jitter[i]]).collect();
         let set = ParticleSet::with_uniform_metric(pts, Iso::new(0.04).unwrap()).unwrap();
         let d = DcPse::with_radius(2, 2.5).unwrap();
-        match d.stencils(&set, &Operator::gradient(), None) {
+        match d.stencils(&set, &Derivative::gradient(), None) {
             Ok(st) => {
                 let u: Vec<f64> = set.positions().iter().map(|p| p[0] * p[0] + 3.0 * p[1]).collect();
                 let g = st.apply_all(&u).unwrap();
@@ -282,7 +282,7 @@ fn clustered_particles() {
     let set = ParticleSet::new(pts, h.iter().map(|&h| Iso::new(h).unwrap()).collect()).unwrap();
     let mut d = DcPse::with_kernel(2, Kernel::with_expected_support(2, 20.0).unwrap()).unwrap();
     d.fallback = SupportFallback::Widen { factor: 1.5, max_rounds: 20 };
-    let st = d.stencils(&set, &Operator::gradient(), None).unwrap();
+    let st = d.stencils(&set, &Derivative::gradient(), None).unwrap();
     let cond = st.diagnostics.summary(1).cond_max;
     let u: Vec<f64> = set.positions().iter().map(|p| p[0] * p[0] - p[0] * p[1]).collect();
     let g = st.stencils[0].apply_vec(&u).unwrap();

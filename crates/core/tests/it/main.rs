@@ -12,6 +12,7 @@ mod fill;
 mod hard_cases;
 mod io;
 mod neighbors;
+mod operators;
 mod optim;
 mod properties;
 mod quality;

@@ -28,7 +28,7 @@ proptest! {
         let (pts, h) = sample::distorted_grid::<2>(14, 0.0, 1.0, 0.3, seed).unwrap();
         let t = sample::random_tensors::<2>(pts.len(), 1.2 * h, ratio, seed + 1).unwrap();
         let set = ParticleSet::new(pts, t).unwrap();
-        let op = Operator::derivative(beta);
+        let op = Derivative::of(beta);
         let m = op.basis(order, true).unwrap().len();
         let mut d = DcPse::with_kernel(order, Kernel::with_expected_support(2, 2.5 * m as f64 + 8.0).unwrap()).unwrap();
         d.fallback = SupportFallback::Widen { factor: 1.3, max_rounds: 30 };

@@ -31,7 +31,7 @@ pub fn check<C: Comm, const D: usize, M: LocalMetric<D> + Pack>(
     points: &[[f64; D]],
     metrics: &[M],
     dcpse: &DcPse,
-    ops: &[Operator<D>],
+    ops: &[Derivative<D>],
     periodic: Option<&PeriodicBox<D>>,
 ) -> Result<Checked, String>
 where
@@ -117,17 +117,17 @@ pub fn cases<C: Comm>(c: &C) -> Vec<(&'static str, Result<Checked, String>)> {
     let t2 = sample::random_tensors::<2>(3000, 0.02, 4.0, 22).expect("tensors");
     let t3 = sample::random_tensors::<3>(4000, 0.06, 3.0, 32).expect("tensors");
     let b = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2]).expect("box");
-    let ops2 = [Operator::dx(), Operator::laplacian()];
-    let ops3 = [Operator::dx(), Operator::laplacian()];
+    let ops2 = [Derivative::dx(), Derivative::laplacian()];
+    let ops3 = [Derivative::dx(), Derivative::laplacian()];
     // Above the size where searches and builds run along a space-filling curve (4096 targets),
     // on one process and on every rank: the rows must not depend on the order.
     let big = random_points::<2>(12_000, 13);
     vec![
         ("2D iso 12 000, count", check(c, &big, &iso(12_000), &count, &ops2, None)),
         ("2D iso clustered, count", check(c, &clustered, &iso(3000), &count, &ops2, None)),
-        ("2D aniso, count, estimates", check(c, &pts2, &t2, &moments, &[Operator::dx(), Operator::dxx()], None)),
-        ("2D aniso, radius widened", check(c, &pts2, &t2, &radius, &[Operator::dx(), Operator::dxx()], None)),
-        ("2D aniso periodic, count", check(c, &pts2, &t2, &count, &[Operator::dy()], Some(&b))),
+        ("2D aniso, count, estimates", check(c, &pts2, &t2, &moments, &[Derivative::dx(), Derivative::dxx()], None)),
+        ("2D aniso, radius widened", check(c, &pts2, &t2, &radius, &[Derivative::dx(), Derivative::dxx()], None)),
+        ("2D aniso periodic, count", check(c, &pts2, &t2, &count, &[Derivative::dy()], Some(&b))),
         ("3D iso, count", check(c, &pts3, &iso(4000), &count, &ops3, None)),
         ("3D aniso, count, estimates", check(c, &pts3, &t3, &moments, &ops3, None)),
     ]

@@ -157,7 +157,7 @@ fn error_estimates_track_the_true_errors() {
             let set = ParticleSet::new(pts.clone(), sample::paper_tensors::<2>(pts.len(), h, 4).unwrap()).unwrap();
             let mut d = DcPse::new(order).unwrap();
             d.quality = Quality::Moments;
-            let st = d.stencils(&set, &[Operator::laplacian()], None).unwrap();
+            let st = d.stencils(&set, &[Derivative::laplacian()], None).unwrap();
             let u: Vec<f64> = pts.iter().map(|p| cloud_field(p)[0]).collect();
             let got = st.stencils[0].apply_vec(&u).unwrap();
             let est = estimate::leading_term(&set, &st, &u, None).unwrap();

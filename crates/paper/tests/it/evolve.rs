@@ -28,7 +28,7 @@ fn mode(x: &[f64; 2]) -> f64 {
 #[test]
 fn runge_kutta_reaches_its_design_order() {
     let set = lattice_start::<2>(16, mode).unwrap();
-    let l = laplacian_method::<2>(2).unwrap().stencils(&set, &[Operator::laplacian()], Some(&unit_box())).unwrap();
+    let l = laplacian_method::<2>(2).unwrap().stencils(&set, &[Derivative::laplacian()], Some(&unit_box())).unwrap();
     let u = set.field("u").unwrap().to_vec();
     let lu = l.stencils[0].apply_vec(&u).unwrap();
     let p = (0..u.len()).max_by(|&a, &b| u[a].abs().total_cmp(&u[b].abs())).unwrap();

@@ -11,7 +11,7 @@ use aniso_particles::observe::Event;
 use aniso_particles::optim::*;
 use aniso_particles::organize::adapt::needed_neighbors;
 use aniso_particles::organize::{
-    FillOptions, Morse, OrganizeOptions, OrganizeTermination, PairEnergy, SelfOrganizer, StartRule,
+    FillOptions, Morse, OrganizeOptions, OrganizeTermination, PairEnergy, PairPotential, SelfOrganizer, StartRule,
 };
 use aniso_particles::prelude::*;
 use paper::experiments::{
@@ -30,7 +30,7 @@ fn check_properties(r: &RidgeRun, max_short: f64, label: &str) {
     let nn = NeighborList::gather(&set, 2.0, None).unwrap();
     let close = NeighborList::gather(&set, 0.5, None).unwrap().symmetrized().unwrap();
     assert_eq!(close.nnz(), 0, "{label}: particles closer than the removal bound");
-    let m = Operator::<2>::dx().basis(2, true).unwrap().len();
+    let m = Derivative::<2>::dx().basis(2, true).unwrap().len();
     let min = nn.support_sizes().min().unwrap();
     assert!(min >= m, "{label}: a particle has {min} neighbours, the basis has {m}");
     let domain = PeriodicBox::new([0.0; 2], [1.0; 2], [false; 2]).unwrap();
@@ -369,4 +369,81 @@ fn observer_sees_the_inner_iterations_and_can_stop_them() {
         .unwrap();
     assert_eq!(s.termination, OrganizeTermination::Stopped);
     assert_eq!(s.history.len(), 2, "stopped in the second outer iteration (5 steps each)");
+}
+
+/// The pair potential and the kernel window are type parameters of the organizer: a user's
+/// potential is truncated at the options' cut-off (a copy of Morse built at another cut-off gives
+/// bitwise the default run), a user's window reaches the derivatives and the interpolation (a
+/// copy of the Gaussian gives bitwise the default run; a compact Wendland window changes the
+/// particles and still settles, with the same properties).
+#[test]
+fn user_potential_and_window_reach_the_organizer() {
+    #[derive(Clone, Copy, Debug)]
+    struct MyMorse(Morse);
+    impl PairPotential for MyMorse {
+        fn truncated(&self, cutoff: f64) -> Result<Self> {
+            Morse::new(cutoff).map(MyMorse)
+        }
+        fn cutoff(&self) -> f64 {
+            self.0.cutoff()
+        }
+        fn eval(&self, s: f64) -> (f64, f64) {
+            self.0.eval(s)
+        }
+    }
+    #[derive(Clone, Copy, Debug)]
+    struct MyGaussian;
+    impl Window for MyGaussian {
+        fn weight(&self, r2: f64) -> f64 {
+            (-r2).exp()
+        }
+        fn sqrt_weight(&self, r2: f64) -> f64 {
+            (-0.5 * r2).exp()
+        }
+    }
+    #[derive(Clone, Copy, Debug)]
+    struct Wendland;
+    impl Window for Wendland {
+        fn weight(&self, r2: f64) -> f64 {
+            let r = r2.sqrt() / 2.5;
+            if r >= 1.0 { 0.0 } else { (1.0 - r).powi(4) * (4.0 * r + 1.0) }
+        }
+    }
+    let res = Resolution::new(0.001, 0.14, 2.0).unwrap();
+    let domain = PeriodicBox::new([0.0; 2], [1.0; 2], [false; 2]).unwrap();
+    let mut opts = OrganizeOptions::new(domain);
+    opts.potential_cutoff = 1.8;
+    let organizer = || SelfOrganizer::new(GradientAligned::new(res, 5.0).unwrap(), lbfgs(), opts);
+    let start = ridge_start().unwrap();
+    let base = organizer().run(&start, "u", &mut ()).unwrap();
+    let mine = organizer()
+        .with_potential(MyMorse(Morse::new(2.5).unwrap()))
+        .with_window(MyGaussian)
+        .run(&start, "u", &mut ())
+        .unwrap();
+    assert!(base.set.positions() == mine.set.positions(), "same potential and window, other types");
+    assert!(base.set.field("u").unwrap() == mine.set.field("u").unwrap());
+    let other = organizer().with_potential(Morse::new(2.0).unwrap()).run(&start, "u", &mut ()).unwrap();
+    assert!(base.set.positions() == other.set.positions(), "the prototype's own cut-off is not used");
+    let w = organizer().with_window(Wendland).run(&start, "u", &mut ()).unwrap();
+    assert!(w.set.positions() != base.set.positions(), "the window reaches the run");
+    assert_eq!(w.termination, OrganizeTermination::Converged, "{:?}", w.termination);
+    let close = NeighborList::gather(&w.set, 0.5, None).unwrap().symmetrized().unwrap();
+    assert_eq!(close.nnz(), 0, "Wendland run: particles closer than the removal bound");
+    // The field carried over by the Wendland kernels' interpolation stays near the exact ridge.
+    let err = w
+        .set
+        .positions()
+        .iter()
+        .zip(w.set.field("u").unwrap())
+        .map(|(x, v)| (v - ridge(x).0).abs())
+        .fold(0.0, f64::max);
+    let base_err = base
+        .set
+        .positions()
+        .iter()
+        .zip(base.set.field("u").unwrap())
+        .map(|(x, v)| (v - ridge(x).0).abs())
+        .fold(0.0, f64::max);
+    assert!(err < 3.0 * base_err.max(1e-6), "interpolation error {err:e} against {base_err:e} with the Gaussian");
 }
