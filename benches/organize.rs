@@ -18,7 +18,7 @@ use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_m
 use nalgebra::Const;
 use paper::experiments::{lattice_start, ridge};
 
-fn energy_and_minimizers<const D: usize, M: LocalMetric<D>>(c: &mut Criterion, label: &str, set: &ParticleSet<D, M>)
+fn energy_and_minimizers<const D: usize, M: Kernel<D>>(c: &mut Criterion, label: &str, set: &ParticleSet<D, M>)
 where
     Const<D>: SpaceDim<D>,
 {

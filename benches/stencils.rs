@@ -33,7 +33,7 @@ where
     d
 }
 
-fn bench_set<const D: usize, M: LocalMetric<D>>(c: &mut Criterion, label: &str, set: &ParticleSet<D, M>)
+fn bench_set<const D: usize, M: Kernel<D>>(c: &mut Criterion, label: &str, set: &ParticleSet<D, M>)
 where
     Const<D>: SpaceDim<D>,
 {

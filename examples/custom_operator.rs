@@ -98,7 +98,8 @@ fn user<W: Window>(d: &DcPse<W>, set: &ParticleSet<2, Tensor<2>>, values: &[f64]
 fn main() -> Result<()> {
     let dir = support::out_dir("custom_operator");
     let sides: &[usize] = if support::flag("quick") { &[40, 80] } else { &[50, 100, 200, 400] };
-    let mut wendland = DcPse::with_kernel(2, Kernel::new(Wendland { radius: 1.25 * DEFAULT_CUTOFF }, DEFAULT_CUTOFF)?)?;
+    let mut wendland =
+        DcPse::with_profile(2, Profile::new(Wendland { radius: 1.25 * DEFAULT_CUTOFF }, DEFAULT_CUTOFF)?)?;
     wendland.support = Support::count();
     wendland.fallback = DcPse::DEFAULT_FALLBACK;
     let gaussian = DcPse::new(2)?;

@@ -34,7 +34,7 @@ struct Row {
     seconds: f64,
 }
 
-fn run<const D: usize, M: LocalMetric<D> + Pack>(points: &[[f64; D]], metrics: &[M], ranks: usize) -> Row
+fn run<const D: usize, M: Kernel<D> + Pack>(points: &[[f64; D]], metrics: &[M], ranks: usize) -> Row
 where
     Const<D>: SpaceDim<D>,
 {

@@ -11,7 +11,7 @@ fn main() -> Result<()> {
 
     // Order-2 DC-PSE, cut-off enclosing about 24 neighbours; wall particles that see too few
     // get a wider support (an opt-in fallback, reported in the diagnostics).
-    let mut dcpse = DcPse::with_kernel(2, Kernel::with_expected_support(2, 24.0)?)?;
+    let mut dcpse = DcPse::with_profile(2, Profile::with_expected_support(2, 24.0)?)?;
     dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
     let grad = dcpse.stencils(&set, &Derivative::gradient(), None)?;
 

@@ -94,7 +94,7 @@ struct Phases {
     apply_bytes: f64,
 }
 
-fn phases<const D: usize, M: LocalMetric<D>>(set: &ParticleSet<D, M>, reps: usize) -> Phases
+fn phases<const D: usize, M: Kernel<D>>(set: &ParticleSet<D, M>, reps: usize) -> Phases
 where
     Const<D>: SpaceDim<D>,
 {

@@ -22,7 +22,7 @@ mod support;
 use std::fmt::Write as _;
 
 use aniso_particles::dcpse::Support;
-use aniso_particles::kernel::{COUNT_FACTOR, COUNT_MARGIN, DEFAULT_CUTOFF, Kernel};
+use aniso_particles::kernel::{COUNT_FACTOR, COUNT_MARGIN, DEFAULT_CUTOFF, Profile};
 use aniso_particles::prelude::*;
 use nalgebra::Const;
 use paper::clouds::Cloud;
@@ -47,7 +47,7 @@ where
 {
     let method = |m: usize| -> Result<DcPse> {
         let k = (factor * m as f64).ceil() as usize + margin;
-        Ok(DcPse::with_kernel(1, Kernel::gaussian(cutoff)?)?.with_support(Support::neighbors(k)))
+        Ok(DcPse::with_profile(1, Profile::gaussian(cutoff)?)?.with_support(Support::neighbors(k)))
     };
     for cloud in Cloud::ALL {
         for aniso in [false, true] {

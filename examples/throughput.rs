@@ -26,7 +26,7 @@ struct Row {
     bw: f64,
 }
 
-fn case<const D: usize, M: LocalMetric<D>>(set: &ParticleSet<D, M>, metric: &'static str) -> Row
+fn case<const D: usize, M: Kernel<D>>(set: &ParticleSet<D, M>, metric: &'static str) -> Row
 where
     Const<D>: SpaceDim<D>,
 {

@@ -238,7 +238,7 @@ struct OrganizeSpec<'a> {
     max_outer: Option<usize>,
 }
 
-fn out_of<const D: usize, M: LocalMetric<D>>(r: Organized<D, M>) -> Res<OrganizedOut>
+fn out_of<const D: usize, M: Kernel<D>>(r: Organized<D, M>) -> Res<OrganizedOut>
 where
     Const<D>: SpaceDim<D>,
 {

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use aniso_particles::dcpse::{Diagnostics, Quality, Support, SupportFallback, estimate};
 use aniso_particles::dist::Pack;
 use aniso_particles::io::{csv, vtk};
-use aniso_particles::kernel::{Kernel, default_support};
+use aniso_particles::kernel::{Profile, default_support};
 use aniso_particles::neighbors::local_spacing;
 use aniso_particles::prelude::*;
 use nalgebra::Const;
@@ -228,7 +228,7 @@ where
             Some(c) => c,
             None => (default_support(D, m) / <Const<D> as SpaceDim<D>>::UNIT_BALL_VOLUME).powf(1.0 / D as f64),
         };
-        DcPse::with_kernel(order, Kernel::gaussian(cutoff).map_err(|e| e.to_string())?).map_err(|e| e.to_string())?
+        DcPse::with_profile(order, Profile::gaussian(cutoff).map_err(|e| e.to_string())?).map_err(|e| e.to_string())?
     } else {
         let mut d = DcPse::new(order).map_err(|e| e.to_string())?;
         if let Some(k) = a.support {
@@ -283,7 +283,7 @@ where
                 "{what} ({w:.3e} median) is {:.1}× the data's median spacing {h:.3e}: with the radius rule every support \
                  holds about {:.0} particles (the count rule, without --cutoff or --spacing, needs no width)",
                 w / h,
-                (<Const<D> as SpaceDim<D>>::UNIT_BALL_VOLUME * (dcpse.kernel.cutoff() * w / h).powi(D as i32)).min(n as f64)
+                (<Const<D> as SpaceDim<D>>::UNIT_BALL_VOLUME * (dcpse.profile.cutoff() * w / h).powi(D as i32)).min(n as f64)
             ));
         }
         Ok(())
@@ -451,10 +451,10 @@ where
                     rule: "count",
                     neighbors: Some(k_expected),
                     tie: Some(tie),
-                    cutoff: Some(dcpse.kernel.cutoff()),
+                    cutoff: Some(dcpse.profile.cutoff()),
                 },
                 Support::Radius => {
-                    SupportRule { rule: "radius", neighbors: None, tie: None, cutoff: Some(dcpse.kernel.cutoff()) }
+                    SupportRule { rule: "radius", neighbors: None, tie: None, cutoff: Some(dcpse.profile.cutoff()) }
                 }
             },
             timings_s: Timings {
@@ -526,7 +526,7 @@ struct Built {
 /// same bitwise. Where an error arises, the run repeats in the input's order, so that the error
 /// names the lowest particle of the input, as the library reports it.
 #[allow(clippy::too_many_arguments)]
-fn build<const D: usize, M: LocalMetric<D> + Pack>(
+fn build<const D: usize, M: Kernel<D> + Pack>(
     ranks: &Ranks,
     dcpse: &DcPse,
     set: &ParticleSet<D, M>,
@@ -617,7 +617,7 @@ where
 }
 
 /// The particles with the field, the derivatives and the support sizes as VTK PolyData.
-fn vtp_text<const D: usize, M: LocalMetric<D>>(
+fn vtp_text<const D: usize, M: Kernel<D>>(
     set: &ParticleSet<D, M>,
     field: &str,
     u: &[f64],
@@ -640,7 +640,7 @@ where
 
 /// The stencils, derivatives and estimates of `set` on one process or on `ranks`.
 #[allow(clippy::too_many_arguments)]
-fn build_in<const D: usize, M: LocalMetric<D> + Pack>(
+fn build_in<const D: usize, M: Kernel<D> + Pack>(
     ranks: &Ranks,
     dcpse: &DcPse,
     set: &ParticleSet<D, M>,

@@ -299,7 +299,7 @@ impl<const D: usize> Job<'_, D>
 where
     Const<D>: SpaceDim<D>,
 {
-    fn monitor<M0: LocalMetric<D>>(
+    fn monitor<M0: Kernel<D>>(
         self,
         start: ParticleSet<D, M0>,
         domain: ([f64; D], [f64; D]),
@@ -406,7 +406,7 @@ where
         }
     }
 
-    fn run<Mon: Monitor<D>, Min: Minimizer, M0: LocalMetric<D>>(
+    fn run<Mon: Monitor<D>, Min: Minimizer, M0: Kernel<D>>(
         self,
         monitor: Mon,
         minimizer: Min,
@@ -428,7 +428,7 @@ where
     }
 
     /// Rounds of organize → estimate → re-target to the tolerance of `et` (METHOD §9).
-    fn run_tolerance<Min: Minimizer + Clone, M0: LocalMetric<D>>(
+    fn run_tolerance<Min: Minimizer + Clone, M0: Kernel<D>>(
         self,
         et: ErrorTarget,
         minimizer: Min,
@@ -487,7 +487,7 @@ where
         self.finish(tr.organized, start.len(), 1.0, pts, Some(tolerance))
     }
 
-    fn finish<M: LocalMetric<D>>(
+    fn finish<M: Kernel<D>>(
         mut self,
         r: Organized<D, M>,
         start_len: usize,

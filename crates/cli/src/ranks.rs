@@ -145,7 +145,7 @@ pub struct Job<'a, const D: usize, M> {
 }
 
 /// Runs `job` on `ranks`.
-pub fn build<const D: usize, M: LocalMetric<D> + Pack>(ranks: &Ranks, job: &Job<'_, D, M>) -> Result<Gathered<D, M>>
+pub fn build<const D: usize, M: Kernel<D> + Pack>(ranks: &Ranks, job: &Job<'_, D, M>) -> Result<Gathered<D, M>>
 where
     Const<D>: SpaceDim<D>,
 {
@@ -168,7 +168,7 @@ where
     }
 }
 
-fn build_on<C: Comm, const D: usize, M: LocalMetric<D> + Pack>(c: &C, job: &Job<'_, D, M>) -> Result<Gathered<D, M>>
+fn build_on<C: Comm, const D: usize, M: Kernel<D> + Pack>(c: &C, job: &Job<'_, D, M>) -> Result<Gathered<D, M>>
 where
     Const<D>: SpaceDim<D>,
 {
@@ -277,7 +277,7 @@ where
 }
 
 /// A rank's owned particles with the field and the derivatives, for its `.vtp` piece.
-fn piece<const D: usize, M: LocalMetric<D> + Pack>(
+fn piece<const D: usize, M: Kernel<D> + Pack>(
     local: &LocalSet<D, M>,
     field: &str,
     u: &[f64],

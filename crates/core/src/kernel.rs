@@ -1,14 +1,26 @@
-//! Kernels: a [`LocalMetric`](crate::metric::LocalMetric) per particle composed with a [`Window`].
+//! Kernels (METHOD §1, Eq. 7 and 17): a particle's kernel is its **shape**, one per particle, the
+//! [`Kernel`] trait (an isotropic [`Iso`](crate::metric::Iso) or an ellipsoidal
+//! [`Tensor`](crate::metric::Tensor), defined in [`metric`](crate::metric)), times a
+//! **profile** shared by all particles of an approximation, [`Profile`]: a radial [`Window`]
+//! (the [`Gaussian`] by default, or a user's) and a cut-off `r_c`.
 //!
-//! The kernel of particle `p` evaluated at neighbour `q` is `φ(z)` with `z = G_p (x_p − x_q)`
-//! (METHOD Eq. 17) and support `|z| < r_c`. The window scale is the metric (`|z| = 1` is one
-//! kernel width); the cut-off `r_c` is a separate parameter, in units of the kernel width
-//! (METHOD §6.5: a sharper kernel over the same neighbourhood gives smaller operator errors).
+//! The kernel of particle `p` evaluated at neighbour `q` is `φ(|z|²)` with
+//! `z = G_p (x_p − x_q)` (METHOD Eq. 17) and support `|z| < r_c`. The window scale is the
+//! metric (`|z| = 1` is one kernel width); the cut-off `r_c` is a separate parameter, in units of
+//! the kernel width (METHOD §6.5: a sharper kernel over the same neighbourhood gives smaller
+//! operator errors). With supports by count, the kernel is scaled to each support so that the
+//! cut-off sits on its edge: the window is evaluated at `r_c² |ẑ|²`, `|ẑ| ≤ 1`.
+//!
+//! Why two parts and not one kernel type per (shape, window) pair: the shape varies per particle
+//! and is stored per particle (an isotropic set stores one scalar each), the window does not and
+//! is a type parameter of [`DcPse`](crate::dcpse::DcPse) (monomorphized in the assembly loop).
 
 use std::fmt::Debug;
 
 use crate::error::{Error, Result};
 use crate::space::Real;
+
+pub use crate::metric::Kernel;
 
 /// A radial window `φ(|z|²)`.
 pub trait Window: Copy + Send + Sync + Debug + 'static {
@@ -37,14 +49,15 @@ impl Window for Gaussian {
     }
 }
 
-/// A window composed with a reference-space cut-off.
+/// The kernels' profile: a window composed with a reference-space cut-off `r_c` (in kernel
+/// widths), shared by every particle of an approximation.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Kernel<W: Window = Gaussian> {
+pub struct Profile<W: Window = Gaussian> {
     window: W,
     cutoff: Real,
 }
 
-impl Kernel<Gaussian> {
+impl Profile<Gaussian> {
     /// A Gaussian kernel with cut-off `r_c` (in kernel widths).
     pub fn gaussian(cutoff: Real) -> Result<Self> {
         Self::new(Gaussian, cutoff)
@@ -66,11 +79,11 @@ impl Kernel<Gaussian> {
     }
 }
 
-impl<W: Window> Kernel<W> {
+impl<W: Window> Profile<W> {
     /// A kernel with the given window and cut-off `r_c > 0`.
     pub fn new(window: W, cutoff: Real) -> Result<Self> {
         if cutoff.is_finite() && cutoff > 0.0 {
-            Ok(Kernel { window, cutoff })
+            Ok(Profile { window, cutoff })
         } else {
             Err(Error::param("cutoff", format!("must be positive and finite, got {cutoff}")))
         }
@@ -107,7 +120,7 @@ pub fn default_count(dim: usize, basis_size: usize) -> usize {
 
 /// The target neighbour count of the radius rule for a basis of `m` monomials in `dim`
 /// dimensions: `max(2.5 m, 12)` in 2D, `max(2.5 m, 24)` in 3D; with
-/// [`Kernel::with_expected_support`] it sets a cut-off for metrics about one spacing long.
+/// [`Profile::with_expected_support`] it sets a cut-off for metrics about one spacing long.
 pub fn default_support(dim: usize, basis_size: usize) -> Real {
     let floor = if dim == 2 { 12.0 } else { 24.0 };
     (2.5 * basis_size as Real).max(floor)

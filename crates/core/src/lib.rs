@@ -22,7 +22,7 @@
 //! let (points, h) = sample::distorted_grid::<2>(30, 0.0, 1.0, 0.2, 7)?;
 //! let set = ParticleSet::with_uniform_metric(points, Iso::new(h)?)?;
 //! // Order-2 gradient; the cut-off encloses about 20 neighbours.
-//! let dcpse = DcPse::with_kernel(2, Kernel::with_expected_support(2, 20.0)?)?;
+//! let dcpse = DcPse::with_profile(2, Profile::with_expected_support(2, 20.0)?)?;
 //! let grad = dcpse.stencils(&set, &Derivative::gradient(), None)?;
 //! // u = x² + 3y is differentiated exactly by an order-2 operator.
 //! let u: Vec<f64> = set.positions().iter().map(|p| p[0] * p[0] + 3.0 * p[1]).collect();
@@ -55,8 +55,8 @@ pub use error::{Error, Result};
 pub mod prelude {
     pub use crate::dcpse::{DcPse, Derivative, MultiIndex, Operator, Stencil, StencilSet};
     pub use crate::error::{Error, Result};
-    pub use crate::kernel::{Gaussian, Kernel, Window};
-    pub use crate::metric::{Iso, LocalMetric, Tensor};
+    pub use crate::kernel::{Gaussian, Profile, Window};
+    pub use crate::metric::{Iso, Kernel, Tensor};
     pub use crate::neighbors::{NeighborList, PeriodicBox};
     pub use crate::particles::ParticleSet;
     pub use crate::sample;

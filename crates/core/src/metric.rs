@@ -1,4 +1,5 @@
-//! Local metrics: the shape of a particle's kernel (METHOD §1).
+//! Local metrics, the shape of a particle's kernel (METHOD §1): the [`Kernel`] trait and its two
+//! implementations.
 //!
 //! A particle's influence region is an ellipsoid `{x_p + T_p y : |y| ≤ 1}`. Its **smoothing
 //! tensor** `T_p` has the ellipsoid's orthogonal semi-axes as columns; the **inverse smoothing
@@ -6,7 +7,7 @@
 //! `z = G_p (x_p − x_q)` (METHOD Eq. 17). Everything downstream depends on `G_p` only through the
 //! metric `M_p = G_pᵀ G_p`.
 //!
-//! Two implementations of [`LocalMetric`]:
+//! Two implementations of [`Kernel`]:
 //! - [`Iso`]: one scalar `h` per particle (`T = h I`); an isotropic set never stores a tensor.
 //! - [`Tensor`]: the smoothing tensor and its inverse, validated on construction (finite entries,
 //!   non-zero and mutually orthogonal axes, a bounded anisotropy ratio).
@@ -29,8 +30,11 @@ pub const LENGTH_RANGE: (Real, Real) = (1e-100, 1e100);
 /// Relative tolerance for the orthogonality of the axes of a tensor given as a matrix or axes.
 pub const ORTHOGONALITY_TOLERANCE: Real = 1e-8;
 
-/// The local metric of one particle: how it measures distances to its neighbours.
-pub trait LocalMetric<const D: usize>: Copy + Send + Sync + Debug + 'static
+/// A particle's kernel shape, its local metric: how it measures distances to its neighbours
+/// (`z = G dx`, the reference coordinates of METHOD Eq. 17). Implemented by [`Iso`] (one scalar)
+/// and [`Tensor`] (an ellipsoid); the radial profile every kernel shares is
+/// [`Profile`](crate::kernel::Profile).
+pub trait Kernel<const D: usize>: Copy + Send + Sync + Debug + 'static
 where
     Const<D>: SpaceDim<D>,
 {
@@ -91,7 +95,7 @@ impl Iso {
     }
 }
 
-impl<const D: usize> LocalMetric<D> for Iso
+impl<const D: usize> Kernel<D> for Iso
 where
     Const<D>: SpaceDim<D>,
 {
@@ -296,7 +300,7 @@ where
     }
 }
 
-impl<const D: usize> LocalMetric<D> for Tensor<D>
+impl<const D: usize> Kernel<D> for Tensor<D>
 where
     Const<D>: SpaceDim<D>,
 {

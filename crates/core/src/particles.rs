@@ -5,7 +5,7 @@
 use nalgebra::Const;
 
 use crate::error::{Error, Result, check_finite, check_len};
-use crate::metric::LocalMetric;
+use crate::metric::Kernel;
 use crate::space::{Real, SpaceDim};
 
 /// Checks that every coordinate is finite and within ±[`LENGTH_RANGE`](crate::metric::LENGTH_RANGE)`.1`,
@@ -31,7 +31,7 @@ pub struct ParticleSet<const D: usize, M> {
     fields: Vec<(String, Vec<Real>)>,
 }
 
-impl<const D: usize, M: LocalMetric<D>> ParticleSet<D, M>
+impl<const D: usize, M: Kernel<D>> ParticleSet<D, M>
 where
     Const<D>: SpaceDim<D>,
 {

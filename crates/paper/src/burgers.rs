@@ -20,7 +20,7 @@ use aniso_particles::evolve::lagrangian::{EvolveOptions, Lagrangian};
 use aniso_particles::evolve::models::Burgers;
 use aniso_particles::evolve::rk::Scheme;
 use aniso_particles::io::vtk::write_vtp;
-use aniso_particles::metric::LocalMetric;
+use aniso_particles::metric::Kernel;
 use aniso_particles::monitor::{GradientAligned, HessianMetric, Isotropic, Monitor, Resolution, Vicinity};
 use aniso_particles::neighbors::{NeighborList, PeriodicBox};
 use aniso_particles::observe::Observer;
@@ -357,7 +357,7 @@ fn run_tolerance<Obs: Observer>(
 /// reference and the output files.
 #[allow(clippy::too_many_arguments)]
 fn evolve_and_score<
-    M: aniso_particles::metric::LocalMetric<2>,
+    M: aniso_particles::metric::Kernel<2>,
     R: aniso_particles::evolve::Reorganizer<2, M>,
     Obs: Observer,
 >(
@@ -465,7 +465,7 @@ fn evolve_and_score<
     })
 }
 
-fn picture<M: LocalMetric<2>>(dir: &Path, stem: &str, set: &ParticleSet<2, M>, title: &str) -> Result<Vec<PathBuf>> {
+fn picture<M: Kernel<2>>(dir: &Path, stem: &str, set: &ParticleSet<2, M>, title: &str) -> Result<Vec<PathBuf>> {
     let tensors: Vec<Matrix<2>> = set.metrics().iter().map(|m| m.smoothing_tensor()).collect();
     let (png, svg) = aniso_particles::io::plot::particles_2d(
         &dir.join(stem),

@@ -15,8 +15,8 @@ use nalgebra::Const;
 
 use aniso_particles::dcpse::{DcPse, Derivative, SupportFallback};
 use aniso_particles::error::Result;
-use aniso_particles::kernel::Kernel;
-use aniso_particles::metric::{Iso, LocalMetric};
+use aniso_particles::kernel::Profile;
+use aniso_particles::metric::{Iso, Kernel};
 use aniso_particles::particles::ParticleSet;
 use aniso_particles::sample;
 use aniso_particles::space::{Real, SpaceDim};
@@ -107,7 +107,7 @@ where
     }
 }
 
-fn run<const D: usize, M: LocalMetric<D>>(
+fn run<const D: usize, M: Kernel<D>>(
     function: TestFunction,
     order: usize,
     set: &ParticleSet<D, M>,
@@ -225,7 +225,7 @@ pub fn ridge(x: &[Real; 2]) -> (Real, [Real; 2]) {
 /// The DC-PSE gradient error of a particle set on an exactly known field: relative max and RMS of
 /// `|∇u − ∇_h u|₂` against `max |∇u|`, with kernels given by the particles' own metrics, cut-off
 /// `cutoff`, order `order` and the support-widening fallback. Returns `(max, rms)`.
-pub fn gradient_error<const D: usize, M: LocalMetric<D>>(
+pub fn gradient_error<const D: usize, M: Kernel<D>>(
     set: &ParticleSet<D, M>,
     exact: impl Fn(&[Real; D]) -> (Real, [Real; D]),
     order: usize,
@@ -235,7 +235,7 @@ pub fn gradient_error<const D: usize, M: LocalMetric<D>>(
 where
     Const<D>: SpaceDim<D>,
 {
-    let mut dcpse = DcPse::with_kernel(order, Kernel::gaussian(cutoff)?)?;
+    let mut dcpse = DcPse::with_profile(order, Profile::gaussian(cutoff)?)?;
     dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 20 };
     let st = dcpse.stencils(set, &Derivative::<D>::gradient(), periodic)?;
     let vals: Vec<(Real, [Real; D])> = set.positions().iter().map(&exact).collect();
@@ -345,7 +345,7 @@ pub fn organize_ridge<Min: aniso_particles::optim::Minimizer>(
 
 /// An organized set scored against `exact` (gradient error, quality in the metric) as an
 /// [`OrganizedRun`]; `outer` counts the outer iterations of every round that led to it.
-fn scored_run<const D: usize, M: LocalMetric<D>>(
+fn scored_run<const D: usize, M: Kernel<D>>(
     dmax: Real,
     r: &aniso_particles::organize::Organized<D, M>,
     seconds: Real,
@@ -580,7 +580,7 @@ where
     }
 }
 
-fn cloud_level_on<const D: usize, M: LocalMetric<D>>(
+fn cloud_level_on<const D: usize, M: Kernel<D>>(
     cloud: crate::clouds::Cloud,
     set: &ParticleSet<D, M>,
     h: Real,
@@ -663,7 +663,7 @@ where
 /// radius rule, `r_c = 2` in each particle's target metric, widened where the support is short),
 /// order 2.
 pub fn scoring_operator() -> Result<DcPse> {
-    let mut d = DcPse::with_kernel(2, Kernel::gaussian(2.0)?)?;
+    let mut d = DcPse::with_profile(2, Profile::gaussian(2.0)?)?;
     d.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 20 };
     Ok(d)
 }
@@ -777,7 +777,7 @@ fn estimator_stats(est: &[Real], err: &[Real]) -> EstimatorStats {
 /// against the exact gradient: the leading term (residual moments × DC-PSE third derivatives) and
 /// the a-posteriori difference to the order-3 gradient on the same (radius) supports. Returns
 /// `(leading term, a posteriori)`.
-pub fn compare_estimators<const D: usize, M: LocalMetric<D>>(
+pub fn compare_estimators<const D: usize, M: Kernel<D>>(
     set: &ParticleSet<D, M>,
     exact: impl Fn(&[Real; D]) -> (Real, [Real; D]),
 ) -> Result<(EstimatorStats, EstimatorStats)>

@@ -25,8 +25,8 @@ use super::operator::{CompiledOperator, Operator, basis_for, compile};
 use super::qr;
 use super::stencil::{Diagnostics, Stencil, StencilSet};
 use crate::error::{Error, Result, check_len};
-use crate::kernel::{DEFAULT_CUTOFF, Gaussian, Kernel, Window, default_count};
-use crate::metric::LocalMetric;
+use crate::kernel::{DEFAULT_CUTOFF, Gaussian, Profile, Window, default_count};
+use crate::metric::Kernel;
 use crate::neighbors::{AutoSearch, CountRule, CountedList, NeighborList, PeriodicBox, SPATIAL_MIN, spatial_order};
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim, Vector};
@@ -47,7 +47,7 @@ pub struct DcPse<W: Window = Gaussian> {
     pub order: usize,
     /// Window and cut-off `r_c`: the window is evaluated at `r_c · |z| / R_p`, `R_p` the support
     /// radius, so `r_c` is the support's edge in kernel widths.
-    pub kernel: Kernel<W>,
+    pub profile: Profile<W>,
     /// How each particle's support is chosen.
     pub support: Support,
     /// A particle whose condition estimate exceeds this is reported as rank deficient.
@@ -183,7 +183,7 @@ impl DcPse<Gaussian> {
     /// determine the basis (on a lattice wall the nearest `2m + 4` points can lie on too few
     /// lattice lines for a degree-4 basis); they are reported in [`Diagnostics::widened`].
     pub fn new(order: usize) -> Result<Self> {
-        let mut d = DcPse::with_kernel(order, Kernel::gaussian(DEFAULT_CUTOFF)?)?;
+        let mut d = DcPse::with_profile(order, Profile::gaussian(DEFAULT_CUTOFF)?)?;
         d.support = Support::count();
         d.fallback = Self::DEFAULT_FALLBACK;
         Ok(d)
@@ -197,20 +197,20 @@ impl DcPse<Gaussian> {
     /// Order `r` with the radius rule: neighbours within `cutoff` in each particle's metric,
     /// Gaussian window.
     pub fn with_radius(order: usize, cutoff: Real) -> Result<Self> {
-        DcPse::with_kernel(order, Kernel::gaussian(cutoff)?)
+        DcPse::with_profile(order, Profile::gaussian(cutoff)?)
     }
 }
 
 impl<W: Window> DcPse<W> {
     /// Order `r` with the given kernel and the radius rule ([`Support::Radius`]); set
     /// [`DcPse::support`] for supports by count.
-    pub fn with_kernel(order: usize, kernel: Kernel<W>) -> Result<Self> {
+    pub fn with_profile(order: usize, profile: Profile<W>) -> Result<Self> {
         if order == 0 || order > 8 {
             return Err(Error::param("order", format!("must be between 1 and 8, got {order}")));
         }
         Ok(DcPse {
             order,
-            kernel,
+            profile,
             support: Support::Radius,
             max_condition: 1e10,
             fallback: SupportFallback::Fail,
@@ -309,7 +309,7 @@ impl<W: Window> DcPse<W> {
     /// particle's neighbour list and the radius `R_p` (in its reference units) on which its
     /// kernel's cut-off sits. A stage of its own: for users who need only the neighbourhoods, and
     /// for timing the search apart from the build ([`DcPse::stencils_from`]).
-    pub fn supports<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
+    pub fn supports<const D: usize, M: Kernel<D>, O: Operator<D>>(
         &self,
         set: &ParticleSet<D, M>,
         ops: &[O],
@@ -321,7 +321,7 @@ impl<W: Window> DcPse<W> {
         let m = self.largest_basis(ops, Form::WithinSet)?;
         match self.count_rule::<D>(m, set.len().saturating_sub(1), set.len())? {
             None => {
-                let rc = self.kernel.cutoff();
+                let rc = self.profile.cutoff();
                 let list = NeighborList::gather(set, rc, periodic)?;
                 Ok(CountedList { radius: vec![rc; list.len()], list })
             }
@@ -331,7 +331,7 @@ impl<W: Window> DcPse<W> {
 
     /// Builds every particle's support by the support rule, and the stencils of `ops`
     /// ([`DcPse::supports`], then [`DcPse::stencils_from`]).
-    pub fn stencils<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
+    pub fn stencils<const D: usize, M: Kernel<D>, O: Operator<D>>(
         &self,
         set: &ParticleSet<D, M>,
         ops: &[O],
@@ -346,7 +346,7 @@ impl<W: Window> DcPse<W> {
 
     /// The stencils of `ops` on given supports (from [`DcPse::supports`], or any list with the
     /// radius of every row), with the fallback policy for particles whose system cannot be solved.
-    pub fn stencils_from<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
+    pub fn stencils_from<const D: usize, M: Kernel<D>, O: Operator<D>>(
         &self,
         set: &ParticleSet<D, M>,
         supports: CountedList,
@@ -381,7 +381,7 @@ impl<W: Window> DcPse<W> {
     /// The stencils of the particles `targets` of `set` (row `i` is particle `targets[i]`; `None`:
     /// every particle) on their given supports (columns: the whole set), with the fallback
     /// policy.
-    fn rows_from<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
+    fn rows_from<const D: usize, M: Kernel<D>, O: Operator<D>>(
         &self,
         set: &ParticleSet<D, M>,
         targets: Option<&[usize]>,
@@ -401,7 +401,7 @@ impl<W: Window> DcPse<W> {
         let m = self.largest_basis(ops, Form::WithinSet)?;
         let rule = self.count_rule::<D>(m, n.saturating_sub(1), rows)?;
         let fallback = self.fallback_params()?;
-        let rc = self.kernel.cutoff();
+        let rc = self.profile.cutoff();
         let mut sup = Supports { list: Arc::new(supports.list), radius: supports.radius };
         let (t_pos, t_met): (Vec<[Real; D]>, Vec<M>) = match targets {
             Some(t) => (t.iter().map(|&p| set.positions()[p]).collect(), t.iter().map(|&p| set.metrics()[p]).collect()),
@@ -563,7 +563,7 @@ impl<W: Window> DcPse<W> {
     /// Stencils of `ops` within one set on a given neighbour list (one row per particle). In the
     /// radius rule the kernel is the metric's; with supports by count each row's kernel is scaled
     /// to the row: `R_p = (1 + δ) max_q |G_p (x_p − x_q)|`.
-    pub fn stencils_on<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
+    pub fn stencils_on<const D: usize, M: Kernel<D>, O: Operator<D>>(
         &self,
         set: &ParticleSet<D, M>,
         list: Arc<NeighborList>,
@@ -594,7 +594,7 @@ impl<W: Window> DcPse<W> {
     /// supports searched among all of `set` as well: a caller that holds only the particles
     /// near its rows checks every row's radius ([`Diagnostics::radius`]) against what it holds,
     /// as [`dist::stencils`](crate::dist::stencils) does. Diagnostics are by row.
-    pub fn stencils_of<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
+    pub fn stencils_of<const D: usize, M: Kernel<D>, O: Operator<D>>(
         &self,
         set: &ParticleSet<D, M>,
         targets: &[usize],
@@ -629,7 +629,7 @@ impl<W: Window> DcPse<W> {
     }
 
     /// [`DcPse::stencils_of`] for targets in any order (distinct), row `i` for `targets[i]`.
-    fn rows_of_targets<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
+    fn rows_of_targets<const D: usize, M: Kernel<D>, O: Operator<D>>(
         &self,
         set: &ParticleSet<D, M>,
         targets: &[usize],
@@ -643,7 +643,7 @@ impl<W: Window> DcPse<W> {
         let metrics: Vec<M> = targets.iter().map(|&p| set.metrics()[p]).collect();
         let supports = match self.count_rule::<D>(m, set.len().saturating_sub(1), targets.len())? {
             None => {
-                let rc = self.kernel.cutoff();
+                let rc = self.profile.cutoff();
                 let search = AutoSearch::for_queries(set.positions(), &metrics, rc)?;
                 let r = NeighborList::gather_subset(&search, set, targets, &metrics, rc, periodic)?;
                 CountedList { list: NeighborList::from_rows(&r, set.len())?, radius: vec![rc; targets.len()] }
@@ -658,7 +658,7 @@ impl<W: Window> DcPse<W> {
 
     /// The kernel radius of every row of a given list: `r_c` in the radius rule, the row's
     /// farthest reference distance (times `1 + δ`) with supports by count.
-    fn row_radii<const D: usize, M: LocalMetric<D>>(
+    fn row_radii<const D: usize, M: Kernel<D>>(
         &self,
         targets: &[[Real; D]],
         metrics: &[M],
@@ -670,7 +670,7 @@ impl<W: Window> DcPse<W> {
         Const<D>: SpaceDim<D>,
     {
         match self.support {
-            Support::Radius => vec![self.kernel.cutoff(); list.len()],
+            Support::Radius => vec![self.profile.cutoff(); list.len()],
             Support::Count { tie, .. } => (0..list.len())
                 .map(|p| {
                     let far = list
@@ -694,7 +694,7 @@ impl<W: Window> DcPse<W> {
     /// values on `sources`; with [`Derivative::interpolation`](super::Derivative::interpolation) this is DC-PSE interpolation
     /// (METHOD §4.4). The supports follow the support rule (by count: the nearest sources in each
     /// target's metric).
-    pub fn cross_stencils<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
+    pub fn cross_stencils<const D: usize, M: Kernel<D>, O: Operator<D>>(
         &self,
         targets: &[[Real; D]],
         target_metrics: &[M],
@@ -709,7 +709,7 @@ impl<W: Window> DcPse<W> {
         let m = self.largest_basis(ops, Form::Cross)?;
         let sup = match self.count_rule::<D>(m, sources.len(), targets.len())? {
             None => {
-                let rc = self.kernel.cutoff();
+                let rc = self.profile.cutoff();
                 let list = NeighborList::cross(targets, target_metrics, sources, rc, periodic)?;
                 Supports { radius: vec![rc; list.len()], list: Arc::new(list) }
             }
@@ -725,7 +725,7 @@ impl<W: Window> DcPse<W> {
     }
 
     /// Rectangular stencils on a given cross-set list (kernel radii as in [`DcPse::stencils_on`]).
-    pub fn cross_stencils_on<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
+    pub fn cross_stencils_on<const D: usize, M: Kernel<D>, O: Operator<D>>(
         &self,
         targets: &[[Real; D]],
         target_metrics: &[M],
@@ -752,7 +752,7 @@ impl<W: Window> DcPse<W> {
     /// with [`OnFailure::Collect`], the (local, sorted) indices of the targets whose system could
     /// not be solved (their rows are zero).
     #[allow(clippy::too_many_arguments)]
-    fn assemble<const D: usize, M: LocalMetric<D>, O: Operator<D>>(
+    fn assemble<const D: usize, M: Kernel<D>, O: Operator<D>>(
         &self,
         targets: &Targets<'_, D, M>,
         sup: &Supports,
@@ -823,9 +823,9 @@ impl<W: Window> DcPse<W> {
         check_len("support radii", n, sup.radius.len())?;
         let offsets = list.offsets();
         let indices = list.indices();
-        let rc = self.kernel.cutoff();
+        let rc = self.profile.cutoff();
         let rc2 = rc * rc;
-        let window = *self.kernel.window();
+        let window = *self.profile.window();
 
         // Outputs are allocated once and split into one disjoint slice per chunk of particles,
         // so every chunk writes its rows in place (no per-chunk buffers, no concatenation).

@@ -17,7 +17,7 @@ use super::multi_index::{MultiIndex, of_degree};
 use super::operator::Derivative;
 use super::stencil::{Diagnostics, StencilSet};
 use crate::error::{Error, Result, check_len};
-use crate::metric::LocalMetric;
+use crate::metric::Kernel;
 use crate::neighbors::PeriodicBox;
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim};
@@ -32,7 +32,7 @@ pub const DERIVATIVE_ORDER: usize = 1;
 /// `K`-th derivatives are estimated by DC-PSE of order [`DERIVATIVE_ORDER`]; a particle whose
 /// moments are not available (a fallback lowered its order) gets `NaN`. On the ranks of a
 /// distributed run, [`dist::leading_term`](crate::dist::leading_term) gives the same numbers.
-pub fn leading_term<const D: usize, M: LocalMetric<D>>(
+pub fn leading_term<const D: usize, M: Kernel<D>>(
     set: &ParticleSet<D, M>,
     stencils: &StencilSet,
     u: &[Real],

@@ -8,7 +8,7 @@ use super::decomposition::Decomposition;
 use crate::dcpse::{DcPse, Operator, Stencil, StencilSet, Support};
 use crate::error::{Error, Result, check_len};
 use crate::kernel::Window;
-use crate::metric::LocalMetric;
+use crate::metric::Kernel;
 use crate::neighbors::{AutoSearch, CountRule, NeighborList, PeriodicBox};
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim};
@@ -43,7 +43,7 @@ pub struct Owned<const D: usize, M> {
     pub fields: Vec<Vec<Real>>,
 }
 
-impl<const D: usize, M: LocalMetric<D> + Pack> LocalSet<D, M>
+impl<const D: usize, M: Kernel<D> + Pack> LocalSet<D, M>
 where
     Const<D>: SpaceDim<D>,
 {
@@ -255,7 +255,7 @@ where
 /// `j`-th field of the `i`-th particle given). Every rank passes its share (any share: all of the
 /// particles on one rank, a file's lines split by rank, or last step's owned particles after
 /// they moved) and gets back what it owns, sorted by global number.
-pub fn migrate<C: Comm, const D: usize, M: LocalMetric<D> + Pack>(
+pub fn migrate<C: Comm, const D: usize, M: Kernel<D> + Pack>(
     comm: &C,
     dec: &Decomposition<D>,
     positions: &[[Real; D]],
@@ -348,7 +348,7 @@ fn unpack_records<const D: usize, M: Pack>(
 /// The Euclidean reach of particle `p`'s support: its radius in reference units times the
 /// longest semi-axis of its metric, the radius of the smallest ball about `x_p` that holds
 /// the support's ellipsoid.
-fn reach<const D: usize, M: LocalMetric<D>>(metric: &M, radius: Real) -> Real
+fn reach<const D: usize, M: Kernel<D>>(metric: &M, radius: Real) -> Real
 where
     Const<D>: SpaceDim<D>,
 {
@@ -380,7 +380,7 @@ const WIDTH_MARGIN: Real = 1.25;
 /// in their order; columns: all local particles). Errors name particles by their global
 /// numbers; the diagnostics are by row. The fallback policy applies (its widened supports are
 /// checked against the ghosts like the others).
-pub fn stencils<C: Comm, const D: usize, M: LocalMetric<D> + Pack, W: Window, O: Operator<D>>(
+pub fn stencils<C: Comm, const D: usize, M: Kernel<D> + Pack, W: Window, O: Operator<D>>(
     comm: &C,
     dcpse: &DcPse<W>,
     dec: &Decomposition<D>,
@@ -399,7 +399,7 @@ where
         // One rank holds every particle: no ghosts, nothing to check.
         _ if comm.size() == 1 => Ok(Real::INFINITY),
         (Support::Radius, _) | (_, None) => {
-            let rc = dcpse.kernel.cutoff();
+            let rc = dcpse.profile.cutoff();
             Ok(own_set.metrics().iter().map(|m| reach(m, rc)).fold(0.0, Real::max))
         }
         // A sample of the owned particles searched among the owned alone (a subset's k-th
@@ -484,7 +484,7 @@ fn positions_in(some: &[u64], all: &[u64]) -> Vec<u32> {
 
 /// `Q u` on the owned particles of a distributed stencil: refreshes the ghosts' values of `u`
 /// (one exchange), then the rank's rows.
-pub fn apply<C: Comm, const D: usize, M: LocalMetric<D> + Pack>(
+pub fn apply<C: Comm, const D: usize, M: Kernel<D> + Pack>(
     comm: &C,
     local: &LocalSet<D, M>,
     stencil: &Stencil,
@@ -503,7 +503,7 @@ where
 /// decomposition is [`Decomposition::balanced`] on the owned positions (the same on every rank,
 /// counts within one particle of the mean where positions are distinct); global numbers, metrics
 /// and field values travel unchanged.
-pub fn rebalance<C: Comm, const D: usize, M: LocalMetric<D> + Pack>(
+pub fn rebalance<C: Comm, const D: usize, M: Kernel<D> + Pack>(
     comm: &C,
     owned: &LocalSet<D, M>,
     fields: &[&[Real]],
@@ -523,7 +523,7 @@ where
 /// those [`stencils`] built with [`Quality::Moments`](crate::dcpse::Quality::Moments) for the
 /// owned particles of `owned` (rows in owned order); the `K`-th derivatives come from
 /// distributed stencils of their own, so every number is bitwise that of one process.
-pub fn leading_term<C: Comm, const D: usize, M: LocalMetric<D> + Pack>(
+pub fn leading_term<C: Comm, const D: usize, M: Kernel<D> + Pack>(
     comm: &C,
     dec: &Decomposition<D>,
     owned: &LocalSet<D, M>,

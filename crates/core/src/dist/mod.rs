@@ -12,7 +12,7 @@
 //! 4. [`stencils`]: the rows of the owned particles, on owned particles plus ghosts. **The ghost
 //!    rule is set in the metric**: a support is the ellipsoid `|G_p (x − x_p)| ≤ R_p` (METHOD §3,
 //!    §8), whose farthest point is `ρ_p = R_p λ_max(T_p)` from `x_p` (`λ_max` the longest
-//!    semi-axis, [`LocalMetric::extent`](crate::metric::LocalMetric::extent)); a rank's width is
+//!    semi-axis, [`Kernel::extent`](crate::metric::Kernel::extent)); a rank's width is
 //!    the largest `ρ_p` of its owned particles, so anisotropic supports get ghosts as far as
 //!    their long axes reach, and no farther along their short ones than that bound. With
 //!    supports by count `R_p` is found by the search itself: a search among the owned particles

@@ -36,7 +36,7 @@ use nalgebra::Const;
 use super::rk::{RungeKutta, Scheme};
 use crate::error::{Error, Result, check_len};
 use crate::kernel::Window;
-use crate::metric::{LocalMetric, Tensor};
+use crate::metric::{Kernel, Tensor};
 use crate::monitor::Monitor;
 use crate::neighbors::PeriodicBox;
 use crate::observe::{Event, Observer, StepInfo, StepLimit};
@@ -68,7 +68,7 @@ where
     fn fields(&self) -> Vec<String>;
     /// Velocities (`velocity[p * D + k]`) and rates (`rates[f * N + p]` for field `f`) at the
     /// particles of `set` (positions and metrics of the stage), given the evolved fields' values.
-    fn rates<M: LocalMetric<D>>(
+    fn rates<M: Kernel<D>>(
         &mut self,
         set: &ParticleSet<D, M>,
         fields: &[&[Real]],
@@ -92,7 +92,7 @@ pub trait Reorganizer<const D: usize, M> {
 #[derive(Clone, Copy, Debug, Default)]
 pub struct NoReorganization;
 
-impl<const D: usize, M: LocalMetric<D>> Reorganizer<D, M> for NoReorganization
+impl<const D: usize, M: Kernel<D>> Reorganizer<D, M> for NoReorganization
 where
     Const<D>: SpaceDim<D>,
 {
@@ -188,8 +188,7 @@ pub struct Lagrangian<const D: usize, M, Model, Reorg> {
     reorganizations: usize,
 }
 
-impl<const D: usize, M: LocalMetric<D>, Model: LagrangianModel<D>, Reorg: Reorganizer<D, M>>
-    Lagrangian<D, M, Model, Reorg>
+impl<const D: usize, M: Kernel<D>, Model: LagrangianModel<D>, Reorg: Reorganizer<D, M>> Lagrangian<D, M, Model, Reorg>
 where
     Const<D>: SpaceDim<D>,
 {

@@ -16,7 +16,7 @@ use nalgebra::Const;
 use super::lagrangian::{LagrangianModel, RateInfo, check_rate_lengths};
 use crate::dcpse::{DcPse, Derivative, Stencil, SupportFallback};
 use crate::error::{Error, Result};
-use crate::metric::LocalMetric;
+use crate::metric::Kernel;
 use crate::neighbors::PeriodicBox;
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim};
@@ -43,7 +43,7 @@ pub fn gershgorin(stencil: &Stencil) -> Real {
 }
 
 /// `κ Δu` at the particles of `set` into `out`.
-fn diffusion<const D: usize, M: LocalMetric<D>>(
+fn diffusion<const D: usize, M: Kernel<D>>(
     dcpse: &DcPse,
     set: &ParticleSet<D, M>,
     u: &[Real],
@@ -98,7 +98,7 @@ where
     fn fields(&self) -> Vec<String> {
         vec!["u".into()]
     }
-    fn rates<M: LocalMetric<D>>(
+    fn rates<M: Kernel<D>>(
         &mut self,
         set: &ParticleSet<D, M>,
         fields: &[&[Real]],
@@ -147,7 +147,7 @@ where
     fn fields(&self) -> Vec<String> {
         vec!["u".into()]
     }
-    fn rates<M: LocalMetric<D>>(
+    fn rates<M: Kernel<D>>(
         &mut self,
         set: &ParticleSet<D, M>,
         fields: &[&[Real]],

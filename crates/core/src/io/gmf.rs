@@ -21,7 +21,7 @@ use std::path::Path;
 use nalgebra::Const;
 
 use crate::error::{Error, Result};
-use crate::metric::{LocalMetric, Tensor};
+use crate::metric::{Kernel, Tensor};
 use crate::neighbors::{CountRule, NeighborList};
 use crate::space::{Matrix, Real, SpaceDim};
 
@@ -299,7 +299,7 @@ where
 }
 
 /// The metrics `M = T⁻ᵀ T⁻¹` of a set's particles, for [`write_sol`].
-pub fn metrics_of<const D: usize, M: LocalMetric<D>>(metrics: &[M]) -> Vec<Matrix<D>>
+pub fn metrics_of<const D: usize, M: Kernel<D>>(metrics: &[M]) -> Vec<Matrix<D>>
 where
     Const<D>: SpaceDim<D>,
 {

@@ -15,7 +15,7 @@ use base64::engine::general_purpose::STANDARD as B64;
 use nalgebra::Const;
 
 use crate::error::{Error, Result};
-use crate::metric::LocalMetric;
+use crate::metric::Kernel;
 use crate::neighbors::NeighborList;
 use crate::particles::ParticleSet;
 use crate::space::{Matrix, Real, SpaceDim};
@@ -55,7 +55,7 @@ fn i64_bytes(v: impl Iterator<Item = i64>) -> Vec<u8> {
 }
 
 /// The text of a `.vtp` file of `set`, one vertex per particle.
-pub fn vtp_string<const D: usize, M: LocalMetric<D>>(
+pub fn vtp_string<const D: usize, M: Kernel<D>>(
     set: &ParticleSet<D, M>,
     neighbors: Option<&NeighborList>,
 ) -> Result<String>
@@ -111,7 +111,7 @@ where
 }
 
 /// Writes `set` as VTK XML PolyData, one vertex per particle.
-pub fn write_vtp<const D: usize, M: LocalMetric<D>>(
+pub fn write_vtp<const D: usize, M: Kernel<D>>(
     path: &Path,
     set: &ParticleSet<D, M>,
     neighbors: Option<&NeighborList>,

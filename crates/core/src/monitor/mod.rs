@@ -26,7 +26,7 @@ mod error_target;
 pub use error_target::{ErrorTarget, lattice_constant};
 
 use crate::error::{Error, Result, check_len};
-use crate::metric::{Iso, LocalMetric, Tensor};
+use crate::metric::{Iso, Kernel, Tensor};
 use crate::neighbors::{NeighborList, PeriodicBox};
 use crate::particles::ParticleSet;
 use crate::space::{Matrix, Real, SpaceDim, Vector};
@@ -55,7 +55,7 @@ where
     Const<D>: SpaceDim<D>,
 {
     /// The metric type the monitor produces.
-    type Metric: LocalMetric<D>;
+    type Metric: Kernel<D>;
     /// Whether [`FieldSample::hessian`] must be provided.
     fn needs_hessian(&self) -> bool {
         false
@@ -158,7 +158,7 @@ fn check_sample<const D: usize>(s: &FieldSample<'_, D>) -> Result<()> {
 }
 
 /// The neighbourhood lists `{q : |D̃_p⁻¹(x_p − x_q)| ≤ r*}` for provisional tensors.
-fn neighbourhoods<const D: usize, M: LocalMetric<D>>(
+fn neighbourhoods<const D: usize, M: Kernel<D>>(
     positions: &[[Real; D]],
     provisional: &[M],
     r_star: Real,
@@ -465,7 +465,7 @@ pub struct FnMonitor<F> {
     pub needs_hessian: bool,
 }
 
-impl<const D: usize, M: LocalMetric<D>, F> Monitor<D> for FnMonitor<F>
+impl<const D: usize, M: Kernel<D>, F> Monitor<D> for FnMonitor<F>
 where
     Const<D>: SpaceDim<D>,
     F: Fn(&FieldSample<'_, D>) -> Result<Vec<M>>,

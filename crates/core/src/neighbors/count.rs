@@ -19,7 +19,7 @@ use rayon::prelude::*;
 
 use super::{NeighborList, NeighborSearch, PeriodicBox, SelfIndex, for_each_image};
 use crate::error::{Error, Result};
-use crate::metric::LocalMetric;
+use crate::metric::Kernel;
 use crate::space::{Matrix, Real, SpaceDim, Vector};
 
 /// Targets per parallel chunk (fixed, so the lists do not depend on the thread count).
@@ -186,13 +186,7 @@ fn bounds<const D: usize>(points: &[[Real; D]]) -> ([Real; D], [Real; D]) {
 
 /// A first guess of the reference radius holding `k` sources for a target with metric `m`: the
 /// radius of a ball of the sources' mean density (over their bounding box) holding `2k`.
-fn global_guess<const D: usize, M: LocalMetric<D>>(
-    m: &M,
-    k: usize,
-    n_sources: usize,
-    lo: &[Real; D],
-    hi: &[Real; D],
-) -> Real
+fn global_guess<const D: usize, M: Kernel<D>>(m: &M, k: usize, n_sources: usize, lo: &[Real; D], hi: &[Real; D]) -> Real
 where
     Const<D>: SpaceDim<D>,
 {
@@ -208,7 +202,7 @@ where
 /// Supports by count for every target (METHOD §8). `self_index` says which source, if any, is
 /// the target itself.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn build_counted<const D: usize, M: LocalMetric<D>, S: NeighborSearch<D>>(
+pub(crate) fn build_counted<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
     search: &S,
     targets: &[[Real; D]],
     metrics: &[M],
@@ -293,7 +287,7 @@ pub fn curve_order<const D: usize>(points: &[[Real; D]]) -> Vec<usize> {
 
 /// [`build_counted`] with the targets searched in `order` (`None`: as given).
 #[allow(clippy::too_many_arguments)]
-fn counted_in_order<const D: usize, M: LocalMetric<D>, S: NeighborSearch<D>>(
+fn counted_in_order<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
     search: &S,
     targets: &[[Real; D]],
     metrics: &[M],

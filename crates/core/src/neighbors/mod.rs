@@ -32,7 +32,7 @@ use nalgebra::Const;
 use rayon::prelude::*;
 
 use crate::error::{Error, Result, check_len};
-use crate::metric::LocalMetric;
+use crate::metric::Kernel;
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim, Vector};
 
@@ -80,7 +80,7 @@ pub enum AutoSearch<const D: usize> {
 
 impl<const D: usize> AutoSearch<D> {
     /// The search for queries with these metrics and cut-off over `sources`.
-    pub fn for_queries<M: LocalMetric<D>>(sources: &[[Real; D]], metrics: &[M], cutoff: Real) -> Result<Self>
+    pub fn for_queries<M: Kernel<D>>(sources: &[[Real; D]], metrics: &[M], cutoff: Real) -> Result<Self>
     where
         Const<D>: SpaceDim<D>,
     {
@@ -107,7 +107,7 @@ impl<const D: usize> AutoSearch<D> {
     /// half the median box half-width when the 10th and 90th percentiles of the densities are
     /// within a factor of 4 (quasi-uniform sets, corners and gaps included), else a [`KdTree`].
     /// `at` gives the position of the `i`-th metric's particle.
-    pub fn for_count<M: LocalMetric<D>>(
+    pub fn for_count<M: Kernel<D>>(
         sources: &[[Real; D]],
         metrics: &[M],
         at: impl Fn(usize) -> [Real; D],
@@ -321,7 +321,7 @@ const CHUNK: usize = 256;
 
 impl NeighborList {
     /// Gather lists within one set, with each particle's own metric ([`AutoSearch`]).
-    pub fn gather<const D: usize, M: LocalMetric<D>>(
+    pub fn gather<const D: usize, M: Kernel<D>>(
         set: &ParticleSet<D, M>,
         cutoff: Real,
         periodic: Option<&PeriodicBox<D>>,
@@ -333,7 +333,7 @@ impl NeighborList {
     }
 
     /// Symmetric lists within one set (both metrics must accept the pair), [`AutoSearch`].
-    pub fn symmetric<const D: usize, M: LocalMetric<D>>(
+    pub fn symmetric<const D: usize, M: Kernel<D>>(
         set: &ParticleSet<D, M>,
         cutoff: Real,
         periodic: Option<&PeriodicBox<D>>,
@@ -344,7 +344,7 @@ impl NeighborList {
         Self::within_set_auto(set, cutoff, periodic, Rule::Symmetric)
     }
 
-    fn within_set_auto<const D: usize, M: LocalMetric<D>>(
+    fn within_set_auto<const D: usize, M: Kernel<D>>(
         set: &ParticleSet<D, M>,
         cutoff: Real,
         periodic: Option<&PeriodicBox<D>>,
@@ -359,7 +359,7 @@ impl NeighborList {
 
     /// Cross-set lists: for every target point (with its own metric) the source particles inside
     /// its ellipsoid ([`AutoSearch`] over the sources).
-    pub fn cross<const D: usize, M: LocalMetric<D>>(
+    pub fn cross<const D: usize, M: Kernel<D>>(
         targets: &[[Real; D]],
         target_metrics: &[M],
         sources: &[[Real; D]],
@@ -374,7 +374,7 @@ impl NeighborList {
     }
 
     /// Within-set lists with a given search structure (for example [`BruteForce`]).
-    pub fn within_set<const D: usize, M: LocalMetric<D>, S: NeighborSearch<D>>(
+    pub fn within_set<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
         search: &S,
         set: &ParticleSet<D, M>,
         cutoff: Real,
@@ -389,7 +389,7 @@ impl NeighborList {
     }
 
     /// Cross-set lists with a given search structure built over `sources`.
-    pub fn cross_with<const D: usize, M: LocalMetric<D>, S: NeighborSearch<D>>(
+    pub fn cross_with<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
         search: &S,
         targets: &[[Real; D]],
         target_metrics: &[M],
@@ -412,7 +412,7 @@ impl NeighborList {
     /// Gather rows, within `set`, for the particles `ids` only, each with the metric given in
     /// `metrics` (one per id) instead of its own: what a support-widening fallback needs.
     /// Returns one sorted row per id.
-    pub fn gather_subset<const D: usize, M: LocalMetric<D>, S: NeighborSearch<D>>(
+    pub fn gather_subset<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
         search: &S,
         set: &ParticleSet<D, M>,
         ids: &[usize],
@@ -435,7 +435,7 @@ impl NeighborList {
     /// Supports by count within one set (METHOD §8): for every particle the `rule.k` nearest
     /// others in its own metric, and near-ties within `rule.tie`, with the radius of every
     /// support ([`AutoSearch::for_count`]).
-    pub fn by_count<const D: usize, M: LocalMetric<D>>(
+    pub fn by_count<const D: usize, M: Kernel<D>>(
         set: &ParticleSet<D, M>,
         rule: CountRule,
         periodic: Option<&PeriodicBox<D>>,
@@ -448,7 +448,7 @@ impl NeighborList {
     }
 
     /// Supports by count within one set with a given search structure over its positions.
-    pub fn by_count_with<const D: usize, M: LocalMetric<D>, S: NeighborSearch<D>>(
+    pub fn by_count_with<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
         search: &S,
         set: &ParticleSet<D, M>,
         rule: CountRule,
@@ -470,7 +470,7 @@ impl NeighborList {
 
     /// Supports by count for the particles `ids` of `set` only, each with the metric given in
     /// `metrics` (one per id): what a fallback that grows the count of some particles needs.
-    pub fn by_count_subset<const D: usize, M: LocalMetric<D>, S: NeighborSearch<D>>(
+    pub fn by_count_subset<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
         search: &S,
         set: &ParticleSet<D, M>,
         ids: &[usize],
@@ -492,7 +492,7 @@ impl NeighborList {
 
     /// Cross-set supports by count: for every target (with its own metric) the `rule.k` nearest
     /// sources in that metric, and near-ties ([`AutoSearch::for_count`] over the sources).
-    pub fn cross_by_count<const D: usize, M: LocalMetric<D>>(
+    pub fn cross_by_count<const D: usize, M: Kernel<D>>(
         targets: &[[Real; D]],
         target_metrics: &[M],
         sources: &[[Real; D]],
@@ -737,7 +737,7 @@ enum SelfIndex<'a> {
     Ids(&'a [usize]),
 }
 
-fn build<const D: usize, M: LocalMetric<D>, S: NeighborSearch<D>>(
+fn build<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
     search: &S,
     targets: &[[Real; D]],
     sources: &[[Real; D]],

@@ -34,7 +34,7 @@ use rayon::prelude::*;
 
 use super::target::for_each_image;
 use crate::error::Result;
-use crate::metric::LocalMetric;
+use crate::metric::Kernel;
 use crate::neighbors::{AutoSearch, CellList, NeighborList, NeighborSearch, PeriodicBox};
 use crate::sample;
 use crate::space::{Real, SpaceDim, Vector};
@@ -57,7 +57,7 @@ pub(crate) fn rng_for(seed: u64, a: u64, b: u64, c: u64) -> sample::SeededRng {
 
 /// Which particles removal keeps (METHOD Eq. 26). `nn_list` is the gather list with cut-off
 /// `r*`; `close` the symmetrized list with cut-off 1/2.
-pub fn removal_mask<const D: usize, M: LocalMetric<D>>(
+pub fn removal_mask<const D: usize, M: Kernel<D>>(
     positions: &[[Real; D]],
     metrics: &[M],
     nn_list: &NeighborList,
@@ -123,7 +123,7 @@ fn inside_fraction<const D: usize>(delta: Real) -> Real {
 /// (Monte Carlo, in the tests); for a rotated ellipsoid the walls' planes meet at another angle
 /// in the reference space and the product is a coarser approximation. A continuous function of
 /// the position, 1 from `r*` reaches on.
-pub fn neighbourhood_inside_fraction<const D: usize, M: LocalMetric<D>>(
+pub fn neighbourhood_inside_fraction<const D: usize, M: Kernel<D>>(
     x: &[Real; D],
     metric: &M,
     r_star: Real,
@@ -146,7 +146,7 @@ where
 
 /// The number of neighbours each particle needs: `N*` where its neighbourhood lies inside the
 /// box, else `max(⌈N* f_p⌉, N_abs)` with `f_p` from [`neighbourhood_inside_fraction`].
-pub fn needed_neighbors<const D: usize, M: LocalMetric<D>>(
+pub fn needed_neighbors<const D: usize, M: Kernel<D>>(
     positions: &[[Real; D]],
     metrics: &[M],
     r_star: Real,
@@ -188,7 +188,7 @@ fn reflect<const D: usize>(mut x: [Real; D], b: &PeriodicBox<D>) -> [Real; D] {
 /// New particles (positions and inherited metrics) around the particles whose neighbour
 /// count `counts[p]` (within `r_star`) is below `need[p]`.
 #[allow(clippy::too_many_arguments)]
-pub fn insertion_candidates<const D: usize, M: LocalMetric<D>>(
+pub fn insertion_candidates<const D: usize, M: Kernel<D>>(
     positions: &[[Real; D]],
     metrics: &[M],
     counts: &[usize],

@@ -43,8 +43,8 @@ use super::potential::{Morse, PairEnergy, PairPotential, PairWeight, Walls};
 use super::target::TargetMetric;
 use crate::dcpse::{DcPse, Derivative, Support, SupportFallback};
 use crate::error::{Error, Result, check_len};
-use crate::kernel::{DEFAULT_CUTOFF, Gaussian, Kernel, Window};
-use crate::metric::LocalMetric;
+use crate::kernel::{DEFAULT_CUTOFF, Gaussian, Profile, Window};
+use crate::metric::Kernel;
 use crate::monitor::{FieldSample, Monitor};
 use crate::neighbors::{NeighborList, PeriodicBox};
 use crate::observe::{Event, Observer, OuterInfo};
@@ -336,10 +336,10 @@ where
     /// The DC-PSE of order `order` on this organizer's window: supports by count, cut-off
     /// [`DEFAULT_CUTOFF`] (with the Gaussian, [`DcPse::new`]).
     fn dcpse(&self, order: usize) -> Result<DcPse<W>> {
-        DcPse::with_kernel(order, Kernel::new(self.window, DEFAULT_CUTOFF)?).map(|d| d.with_support(Support::count()))
+        DcPse::with_profile(order, Profile::new(self.window, DEFAULT_CUTOFF)?).map(|d| d.with_support(Support::count()))
     }
 
-    fn validate<M0: LocalMetric<D>>(&self, start: &ParticleSet<D, M0>, field: &str) -> Result<()> {
+    fn validate<M0: Kernel<D>>(&self, start: &ParticleSet<D, M0>, field: &str) -> Result<()> {
         let o = &self.options;
         let (dmin, dmax) = self.monitor.bounds();
         if !(dmin > 0.0 && dmin <= dmax) {
@@ -399,7 +399,7 @@ where
 
     /// Runs Algorithm 1 on `start` for the field named `field`; every field of `start` is carried
     /// to the new set.
-    pub fn run<M0: LocalMetric<D>, Obs: Observer>(
+    pub fn run<M0: Kernel<D>, Obs: Observer>(
         &mut self,
         start: &ParticleSet<D, M0>,
         field: &str,
@@ -705,7 +705,7 @@ where
 
 /// The largest move from `before` to the flat positions `x`, each measured in its particle's
 /// metric (minimum image on periodic axes).
-fn largest_move<const D: usize, M: LocalMetric<D>>(
+fn largest_move<const D: usize, M: Kernel<D>>(
     x: &[Real],
     before: &[[Real; D]],
     metrics: &[M],
@@ -729,7 +729,7 @@ where
 
 /// One removal pass: drops one particle of every pair closer than `threshold` target spacings
 /// (METHOD Eq. 26 at `threshold = 1/2`). Returns how many were removed.
-fn remove_close<const D: usize, M: LocalMetric<D>>(
+fn remove_close<const D: usize, M: Kernel<D>>(
     pos: &mut Vec<[Real; D]>,
     met: &mut Vec<M>,
     r_star: Real,
@@ -769,7 +769,7 @@ where
 /// circular front (gradient-aligned monitor, Dmax 0.08) it oscillated with period two, every other
 /// minimization started with 40–58 pairs below the removal bound (most of them pairs of old
 /// particles that had not moved), and the run never stopped.
-pub fn interpolate_metric<const D: usize, M: LocalMetric<D>, W: LocalMetric<D>>(
+pub fn interpolate_metric<const D: usize, M: Kernel<D>, W: Kernel<D>>(
     targets: &[[Real; D]],
     sources: &[[Real; D]],
     windows: &[W],
@@ -788,7 +788,7 @@ where
 /// ellipse across a coarse old set holds too few, or collinear, old particles), then by ×1.25 until
 /// it holds at least `3m` sources (`m` the basis size); a target whose sources are still in a
 /// degenerate position is widened ×2 until its moment system is well posed.
-pub fn interpolation_stencil<const D: usize, M: LocalMetric<D>>(
+pub fn interpolation_stencil<const D: usize, M: Kernel<D>>(
     targets: &[[Real; D]],
     metrics: &[M],
     sources: &[[Real; D]],
@@ -803,7 +803,7 @@ where
 }
 
 /// [`interpolation_stencil`] with the kernel window `window` instead of the Gaussian.
-pub fn interpolation_stencil_with<const D: usize, M: LocalMetric<D>, W: Window>(
+pub fn interpolation_stencil_with<const D: usize, M: Kernel<D>, W: Window>(
     window: W,
     targets: &[[Real; D]],
     metrics: &[M],
@@ -855,7 +855,7 @@ where
         }
         list = widen(&list, &mut metrics, &short, 1.25)?;
     }
-    let dcpse = DcPse::with_kernel(order, Kernel::new(window, cutoff)?)?;
+    let dcpse = DcPse::with_profile(order, Profile::new(window, cutoff)?)?;
     for _ in 0..64 {
         match dcpse.cross_stencils_on(
             targets,

@@ -20,7 +20,7 @@ use nalgebra::Const;
 
 use super::target::{TargetMetric, for_each_image};
 use crate::error::{Error, Result};
-use crate::metric::LocalMetric;
+use crate::metric::Kernel;
 use crate::neighbors::{KdTree, NeighborSearch, PeriodicBox};
 use crate::space::{Real, SpaceDim, Vector};
 
@@ -87,7 +87,7 @@ where
 /// Fills `domain` with particles at about unit spacing in the target metric `target` (see the
 /// module docs), starting from the old particle nearest the box centre; at most `max_particles`
 /// (more is [`Error::TooManyParticles`]).
-pub fn metric_fill<const D: usize, M: LocalMetric<D>, W: LocalMetric<D>>(
+pub fn metric_fill<const D: usize, M: Kernel<D>, W: Kernel<D>>(
     domain: &PeriodicBox<D>,
     target: &TargetMetric<'_, D, M, W>,
     options: &FillOptions,

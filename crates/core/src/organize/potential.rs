@@ -54,7 +54,7 @@ use nalgebra::Const;
 use rayon::prelude::*;
 
 use crate::error::{Error, Result, check_len};
-use crate::metric::LocalMetric;
+use crate::metric::Kernel;
 use crate::neighbors::{NeighborList, PeriodicBox};
 use crate::optim::Objective;
 use crate::space::{Real, SpaceDim, Vector};
@@ -176,7 +176,7 @@ pub struct PairEnergy<'a, const D: usize, M, P = Morse> {
     max_reach: [Real; D],
 }
 
-impl<'a, const D: usize, M: LocalMetric<D>, P: PairPotential> PairEnergy<'a, D, M, P>
+impl<'a, const D: usize, M: Kernel<D>, P: PairPotential> PairEnergy<'a, D, M, P>
 where
     Const<D>: SpaceDim<D>,
 {
@@ -418,7 +418,7 @@ where
 
 const CHUNK: usize = 512;
 
-impl<const D: usize, M: LocalMetric<D>, P: PairPotential> Objective for PairEnergy<'_, D, M, P>
+impl<const D: usize, M: Kernel<D>, P: PairPotential> Objective for PairEnergy<'_, D, M, P>
 where
     Const<D>: SpaceDim<D>,
 {

@@ -16,7 +16,7 @@
 use nalgebra::Const;
 
 use crate::error::{Error, Result};
-use crate::metric::{Iso, LocalMetric};
+use crate::metric::{Iso, Kernel};
 use crate::neighbors::{CountRule, NeighborList, PeriodicBox};
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim};
@@ -52,7 +52,7 @@ pub struct DistributionQuality {
 }
 
 /// Measures `set` in `domain` (neighbour counts within `r_star`; `seed` for the sample points).
-pub fn distribution_quality<const D: usize, M: LocalMetric<D>>(
+pub fn distribution_quality<const D: usize, M: Kernel<D>>(
     set: &ParticleSet<D, M>,
     domain: &PeriodicBox<D>,
     r_star: Real,

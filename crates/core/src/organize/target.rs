@@ -24,7 +24,7 @@
 use nalgebra::Const;
 
 use crate::error::{Error, Result, check_len};
-use crate::metric::LocalMetric;
+use crate::metric::Kernel;
 use crate::neighbors::{KdTree, NeighborSearch, PeriodicBox};
 use crate::space::{Matrix, Real, SpaceDim, Vector};
 
@@ -48,7 +48,7 @@ pub struct TargetMetric<'a, const D: usize, M, W> {
     all: KdTree<D>,
 }
 
-impl<'a, const D: usize, M: LocalMetric<D>, W: LocalMetric<D>> TargetMetric<'a, D, M, W>
+impl<'a, const D: usize, M: Kernel<D>, W: Kernel<D>> TargetMetric<'a, D, M, W>
 where
     Const<D>: SpaceDim<D>,
 {

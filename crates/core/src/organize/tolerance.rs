@@ -19,7 +19,7 @@ use super::driver::{OrganizeOptions, OrganizeTermination, Organized, SelfOrganiz
 use crate::dcpse::estimate::leading_term;
 use crate::dcpse::{DcPse, Derivative, Quality};
 use crate::error::{Error, Result};
-use crate::metric::{LocalMetric, Tensor};
+use crate::metric::{Kernel, Tensor};
 use crate::monitor::{ErrorTarget, lattice_constant};
 use crate::observe::Observer;
 use crate::optim::Minimizer;
@@ -101,7 +101,7 @@ pub struct ToleranceRun<const D: usize> {
 
 /// The relative error estimates `|E_p| / max |∇_h u|` of `estimator`'s gradient of field `field`
 /// on `set`.
-pub fn gradient_estimates<const D: usize, M: LocalMetric<D>>(
+pub fn gradient_estimates<const D: usize, M: Kernel<D>>(
     set: &ParticleSet<D, M>,
     field: &str,
     estimator: &DcPse,
@@ -144,7 +144,7 @@ pub fn organize_to_tolerance<const D: usize, M0, Min, Obs>(
 ) -> Result<ToleranceRun<D>>
 where
     Const<D>: SpaceDim<D>,
-    M0: LocalMetric<D>,
+    M0: Kernel<D>,
     Min: Minimizer + Clone,
     Obs: Observer,
 {
@@ -257,7 +257,7 @@ where
     }
 
     /// Organizes `set` (field `field`) to the tolerance; `refresh` as in [`organize_to_tolerance`].
-    pub fn organize<M0: LocalMetric<D>>(
+    pub fn organize<M0: Kernel<D>>(
         &mut self,
         set: &ParticleSet<D, M0>,
         field: &str,

@@ -9,7 +9,7 @@ fn grid_set(n: usize) -> ParticleSet<2, Iso> {
 }
 
 fn dcpse() -> DcPse {
-    DcPse::with_kernel(2, Kernel::with_expected_support(2, 20.0).unwrap()).unwrap()
+    DcPse::with_profile(2, Profile::with_expected_support(2, 20.0).unwrap()).unwrap()
 }
 
 #[test]
@@ -125,7 +125,7 @@ fn empty_and_single_particle_sets() {
 fn bad_parameters() {
     assert!(matches!(DcPse::with_radius(0, 1.0), Err(Error::InvalidParameter { .. })));
     assert!(matches!(DcPse::with_radius(2, -1.0), Err(Error::InvalidParameter { .. })));
-    assert!(matches!(Kernel::gaussian(f64::NAN), Err(Error::InvalidParameter { .. })));
+    assert!(matches!(Profile::gaussian(f64::NAN), Err(Error::InvalidParameter { .. })));
     assert!(Derivative::<2>::partial(2, 1).is_err());
     assert!(Derivative::<2>::linear(vec![(f64::INFINITY, MultiIndex([1, 0]))]).is_err());
     assert!(dcpse().stencils(&grid_set(5), &[] as &[Derivative<2>], None).is_err());
@@ -144,7 +144,7 @@ fn a_negative_window_is_named() {
     }
     let (pts, h) = sample::distorted_grid::<2>(12, 0.0, 1.0, 0.2, 3).unwrap();
     let set = ParticleSet::with_uniform_metric(pts, Iso::new(h).unwrap()).unwrap();
-    let d = DcPse::with_kernel(2, Kernel::new(Tent, 2.0).unwrap()).unwrap();
+    let d = DcPse::with_profile(2, Profile::new(Tent, 2.0).unwrap()).unwrap();
     match d.stencils(&set, &Derivative::gradient(), None) {
         Err(Error::InvalidParameter { name, reason }) => {
             assert_eq!(name, "window");

@@ -9,7 +9,7 @@ fn run(threads: usize) -> (Vec<u32>, Vec<u64>, Vec<u64>, Vec<u64>) {
         let (pts, h) = sample::distorted_grid::<3>(22, 0.0, 1.0, 0.3, 21).unwrap();
         let t = sample::random_tensors::<3>(pts.len(), 1.2 * h, 5.0, 22).unwrap();
         let set = ParticleSet::new(pts, t).unwrap();
-        let mut dcpse = DcPse::with_kernel(2, Kernel::with_expected_support(3, 50.0).unwrap()).unwrap();
+        let mut dcpse = DcPse::with_profile(2, Profile::with_expected_support(3, 50.0).unwrap()).unwrap();
         dcpse.fallback = aniso_particles::dcpse::SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
         let mut ops = Derivative::<3>::gradient();
         ops.push(Derivative::laplacian());

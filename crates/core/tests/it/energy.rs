@@ -10,7 +10,7 @@ use aniso_particles::prelude::*;
 use nalgebra::Const;
 use rand::Rng;
 
-fn check<const D: usize, M: LocalMetric<D>>(set: &ParticleSet<D, M>, domain: Option<&PeriodicBox<D>>, label: &str)
+fn check<const D: usize, M: Kernel<D>>(set: &ParticleSet<D, M>, domain: Option<&PeriodicBox<D>>, label: &str)
 where
     Const<D>: SpaceDim<D>,
 {
@@ -19,7 +19,7 @@ where
     }
 }
 
-fn check_weight<const D: usize, M: LocalMetric<D>>(
+fn check_weight<const D: usize, M: Kernel<D>>(
     set: &ParticleSet<D, M>,
     domain: Option<&PeriodicBox<D>>,
     weight: PairWeight,

@@ -11,17 +11,13 @@ use crate::common::{Poly, rel_max_error};
 
 const TOL: f64 = 1e-9;
 
-fn check_ops<const D: usize, M: LocalMetric<D>>(
-    set: &ParticleSet<D, M>,
-    ops: &[Derivative<D>],
-    order: usize,
-    label: &str,
-) where
+fn check_ops<const D: usize, M: Kernel<D>>(set: &ParticleSet<D, M>, ops: &[Derivative<D>], order: usize, label: &str)
+where
     Const<D>: SpaceDim<D>,
 {
     let m = ops.iter().map(|o| o.basis(order, true).unwrap().len()).max().unwrap();
     let mut dcpse =
-        DcPse::with_kernel(order, Kernel::with_expected_support(D, default_support(D, m)).unwrap()).unwrap();
+        DcPse::with_profile(order, Profile::with_expected_support(D, default_support(D, m)).unwrap()).unwrap();
     dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 20 };
     let st = dcpse.stencils(set, ops, None).unwrap();
     let all: Vec<usize> = (0..set.len()).collect();
@@ -105,7 +101,7 @@ fn exact_cross_set_interpolation_and_derivative() {
     let tmetrics = sample::random_tensors::<2>(tgt.len(), 1.3 * h, 4.0, 9).unwrap();
     for order in 1..=3 {
         let ops = [Derivative::interpolation(), Derivative::dx(), Derivative::second(0, 1).unwrap()];
-        let dcpse = DcPse::with_kernel(order, Kernel::with_expected_support(2, 40.0).unwrap()).unwrap();
+        let dcpse = DcPse::with_profile(order, Profile::with_expected_support(2, 40.0).unwrap()).unwrap();
         let st = dcpse.cross_stencils(&tgt, &tmetrics, &src, &ops, None).unwrap();
         let all: Vec<usize> = (0..tgt.len()).collect();
         for (op, s) in ops.iter().zip(&st.stencils) {
@@ -125,7 +121,7 @@ fn exact_cross_set_interpolation_and_derivative() {
 fn csr_export_matches_apply() {
     let (pts, h) = sample::distorted_grid::<2>(20, 0.0, 1.0, 0.25, 12).unwrap();
     let set = ParticleSet::with_uniform_metric(pts, Iso::new(h).unwrap()).unwrap();
-    let mut dcpse = DcPse::with_kernel(2, Kernel::with_expected_support(2, 24.0).unwrap()).unwrap();
+    let mut dcpse = DcPse::with_profile(2, Profile::with_expected_support(2, 24.0).unwrap()).unwrap();
     dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
     let st = dcpse.stencils(&set, &[Derivative::laplacian()], None).unwrap();
     let u: Vec<f64> = set.positions().iter().map(|p| (3.0 * p[0]).sin() + p[1] * p[1]).collect();
@@ -152,7 +148,7 @@ fn csr_export_matches_apply() {
 fn diagnostics_are_reported() {
     let (pts, h) = sample::distorted_grid::<2>(20, 0.0, 1.0, 0.25, 13).unwrap();
     let set = ParticleSet::with_uniform_metric(pts, Iso::new(h).unwrap()).unwrap();
-    let dcpse = DcPse::with_kernel(2, Kernel::with_expected_support(2, 20.0).unwrap()).unwrap();
+    let dcpse = DcPse::with_profile(2, Profile::with_expected_support(2, 20.0).unwrap()).unwrap();
     let st = dcpse.stencils(&set, &Derivative::gradient(), None).unwrap();
     let list = st.stencils[0].neighbors();
     let sizes: Vec<u32> = list.support_sizes().map(|s| s as u32).collect();

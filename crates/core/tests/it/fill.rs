@@ -10,7 +10,7 @@ use rand::Rng;
 use crate::common::rng;
 
 /// A fill of the constant target `met` given at `src` (each its own window).
-fn fill<const D: usize, M: LocalMetric<D>>(
+fn fill<const D: usize, M: Kernel<D>>(
     domain: &PeriodicBox<D>,
     src: &[[f64; D]],
     met: &[M],
@@ -25,7 +25,7 @@ where
     metric_fill(domain, &target, opts, max)
 }
 
-fn min_pair<const D: usize, M: LocalMetric<D>>(pos: &[[f64; D]], met: &[M], domain: &PeriodicBox<D>) -> f64
+fn min_pair<const D: usize, M: Kernel<D>>(pos: &[[f64; D]], met: &[M], domain: &PeriodicBox<D>) -> f64
 where
     nalgebra::Const<D>: SpaceDim<D>,
 {

@@ -11,8 +11,8 @@ use aniso_particles::prelude::*;
 use rand::Rng;
 
 /// Max relative error of the order-2 gradient of a random quadratic on `set`.
-fn gradient_exactness<M: LocalMetric<2>>(set: &ParticleSet<2, M>, support: f64, widen: bool) -> Result<f64> {
-    let mut d = DcPse::with_kernel(2, Kernel::with_expected_support(2, support)?)?;
+fn gradient_exactness<M: Kernel<2>>(set: &ParticleSet<2, M>, support: f64, widen: bool) -> Result<f64> {
+    let mut d = DcPse::with_profile(2, Profile::with_expected_support(2, support)?)?;
     if widen {
         d.fallback = SupportFallback::Widen { factor: 1.5, max_rounds: 30 };
     }
@@ -87,7 +87,7 @@ fn large_offsets() {
     let (pts, h) = sample::distorted_grid::<2>(20, 0.0, 0.02, 0.25, 4).unwrap();
     let shifted: Vec<[f64; 2]> = pts.iter().map(|p| [p[0] + 1e6, p[1] - 1e6]).collect();
     let set = ParticleSet::with_uniform_metric(shifted.clone(), Iso::new(h).unwrap()).unwrap();
-    let mut d = DcPse::with_kernel(2, Kernel::with_expected_support(2, 20.0).unwrap()).unwrap();
+    let mut d = DcPse::with_profile(2, Profile::with_expected_support(2, 20.0).unwrap()).unwrap();
     d.fallback = SupportFallback::Widen { factor: 1.5, max_rounds: 20 };
     let st = d.stencils(&set, &Derivative::gradient(), None).unwrap();
     // u = (x − 10⁶)² + 3 (y + 10⁶) evaluated in local coordinates, as a user with offset data would.
@@ -105,7 +105,7 @@ fn large_offsets() {
 fn extreme_spacings_are_scale_invariant() {
     let (pts, h) = sample::distorted_grid::<2>(15, 0.0, 1.0, 0.25, 5).unwrap();
     let t = sample::random_tensors::<2>(pts.len(), 1.5 * h, 5.0, 6).unwrap();
-    let mut d = DcPse::with_kernel(2, Kernel::with_expected_support(2, 24.0).unwrap()).unwrap();
+    let mut d = DcPse::with_profile(2, Profile::with_expected_support(2, 24.0).unwrap()).unwrap();
     d.fallback = SupportFallback::Widen { factor: 1.5, max_rounds: 20 };
     let parts = |set: &ParticleSet<2, Tensor<2>>, u: &[f64]| {
         let st = d.stencils(set, &[Derivative::laplacian(), Derivative::dx()], None).unwrap();
@@ -280,7 +280,7 @@ fn clustered_particles() {
     }
     let h = local_spacing(&pts).unwrap();
     let set = ParticleSet::new(pts, h.iter().map(|&h| Iso::new(h).unwrap()).collect()).unwrap();
-    let mut d = DcPse::with_kernel(2, Kernel::with_expected_support(2, 20.0).unwrap()).unwrap();
+    let mut d = DcPse::with_profile(2, Profile::with_expected_support(2, 20.0).unwrap()).unwrap();
     d.fallback = SupportFallback::Widen { factor: 1.5, max_rounds: 20 };
     let st = d.stencils(&set, &Derivative::gradient(), None).unwrap();
     let cond = st.diagnostics.summary(1).cond_max;

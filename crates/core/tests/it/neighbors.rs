@@ -7,7 +7,7 @@ use aniso_particles::prelude::*;
 use nalgebra::Const;
 use rand::Rng;
 
-fn definition<const D: usize, M: LocalMetric<D>>(
+fn definition<const D: usize, M: Kernel<D>>(
     targets: &[[f64; D]],
     tm: &[M],
     sources: &[[f64; D]],
@@ -51,7 +51,7 @@ fn iso_metrics(n: usize, seed: u64) -> Vec<Iso> {
     (0..n).map(|_| Iso::new(r.random_range(0.02..0.08)).unwrap()).collect()
 }
 
-fn check_all<const D: usize, M: LocalMetric<D>>(set: &ParticleSet<D, M>, rc: f64, periodic: Option<&PeriodicBox<D>>)
+fn check_all<const D: usize, M: Kernel<D>>(set: &ParticleSet<D, M>, rc: f64, periodic: Option<&PeriodicBox<D>>)
 where
     Const<D>: SpaceDim<D>,
 {

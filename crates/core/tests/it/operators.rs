@@ -30,7 +30,7 @@ impl<const D: usize, F: Fn(&[f64; D], usize) -> f64 + Sync> Operator<D> for Vari
 
 /// Compares the variable operator's stencils with the combination of its constant parts, row
 /// by row and diagonal by diagonal, and checks exactness on a polynomial of the design degree.
-fn check<const D: usize, M: LocalMetric<D>>(set: &ParticleSet<D, M>, betas: Vec<MultiIndex<D>>)
+fn check<const D: usize, M: Kernel<D>>(set: &ParticleSet<D, M>, betas: Vec<MultiIndex<D>>)
 where
     Const<D>: SpaceDim<D>,
 {

@@ -30,7 +30,7 @@ proptest! {
         let set = ParticleSet::new(pts, t).unwrap();
         let op = Derivative::of(beta);
         let m = op.basis(order, true).unwrap().len();
-        let mut d = DcPse::with_kernel(order, Kernel::with_expected_support(2, 2.5 * m as f64 + 8.0).unwrap()).unwrap();
+        let mut d = DcPse::with_profile(order, Profile::with_expected_support(2, 2.5 * m as f64 + 8.0).unwrap()).unwrap();
         d.fallback = SupportFallback::Widen { factor: 1.3, max_rounds: 30 };
         let st = d.stencils(&set, std::slice::from_ref(&op), None).unwrap();
         let poly = Poly::<2>::random(deg + order - 1, seed + 2);

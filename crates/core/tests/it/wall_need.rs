@@ -30,7 +30,7 @@ where
 }
 
 /// The inside fraction of `{x + r* T z : |z| < 1}` by `n` uniform samples of the unit ball.
-fn monte_carlo<const D: usize, M: LocalMetric<D>>(
+fn monte_carlo<const D: usize, M: Kernel<D>>(
     x: &[f64; D],
     m: &M,
     r_star: f64,

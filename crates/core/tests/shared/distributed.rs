@@ -26,7 +26,7 @@ pub struct Checked {
 /// particle) and on one process; checks that every owned row has the serial support, neighbour
 /// for neighbour in the same order, and that every particle is owned once (the gather checks
 /// it). Fails with a message naming the first difference.
-pub fn check<C: Comm, const D: usize, M: LocalMetric<D> + Pack>(
+pub fn check<C: Comm, const D: usize, M: Kernel<D> + Pack>(
     c: &C,
     points: &[[f64; D]],
     metrics: &[M],
@@ -109,7 +109,7 @@ pub fn cases<C: Comm>(c: &C) -> Vec<(&'static str, Result<Checked, String>)> {
     let moments = DcPse { quality: Quality::Moments, ..count };
     let radius = DcPse {
         fallback: SupportFallback::Widen { factor: 1.25, max_rounds: 30 },
-        ..DcPse::with_kernel(2, Kernel::with_expected_support(2, 20.0).expect("kernel"))
+        ..DcPse::with_profile(2, Profile::with_expected_support(2, 20.0).expect("kernel"))
             .expect("order 2")
             .with_support(Support::Radius)
     };
