@@ -38,17 +38,17 @@ use std::time::Instant;
 
 use nalgebra::Const;
 
-use super::adapt::{insertion_candidates, needed_neighbors, removal_mask};
-use super::potential::{Morse, PairEnergy, PairPotential, PairWeight, Walls};
+use super::potential::{Morse, PairPotential, PairWeight, Walls};
+use super::stages;
 use super::target::TargetMetric;
 use crate::dcpse::{DcPse, Derivative, Support, SupportFallback};
-use crate::error::{Error, Result, check_len};
+use crate::error::{Error, Result};
 use crate::kernel::{DEFAULT_CUTOFF, Gaussian, Profile, Window};
 use crate::metric::Kernel;
-use crate::monitor::{FieldSample, Monitor};
+use crate::monitor::Monitor;
 use crate::neighbors::{NeighborList, PeriodicBox};
 use crate::observe::{Event, Observer, OuterInfo};
-use crate::optim::{MinimizeOptions, Minimizer};
+use crate::optim::Minimizer;
 use crate::particles::ParticleSet;
 use crate::space::{Matrix, Real, SpaceDim};
 
@@ -96,7 +96,7 @@ pub struct OrganizeOptions<const D: usize> {
     /// Descent steps before convergence may be declared.
     pub min_steps: usize,
     /// Relative change per outer iteration (of `steps_per_outer` steps) of the energy per pair in
-    /// the reference space ([`PairEnergy::reference_energy`]) below which the energy counts as
+    /// the reference space ([`PairEnergy::reference_energy`](super::PairEnergy::reference_energy)) below which the energy counts as
     /// converged.
     pub energy_tolerance: Real,
     /// The largest particle count the run may reach ([`ParticleLimit`]): a monitor whose demand
@@ -298,14 +298,6 @@ pub struct SelfOrganizer<const D: usize, Mon, Min, P = Morse, W = Gaussian> {
     pub window: W,
 }
 
-fn flat<const D: usize>(p: &[[Real; D]]) -> Vec<Real> {
-    p.iter().flat_map(|x| x.iter().copied()).collect()
-}
-
-fn unflat<const D: usize>(x: &[Real]) -> Vec<[Real; D]> {
-    x.chunks(D).map(|c| std::array::from_fn(|k| c[k])).collect()
-}
-
 impl<const D: usize, Mon: Monitor<D>, Min: Minimizer> SelfOrganizer<D, Mon, Min>
 where
     Const<D>: SpaceDim<D>,
@@ -408,65 +400,23 @@ where
         let t_total = Instant::now();
         self.validate(start, field)?;
         let o = self.options;
-        let domain = &o.domain;
-        let periodic = domain.periodic().iter().any(|&p| p).then_some(domain);
+        let periodic = stages::periodic_of(&o);
         let mut timings = Timings::default();
 
         // 1. Derivatives on the old set.
         let t = Instant::now();
         let u = start.field(field)?;
-        let mut ops = Derivative::<D>::gradient();
-        let needs_h = self.monitor.needs_hessian();
-        if needs_h {
-            ops.extend(Derivative::<D>::hessian());
-        }
         let mut dcpse = self.dcpse(o.order)?;
         dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 20 };
-        let st = dcpse.stencils(start, &ops, periodic)?;
-        let d = st.apply_all(u)?;
-        let gradient: Vec<[Real; D]> = (0..start.len()).map(|p| std::array::from_fn(|k| d[k][p])).collect();
-        let hessian: Option<Vec<Matrix<D>>> = needs_h.then(|| {
-            (0..start.len())
-                .map(|p| {
-                    let mut h = Matrix::<D>::zeros();
-                    let mut idx = D;
-                    for i in 0..D {
-                        for j in i..D {
-                            h[(i, j)] = d[idx][p];
-                            h[(j, i)] = d[idx][p];
-                            idx += 1;
-                        }
-                    }
-                    h
-                })
-                .collect()
-        });
+        let d = stages::derivatives(&dcpse, start, u, self.monitor.needs_hessian(), periodic)?;
         timings.derivatives = t.elapsed().as_secs_f64();
 
-        // 2. Target resolution on the old set.
+        // 2. Target resolution on the old set, and its demand checked against the bound before
+        // anything is inserted.
         let t = Instant::now();
-        let smoothing: Vec<Matrix<D>> = start.metrics().iter().map(|m| m.smoothing_tensor()).collect();
-        let sample = FieldSample {
-            positions: start.positions(),
-            values: u,
-            gradient: &gradient,
-            hessian: hessian.as_deref(),
-            domain: periodic,
-            smoothing: Some(&smoothing),
-        };
-        let d_old = self.monitor.resolution(&sample)?;
-        check_len("monitor output", start.len(), d_old.len())?;
+        let d_old = stages::target_resolution(&self.monitor, start, u, &d.gradient, d.hessian.as_deref(), periodic)?;
         timings.monitor = t.elapsed().as_secs_f64();
-        let old_pos = start.positions();
-        // The monitor's demand ∫ 1/det D, with the start particles' own cells as the quadrature,
-        // checked against the bound before anything is inserted.
-        let det = |m: Matrix<D>| <Const<D> as SpaceDim<D>>::determinant(&m).abs();
-        let demand: Real = start
-            .metrics()
-            .iter()
-            .zip(&d_old)
-            .map(|(a, b)| det(a.smoothing_tensor()) / det(b.smoothing_tensor()))
-            .sum();
+        let demand = stages::demand(start.metrics(), &d_old);
         let (max_particles, why) = o.max_particles.bound(demand, start.len());
         if demand > max_particles as Real {
             return Err(Error::TooManyParticles {
@@ -477,26 +427,13 @@ where
             });
         }
 
-        // 3. The new set starts as the old one, coarsened where it is denser than the target
-        // (no pair closer than 0.9 target spacings), so that the final count does not depend on
-        // how dense the start set was (METHOD §6.5).
-        // (Or a fill of the box in the target metric, METHOD §10.)
+        // 3. The new set's start.
         let t = Instant::now();
-        let target = TargetMetric::new(old_pos, start.metrics(), &d_old, o.r_star, periodic)?;
-        let (mut pos, mut met): (Vec<[Real; D]>, Vec<Mon::Metric>) = match o.start {
-            StartRule::Coarsened => {
-                let mut pos = old_pos.to_vec();
-                let mut met = d_old.clone();
-                for round in 0..20u64 {
-                    if remove_close(&mut pos, &mut met, o.r_star, 0.9, periodic, o.seed, u64::MAX - round)? == 0 {
-                        break;
-                    }
-                }
-                (pos, met)
-            }
-            StartRule::Fill(f) => super::fill::metric_fill(domain, &target, &f, max_particles)?,
-        };
+        let target = TargetMetric::new(start.positions(), start.metrics(), &d_old, o.r_star, periodic)?;
+        let (mut pos, mut met) = stages::start_set(&o, start.positions(), &d_old, &target, max_particles)?;
         timings.adapt += t.elapsed().as_secs_f64();
+
+        // 4. Outer iterations: adapt, re-target, relax.
         let potential = self.potential.truncated(o.potential_cutoff)?;
         let mut history: Vec<OuterInfo> = Vec::new();
         let mut steps = 0;
@@ -504,26 +441,12 @@ where
         let mut energy_settled = false;
         let mut termination = OrganizeTermination::MaxIterations;
         let mut last_n = 0;
-        let mut short_now = 0;
         let mut steps_now = o.steps_per_outer;
         for it in 1..=o.max_outer {
-            // Removal.
             let t = Instant::now();
-            let removed = remove_close(&mut pos, &mut met, o.r_star, 0.5, periodic, o.seed, it as u64)?;
-            timings.adapt += t.elapsed().as_secs_f64();
-            // Insertion around particles short of neighbours.
-            let t = Instant::now();
-            let work = ParticleSet::new(pos.clone(), met.clone())?;
-            let nn = NeighborList::gather(&work, o.r_star, periodic)?;
-            timings.lists += t.elapsed().as_secs_f64();
-            let t = Instant::now();
-            let counts: Vec<usize> = nn.support_sizes().collect();
-            let need = needed_neighbors(&pos, &met, o.r_star, o.n_star, o.n_abs, domain);
-            short_now = counts.iter().zip(&need).filter(|(c, n)| c < n).count();
-            let (new_p, new_m) = insertion_candidates(&pos, &met, &counts, &need, o.r_star, domain, o.seed, it as u64)?;
-            let inserted = new_p.len();
-            pos.extend(new_p);
-            met.extend(new_m);
+            let a = stages::adapt(&mut pos, &mut met, &o, it)?;
+            timings.adapt += t.elapsed().as_secs_f64() - a.list_seconds;
+            timings.lists += a.list_seconds;
             if pos.len() > max_particles {
                 return Err(Error::TooManyParticles {
                     what: format!("insertion at outer iteration {it} (the demand is {demand:.0})"),
@@ -532,12 +455,11 @@ where
                     why: why.clone(),
                 });
             }
-            timings.adapt += t.elapsed().as_secs_f64();
             // Converged: the energy settled in the previous iteration and the state it left needs
             // no removal and no insertion (so the result is checked after its last move).
             // The check is an iteration of its own in the history (no insertion, no removal, no
             // move: the energy and gradient of the state it checked).
-            if energy_settled && inserted == 0 && removed == 0 {
+            if energy_settled && a.inserted == 0 && a.removed == 0 {
                 termination = OrganizeTermination::Converged;
                 if let Some(last) = history.last().copied() {
                     let info = OuterInfo {
@@ -545,8 +467,8 @@ where
                         n: pos.len(),
                         inserted: 0,
                         removed: 0,
-                        min_neighbors: counts.iter().copied().min().unwrap_or(0),
-                        short: short_now,
+                        min_neighbors: a.min_neighbors,
+                        short: a.short,
                         ..last
                     };
                     history.push(info);
@@ -558,202 +480,73 @@ where
             let t = Instant::now();
             met = target.at_all(&pos)?;
             timings.metric_interpolation += t.elapsed().as_secs_f64();
-            // Minimization with frozen metrics.
-            let t = Instant::now();
-            let work = ParticleSet::new(pos.clone(), met.clone())?;
-            let pairs = NeighborList::gather(&work, o.r_star * (1.0 + o.skin), periodic)?.symmetrized()?;
-            timings.lists += t.elapsed().as_secs_f64();
+            // Minimization with frozen metrics; its iterations reach the observer too
+            // (Progress::inner_every), and a stop asked for there stops the whole run after this
+            // iteration is recorded.
             let t = Instant::now();
             if pos.len() != last_n {
                 self.minimizer.reset();
                 last_n = pos.len();
             }
-            let mut energy = PairEnergy::new(&met, &pairs, Some(domain), potential, o.max_move)?
-                .with_weight(o.pair_weight)
-                .with_walls(o.walls);
-            let mut x = flat(&pos);
-            let opts =
-                MinimizeOptions { max_iterations: o.steps_per_outer, gradient_tolerance: 1e-12, value_tolerance: 0.0 };
-            // The minimizer's iterations reach the observer too (Progress::inner_every); a stop
-            // asked for there stops the whole run after this iteration is recorded.
-            let mut rep = self.minimizer.minimize(&mut energy, &mut x, &opts, observer)?;
-            let mut taken = rep.iterations;
-            // A longer (quiet) iteration goes on in chunks of `steps_per_outer` while no particle
-            // has moved half the lists' skin (in its metric), so that the pair list stays valid.
-            while taken < steps_now
-                && rep.termination == crate::optim::Termination::MaxIterations
-                && largest_move(&x, &pos, &met, periodic) < 0.5 * o.skin * o.r_star
-            {
-                rep = self.minimizer.minimize(&mut energy, &mut x, &opts, observer)?;
-                taken += rep.iterations;
+            let r = stages::relax(&mut self.minimizer, potential, &mut pos, &met, &o, steps_now, observer)?;
+            timings.lists += r.list_seconds;
+            timings.minimize += t.elapsed().as_secs_f64() - r.list_seconds;
+            steps += r.steps;
+            let info = OuterInfo {
+                iteration: it,
+                n: pos.len(),
+                inserted: a.inserted,
+                removed: a.removed,
+                energy: r.energy,
+                gradient_norm: r.gradient_norm,
+                min_neighbors: a.min_neighbors,
+                short: a.short,
+            };
+            history.push(info);
+            if r.stopped || observer.observe(&Event::Outer(info)).is_break() {
+                termination = OrganizeTermination::Stopped;
+                break;
             }
             // The energy test reads the energy per pair in the reference space: the weighted
             // energy is dominated by the coarsest particles, a few of which moving between
             // iterations changed it by ±3 % on 3 300 clustered random points (isotropic, Dmax
             // 0.08), where the per-pair energy moved by 0.1–1 %; on the ridge sweep the runs
             // from the fill took 61.5 s with the weighted test and 43.2 s with this one.
-            let e_test = energy.reference_energy(&x);
-            let stop_inner = rep.termination == crate::optim::Termination::Stopped;
-            steps += taken;
-            pos = unflat(&x);
-            timings.minimize += t.elapsed().as_secs_f64();
-            let min_neighbors = counts.iter().copied().min().unwrap_or(0);
-            let info = OuterInfo {
-                iteration: it,
-                n: pos.len(),
-                inserted,
-                removed,
-                energy: rep.value,
-                gradient_norm: rep.gradient_norm,
-                min_neighbors,
-                short: short_now,
-            };
-            history.push(info);
-            if stop_inner || observer.observe(&Event::Outer(info)).is_break() {
-                termination = OrganizeTermination::Stopped;
-                break;
-            }
+            let e_test = r.reference_energy;
             let de = last_energy.map_or(Real::INFINITY, |e: Real| (e_test - e).abs() / e.abs().max(Real::MIN_POSITIVE));
             last_energy = Some(e_test);
-            let per_step = taken.max(1) as Real / o.steps_per_outer as Real;
+            let per_step = r.steps.max(1) as Real / o.steps_per_outer as Real;
             energy_settled = steps >= o.min_steps && de < o.energy_tolerance * per_step.max(1.0);
-            steps_now = if inserted + removed == 0 {
+            steps_now = if a.inserted + a.removed == 0 {
                 (2 * steps_now).min(o.max_steps_per_outer.max(o.steps_per_outer))
             } else {
                 o.steps_per_outer
             };
-            if history.len() > 10 && steps >= o.min_steps {
-                let w = &history[history.len() - 10..];
-                let n0 = history[history.len() - 11].n as Real;
-                let steady = w.iter().all(|h| (h.n as Real - n0).abs() <= 0.002 * n0 + 2.0);
-                // A churn that halves from the first five iterations of the window to the last
-                // five is settling, not cycling (measured on 3 300 clustered random points: 47
-                // then 14, and converged when let run).
-                let churn = |s: &[OuterInfo]| s.iter().map(|h| h.inserted + h.removed).sum::<usize>();
-                let settling = 2 * churn(&w[5..]) <= churn(&w[..5]);
-                // Insertions that removals undo are a cycle; a trickle of insertions alone (the
-                // count growing by what is inserted) is the set still filling, measured from the
-                // fill at Dmax 0.014 on the ridge: 1–6 insertions and 0–2 removals per
-                // iteration at 40 800 (Hessian) and 70 500 (isotropic) particles, dying out.
-                let net = (w[w.len() - 1].n as Real - n0).abs();
-                let undone = 2.0 * net < churn(w) as Real;
-                if steady && !settling && undone && w.iter().all(|h| h.inserted + h.removed > 0) {
-                    termination = OrganizeTermination::Cycling;
-                    break;
-                }
+            if steps >= o.min_steps && stages::cycling(&history) {
+                termination = OrganizeTermination::Cycling;
+                break;
             }
         }
 
-        // Final passes without moving anything: remove close pairs, then insert where particles
-        // are short (candidates that pass the removal test in both metrics), so that no two
-        // particles of the result are closer than the removal bound and as few as possible are
-        // short (a churning run ends with a minimization that may have just changed both).
+        // 5. Final passes without moving anything (a churning run ends with a minimization that
+        // may have just changed both the close pairs and the short particles).
         let t = Instant::now();
-        for round in 0..8u64 {
-            remove_close(&mut pos, &mut met, o.r_star, 0.5, periodic, o.seed, round)?;
-            if termination == OrganizeTermination::Converged || termination == OrganizeTermination::Stopped {
-                break;
-            }
-            let work = ParticleSet::new(pos.clone(), met.clone())?;
-            let nn = NeighborList::gather(&work, o.r_star, periodic)?;
-            let counts: Vec<usize> = nn.support_sizes().collect();
-            let need = needed_neighbors(&pos, &met, o.r_star, o.n_star, o.n_abs, domain);
-            let seed_round = (o.max_outer as u64 + 1) * 1000 + round;
-            let (new_p, new_m) =
-                insertion_candidates(&pos, &met, &counts, &need, o.r_star, domain, o.seed, seed_round)?;
-            if new_p.is_empty() {
-                break;
-            }
-            pos.extend(new_p);
-            met.extend(new_m);
-        }
+        let settled = matches!(termination, OrganizeTermination::Converged | OrganizeTermination::Stopped);
+        stages::final_passes(&mut pos, &mut met, &o, !settled)?;
         timings.adapt += t.elapsed().as_secs_f64();
 
-        // 5. Fields from the old set to the new.
+        // 6. Fields from the old set to the new.
         let t = Instant::now();
         let mut set = ParticleSet::new(pos, met)?;
-        let fields: Vec<String> = start.field_names().map(|s| s.to_string()).collect();
-        if !fields.is_empty() {
-            let interp = interpolation_stencil_with(
-                self.window,
-                set.positions(),
-                set.metrics(),
-                old_pos,
-                o.interpolation_order,
-                o.r_star,
-                periodic,
-            )?;
-            for name in &fields {
-                let v = interp.apply_vec(start.field(name)?)?;
-                set.add_field(name, v)?;
-            }
-        }
+        stages::carry_fields(self.window, &mut set, start, &o)?;
         timings.field_interpolation = t.elapsed().as_secs_f64();
         timings.total = t_total.elapsed().as_secs_f64();
-        let short = {
-            let nn = NeighborList::gather(&set, o.r_star, periodic)?;
-            let need = needed_neighbors(set.positions(), set.metrics(), o.r_star, o.n_star, o.n_abs, domain);
-            nn.support_sizes().zip(&need).filter(|(c, n)| c < n).count()
-        };
-        let _ = short_now;
+        let short = stages::short_of_neighbors(&set, &o)?;
         if termination == OrganizeTermination::Converged && short > 0 {
             termination = OrganizeTermination::ShortOfNeighbors;
         }
         Ok(Organized { set, history, termination, descent_steps: steps, short, demand, max_particles, timings })
     }
-}
-
-/// The largest move from `before` to the flat positions `x`, each measured in its particle's
-/// metric (minimum image on periodic axes).
-fn largest_move<const D: usize, M: Kernel<D>>(
-    x: &[Real],
-    before: &[[Real; D]],
-    metrics: &[M],
-    periodic: Option<&PeriodicBox<D>>,
-) -> Real
-where
-    Const<D>: SpaceDim<D>,
-{
-    x.chunks(D)
-        .zip(before)
-        .zip(metrics)
-        .map(|((a, b), m)| {
-            let mut dx: [Real; D] = std::array::from_fn(|k| a[k] - b[k]);
-            if let Some(bx) = periodic {
-                dx = bx.min_image(dx);
-            }
-            m.to_reference(&crate::space::Vector::<D>::from(dx)).norm()
-        })
-        .fold(0.0, Real::max)
-}
-
-/// One removal pass: drops one particle of every pair closer than `threshold` target spacings
-/// (METHOD Eq. 26 at `threshold = 1/2`). Returns how many were removed.
-fn remove_close<const D: usize, M: Kernel<D>>(
-    pos: &mut Vec<[Real; D]>,
-    met: &mut Vec<M>,
-    r_star: Real,
-    threshold: Real,
-    periodic: Option<&PeriodicBox<D>>,
-    seed: u64,
-    tag: u64,
-) -> Result<usize>
-where
-    Const<D>: SpaceDim<D>,
-{
-    let work = ParticleSet::new(std::mem::take(pos), std::mem::take(met))?;
-    let close = NeighborList::gather(&work, threshold, periodic)?.symmetrized()?;
-    let (p0, m0) = (work.positions().to_vec(), work.metrics().to_vec());
-    if close.nnz() == 0 {
-        *pos = p0;
-        *met = m0;
-        return Ok(0);
-    }
-    let nn = NeighborList::gather(&work, r_star, periodic)?;
-    let keep = removal_mask(&p0, &m0, &nn, &close, periodic, seed, tag);
-    let before = p0.len();
-    (*pos, *met) = p0.into_iter().zip(m0).zip(&keep).filter(|(_, k)| **k).map(|(pm, _)| pm).unzip();
-    Ok(before - pos.len())
 }
 
 /// The target metric at `targets`, interpolated from the old particles ([`TargetMetric`]: the

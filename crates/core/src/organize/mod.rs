@@ -6,6 +6,7 @@ pub mod driver;
 pub mod fill;
 pub mod potential;
 pub mod quality;
+pub mod stages;
 pub mod target;
 pub mod tolerance;
 
