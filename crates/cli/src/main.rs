@@ -3,6 +3,10 @@
 //! failure prints a message naming its cause and exits with code 2; nothing of a failed run is
 //! left on disk and no input is ever overwritten ([`output`]).
 
+// The doc comments of `args` are clap's help text, printed as written (`d[2,1]`, `[0,1]²`), not
+// rustdoc links.
+#![allow(rustdoc::broken_intra_doc_links)]
+
 mod args;
 mod budget;
 mod burgers;

@@ -22,7 +22,32 @@ use crate::space::Real;
 
 pub use crate::metric::Kernel;
 
-/// A radial window `φ(|z|²)`.
+/// A radial window `φ(|z|²)`, evaluated at the squared reference distance in kernel widths; it
+/// must be finite and non-negative up to the cut-off (a negative weight is refused with an error
+/// naming the particle).
+///
+/// ```
+/// use aniso_particles::prelude::*;
+/// use aniso_particles::dcpse::Support;
+///
+/// /// Wendland's C² function, zero beyond `radius` kernel widths.
+/// #[derive(Clone, Copy, Debug)]
+/// struct Wendland { radius: f64 }
+/// impl Window for Wendland {
+///     fn weight(&self, r2: f64) -> f64 {
+///         let r = r2.sqrt() / self.radius;
+///         if r >= 1.0 { 0.0 } else { (1.0 - r).powi(4) * (4.0 * r + 1.0) }
+///     }
+/// }
+/// let (points, h) = sample::distorted_grid::<2>(20, 0.0, 1.0, 0.3, 5)?;
+/// let set = ParticleSet::with_uniform_metric(points, Iso::new(h)?)?;
+/// let d = DcPse::with_profile(2, Profile::new(Wendland { radius: 2.5 }, 2.0)?)?.with_support(Support::count());
+/// let st = d.stencils(&set, &[Derivative::dx()], None)?;
+/// let u: Vec<f64> = set.positions().iter().map(|x| x[0] * x[0] - x[1]).collect();
+/// let dudx = st.stencils[0].apply_vec(&u)?;
+/// assert!(set.positions().iter().zip(&dudx).all(|(x, v)| (v - 2.0 * x[0]).abs() < 1e-9));
+/// # Ok::<(), aniso_particles::Error>(())
+/// ```
 pub trait Window: Copy + Send + Sync + Debug + 'static {
     /// The window at squared reference distance `r2 = |z|²`.
     fn weight(&self, r2: Real) -> Real;

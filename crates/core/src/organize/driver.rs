@@ -416,7 +416,7 @@ where
         let t = Instant::now();
         let d_old = stages::target_resolution(&self.monitor, start, u, &d.gradient, d.hessian.as_deref(), periodic)?;
         timings.monitor = t.elapsed().as_secs_f64();
-        let demand = stages::demand(start.metrics(), &d_old);
+        let demand = stages::demand(start, &d_old);
         let (max_particles, why) = o.max_particles.bound(demand, start.len());
         if demand > max_particles as Real {
             return Err(Error::TooManyParticles {

@@ -68,6 +68,30 @@ use crate::space::{Real, SpaceDim, Vector};
 /// the cut-off; `V` is finite at `s = 0`. [`Morse`] is the built-in one; the organizer takes
 /// another through
 /// [`SelfOrganizer::with_potential`](super::SelfOrganizer::with_potential).
+///
+/// ```
+/// use aniso_particles::organize::PairPotential;
+///
+/// /// `V(s) = (1 − s)² (s_c − s)²`: zero at the equilibrium `s = 1` and, with its slope, at `s_c`.
+/// #[derive(Clone, Copy, Debug)]
+/// struct DoubleWell { cutoff: f64 }
+/// impl PairPotential for DoubleWell {
+///     fn truncated(&self, cutoff: f64) -> aniso_particles::Result<Self> { Ok(DoubleWell { cutoff }) }
+///     fn cutoff(&self) -> f64 { self.cutoff }
+///     fn eval(&self, s: f64) -> (f64, f64) {
+///         if s >= self.cutoff { return (0.0, 0.0); }
+///         let (a, b) = (1.0 - s, self.cutoff - s);
+///         (a * a * b * b, -2.0 * a * b * (a + b))
+///     }
+/// }
+/// let p = DoubleWell { cutoff: 2.0 }.truncated(1.75)?;
+/// // The slope against a central difference, and the minimum at 1.
+/// let (s, e) = (1.3, 1e-6);
+/// let fd = (p.eval(s + e).0 - p.eval(s - e).0) / (2.0 * e);
+/// assert!((fd - p.eval(s).1).abs() < 1e-8);
+/// assert!(p.eval(1.0) == (0.0, 0.0) && p.eval(0.9).0 > 0.0 && p.eval(1.1).0 > 0.0);
+/// # Ok::<(), aniso_particles::Error>(())
+/// ```
 pub trait PairPotential: Copy + Send + Sync + std::fmt::Debug + 'static {
     /// The same potential truncated at `cutoff` (`s_c > 1`); the organizer calls it with
     /// [`OrganizeOptions::potential_cutoff`](super::OrganizeOptions::potential_cutoff).

@@ -15,6 +15,24 @@
 //! 5. [`final_passes`]: removal and insertion without moving anything;
 //! 6. [`carry_fields`]: every field from the old set to the new by DC-PSE interpolation, and
 //!    [`short_of_neighbors`] for the report.
+//!
+//! ```
+//! use aniso_particles::prelude::*;
+//! use aniso_particles::monitor::{Isotropic, Resolution};
+//! use aniso_particles::organize::stages;
+//!
+//! // Stages 1 and 2 alone: the monitor's target spacing and the particle count it asks for.
+//! let (points, h) = sample::distorted_grid::<2>(40, 0.0, 1.0, 0.2, 3)?;
+//! let u: Vec<f64> = points.iter().map(|x| (-50.0 * (x[0] - 0.5).powi(2)).exp()).collect();
+//! let set = ParticleSet::with_uniform_metric(points, Iso::new(h)?)?;
+//! let d = stages::derivatives(&DcPse::new(2)?, &set, &u, false, None)?;
+//! let monitor = Isotropic { resolution: Resolution::new(0.005, 0.1, 2.0)? };
+//! let target = stages::target_resolution(&monitor, &set, &u, &d.gradient, None, None)?;
+//! let demand = stages::demand(&set, &target);
+//! // At least the count of spacing Dmax everywhere, at most that of Dmin.
+//! assert!(demand >= 1.0 / (0.1 * 0.1) && demand <= 1.0 / (0.005 * 0.005), "{demand}");
+//! # Ok::<(), aniso_particles::Error>(())
+//! ```
 
 use std::time::Instant;
 
@@ -114,14 +132,14 @@ where
     Ok(d)
 }
 
-/// The particle count the target resolution asks for, `∫ 1/det D`, with the old particles' own
-/// cells (`det T` of their `metrics`) as the quadrature.
-pub fn demand<const D: usize, M0: Kernel<D>, M: Kernel<D>>(metrics: &[M0], target: &[M]) -> Real
+/// The particle count the target resolution `target` of `set`'s particles asks for,
+/// `∫ 1/det D`, with the particles' own cells (`det T` of their kernels) as the quadrature.
+pub fn demand<const D: usize, M0: Kernel<D>, M: Kernel<D>>(set: &ParticleSet<D, M0>, target: &[M]) -> Real
 where
     Const<D>: SpaceDim<D>,
 {
     let det = |m: Matrix<D>| <Const<D> as SpaceDim<D>>::determinant(&m).abs();
-    metrics.iter().zip(target).map(|(a, b)| det(a.smoothing_tensor()) / det(b.smoothing_tensor())).sum()
+    set.metrics().iter().zip(target).map(|(a, b)| det(a.smoothing_tensor()) / det(b.smoothing_tensor())).sum()
 }
 
 /// Stage 3: the first positions and metrics of the new set by `o.start`: the old particles
