@@ -294,7 +294,10 @@ pub struct SelfOrganizer<const D: usize, Mon, Min, P = Morse, W = Gaussian> {
     /// The pair potential; the run truncates it at
     /// [`OrganizeOptions::potential_cutoff`] ([`PairPotential::truncated`]).
     pub potential: P,
-    /// The window of the DC-PSE kernels (cut-off [`DEFAULT_CUTOFF`] at each support's edge).
+    /// The window of the DC-PSE kernels (cut-off [`DEFAULT_CUTOFF`] at each support's edge):
+    /// the derivatives the monitor reads and the interpolation of the fields. The average of the
+    /// target metric ([`TargetMetric`]) keeps its Gaussian weight: it averages SPD metrics and is
+    /// no moment system.
     pub window: W,
 }
 
