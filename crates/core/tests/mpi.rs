@@ -36,6 +36,25 @@ fn main() {
             println!("[{} ranks] {line}", comm.size());
         }
     }
+    for (name, r) in shared::energy_cases(&comm) {
+        let line = match &r {
+            Ok(e) if e.ok() => format!(
+                "ok    {name}: pair energy as one process (value {:.1e}, gradient {:.1e}, after 8 L-BFGS steps {:.1e})",
+                e.value, e.gradient, e.positions
+            ),
+            Ok(e) => {
+                failed += 1;
+                format!("FAIL  {name}: pair energy {e:?}")
+            }
+            Err(e) => {
+                failed += 1;
+                format!("FAIL  {name}: {e}")
+            }
+        };
+        if comm.rank() == 0 {
+            println!("[{} ranks] {line}", comm.size());
+        }
+    }
     drop(comm);
     if failed > 0 {
         std::process::exit(1);

@@ -228,23 +228,34 @@ where
     /// The values of a field on every local particle from its values on the owned ones: the
     /// owned values, then the ghosts' (one exchange with the neighbours).
     pub fn refresh<C: Comm>(&self, comm: &C, owned_values: &[Real]) -> Result<Vec<Real>> {
-        comm.agree(check_len("field values (one per owned particle)", self.owned.len(), owned_values.len()))?;
-        let send: Vec<Vec<Real>> =
-            self.sends.iter().map(|idx| idx.iter().map(|&i| owned_values[i as usize]).collect()).collect();
+        self.refresh_blocks(comm, owned_values, 1)
+    }
+
+    /// [`LocalSet::refresh`] of `k` values per particle (`owned_values[k i .. k (i + 1)]` those
+    /// of owned particle `i`; positions are `k = D`), in one exchange.
+    pub fn refresh_blocks<C: Comm>(&self, comm: &C, owned_values: &[Real], k: usize) -> Result<Vec<Real>> {
+        comm.agree(check_len("field values (k per owned particle)", self.owned.len() * k, owned_values.len()))?;
+        let send: Vec<Vec<Real>> = self
+            .sends
+            .iter()
+            .map(|idx| {
+                idx.iter().flat_map(|&i| owned_values[i as usize * k..(i as usize + 1) * k].iter().copied()).collect()
+            })
+            .collect();
         let got = comm.exchange_reals(send);
-        let mut all = vec![0.0; self.set.len()];
-        for (&l, &v) in self.owned.iter().zip(owned_values) {
-            all[l] = v;
+        let mut all = vec![0.0; self.set.len() * k];
+        for (i, &l) in self.owned.iter().enumerate() {
+            all[l * k..(l + 1) * k].copy_from_slice(&owned_values[i * k..(i + 1) * k]);
         }
         for (s, v) in got.into_iter().enumerate() {
-            if v.len() != self.recv[s].len() {
+            if v.len() != self.recv[s].len() * k {
                 return Err(Error::param(
                     "ghost exchange",
-                    format!("rank {s} sent {} values, expected {}", v.len(), self.recv[s].len()),
+                    format!("rank {s} sent {} values, expected {}", v.len(), self.recv[s].len() * k),
                 ));
             }
-            for (&l, x) in self.recv[s].iter().zip(v) {
-                all[l as usize] = x;
+            for (&l, x) in self.recv[s].iter().zip(v.chunks(k)) {
+                all[l as usize * k..(l as usize + 1) * k].copy_from_slice(x);
             }
         }
         Ok(all)

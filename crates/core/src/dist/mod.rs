@@ -21,6 +21,12 @@
 //!    moment systems: to rounding in the order of the sums).
 //! 5. [`apply`]: ghost values refreshed by one neighbour exchange ([`LocalSet::refresh`]), then
 //!    the rank's rows; [`gather`] collects a field on rank 0 in global order for output.
+//! 6. [`DistPairEnergy`]: the pair energy of self-organization (METHOD §6.2) as an objective
+//!    over the owned positions, ghost positions refreshed at every evaluation, so that any
+//!    minimizer of [`optim`](crate::optim) relaxes a distributed set with the steps of one
+//!    process (to rounding). Its ghost rule is in the metric too: a pair is in the list when
+//!    either particle's metric puts the other within the list's reach `ρ = r* (1 + skin)`, so
+//!    the width is `ρ` times the longest semi-axis of any particle ([`pair_ghost_width`]).
 //!
 //! Transport is the [`Comm`] trait: [`Solo`] (one process), [`threads`] (ranks as threads of one
 //! process: what the library's own tests run on), and with the `mpi` feature `MpiComm`
@@ -30,12 +36,14 @@
 
 mod comm;
 mod decomposition;
+mod energy;
 mod local;
 #[cfg(feature = "mpi")]
 mod mpi;
 
 pub use comm::{Comm, Solo, Threads, threads};
 pub use decomposition::Decomposition;
+pub use energy::{DistPairEnergy, pair_ghost_width};
 pub use local::{LocalSet, Owned, apply, gather, leading_term, migrate, rebalance, stencils};
 #[cfg(feature = "mpi")]
 pub use mpi::MpiComm;

@@ -198,6 +198,9 @@ pub struct PairEnergy<'a, const D: usize, M, P = Morse> {
     reach: Vec<[Real; D]>,
     /// The largest of `reach` per axis.
     max_reach: [Real; D],
+    /// The particles whose terms count (every one when empty): a rank's owned particles, its
+    /// ghosts being there only as their neighbours.
+    rows: Vec<bool>,
 }
 
 impl<'a, const D: usize, M: Kernel<D>, P: PairPotential> PairEnergy<'a, D, M, P>
@@ -233,6 +236,7 @@ where
             walls: Walls::Free,
             reach: Vec::new(),
             max_reach: [0.0; D],
+            rows: Vec::new(),
         };
         e.set_volume_weights();
         Ok(e)
@@ -281,6 +285,23 @@ where
     /// The wall rule in use.
     pub fn walls(&self) -> Walls {
         self.walls
+    }
+
+    /// The energy of the terms of the particles marked in `rows` only (value, gradient and
+    /// reference energy; the others' gradient is zero): a rank's share of a distributed energy.
+    pub(crate) fn with_rows(mut self, rows: Vec<bool>) -> Self {
+        self.rows = rows;
+        self
+    }
+
+    /// The largest move per step, as a fraction of a particle's shortest axis.
+    pub(crate) fn max_move(&self) -> Real {
+        self.max_move
+    }
+
+    #[inline]
+    fn counts(&self, p: usize) -> bool {
+        self.rows.is_empty() || self.rows[p]
     }
 
     /// Calls `f(reflected, wall)` for every mirror image of the walls within `p`'s reach at `xp`
@@ -365,10 +386,19 @@ where
     /// coarsest particles (`w_p = (det D_p)^{2/D}`); this one measures the arrangement of all of
     /// them, and is what the organizer's energy test reads.
     pub fn reference_energy(&self, x: &[Real]) -> Real {
+        let (e, n) = self.reference_parts(x);
+        e / n.max(1) as Real
+    }
+
+    /// The sum and the number of terms of [`PairEnergy::reference_energy`].
+    pub(crate) fn reference_parts(&self, x: &[Real]) -> (Real, usize) {
         let parts: Vec<(Real, usize)> = (0..self.metrics.len())
             .into_par_iter()
             .with_min_len(CHUNK)
             .map(|p| {
+                if !self.counts(p) {
+                    return (0.0, 0);
+                }
                 let xp = &x[p * D..(p + 1) * D];
                 let mut e = 0.0;
                 let value = |r: &Vector<D>| {
@@ -391,8 +421,7 @@ where
                 (e, n)
             })
             .collect();
-        let (e, n) = parts.iter().fold((0.0, 0usize), |a, b| (a.0 + b.0, a.1 + b.1));
-        e / n.max(1) as Real
+        parts.iter().fold((0.0, 0usize), |a, b| (a.0 + b.0, a.1 + b.1))
     }
 
     fn set_volume_weights(&mut self) {
@@ -459,6 +488,10 @@ where
                 let mut e = 0.0;
                 for (i, gp) in gc.chunks_mut(D).enumerate() {
                     let p = c * CHUNK + i;
+                    if !this.counts(p) {
+                        gp.fill(0.0);
+                        continue;
+                    }
                     let xp = &x[p * D..(p + 1) * D];
                     let mut acc = Vector::<D>::zeros();
                     for &q in this.pairs.row(p) {

@@ -238,3 +238,19 @@ fn minimizers_on_variables_spread_over_ranks_take_the_steps_of_one_process() {
     check(NonlinearCg::new(StrongWolfe::for_cg()), &a, &c, &opts);
     check(SteepestDescent::new(Backtracking::default()), &a, &c, &opts);
 }
+
+/// The pair energy of self-organization with particles spread over 2 and 3 ranks (ghost
+/// positions refreshed at every evaluation) is that of one process: value and gradient to
+/// rounding, and 8 L-BFGS steps (inner products and largest steps over the ranks) land on the
+/// same positions; 2D with random tensors in a walled box (free and mirror walls) and a periodic
+/// one, 3D with mirror walls. (A ghost width of 0.3 times the rule's fails it by 4e-5.)
+#[test]
+fn distributed_pair_energy_is_the_energy_of_one_process() {
+    for ranks in [2, 3] {
+        let out = dist::threads(ranks, shared::energy_cases);
+        for (name, e) in &out[0] {
+            let e = e.as_ref().unwrap_or_else(|m| panic!("{name}, {ranks} ranks: {m}"));
+            assert!(e.ok(), "{name}, {ranks} ranks: {e:?}");
+        }
+    }
+}

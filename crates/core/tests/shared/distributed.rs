@@ -137,3 +137,118 @@ pub fn cases<C: Comm>(c: &C) -> Vec<(&'static str, Result<Checked, String>)> {
 fn random_points<const D: usize>(n: usize, seed: u64) -> Vec<[f64; D]> {
     sample::uniform_random::<D>(n, [0.0; D], [1.0; D], seed).expect("points")
 }
+
+/// One rank's view of the distributed pair energy against one process: relative differences on
+/// rank 0 (0 on the others).
+#[derive(Debug)]
+pub struct EnergyChecked {
+    /// `|W − W₁| / |W₁|` at the start.
+    pub value: f64,
+    /// Largest gradient difference over the largest gradient entry.
+    pub gradient: f64,
+    /// Largest position difference after 8 L-BFGS steps.
+    pub positions: f64,
+    /// Iterations distributed and on one process.
+    pub iterations: (usize, usize),
+}
+
+impl EnergyChecked {
+    /// Within the bounds: value and gradient to 1e-12, positions to 1e-10, the same iterations.
+    pub fn ok(&self) -> bool {
+        self.value < 1e-12 && self.gradient < 1e-12 && self.positions < 1e-10 && self.iterations.0 == self.iterations.1
+    }
+}
+
+/// The distributed pair energy cases: 2D random tensors (free and mirror walls, periodic), 3D
+/// mirror walls.
+pub fn energy_cases<C: Comm>(c: &C) -> Vec<(&'static str, Result<EnergyChecked, String>)> {
+    use aniso_particles::organize::Walls;
+    let pts2 = sample::uniform_random::<2>(1200, [0.0; 2], [1.0; 2], 31).expect("points");
+    let t2 = sample::random_tensors::<2>(pts2.len(), 1.0 / 1200f64.sqrt(), 4.0, 32).expect("tensors");
+    let pts3 = sample::uniform_random::<3>(900, [0.0; 3], [1.0; 3], 33).expect("points");
+    let t3 = sample::random_tensors::<3>(pts3.len(), 1.0 / 9.65, 3.0, 34).expect("tensors");
+    let walled2 = PeriodicBox::new([0.0; 2], [1.0; 2], [false; 2]).expect("box");
+    let periodic2 = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2]).expect("box");
+    let walled3 = PeriodicBox::new([0.0; 3], [1.0; 3], [false; 3]).expect("box");
+    vec![
+        ("2D free walls", energy_case(c, &pts2, &t2, &walled2, Walls::Free)),
+        ("2D mirror walls", energy_case(c, &pts2, &t2, &walled2, Walls::Mirror)),
+        ("2D periodic", energy_case(c, &pts2, &t2, &periodic2, Walls::Free)),
+        ("3D mirror walls", energy_case(c, &pts3, &t3, &walled3, Walls::Mirror)),
+    ]
+}
+
+/// One rank's part of the distributed pair energy check: value, gradient and 8 L-BFGS steps
+/// against one process holding every particle.
+fn energy_case<C: Comm, const D: usize>(
+    c: &C,
+    points: &[[f64; D]],
+    metrics: &[Tensor<D>],
+    domain: &PeriodicBox<D>,
+    walls: aniso_particles::organize::Walls,
+) -> Result<EnergyChecked, String>
+where
+    Const<D>: SpaceDim<D>,
+{
+    use aniso_particles::optim::{Backtracking, Lbfgs, MinimizeOptions, Minimizer, Objective};
+    use aniso_particles::organize::{Morse, PairEnergy};
+    let e = |e: Error| e.to_string();
+    let n = points.len();
+    let reach = 2.0 * 1.25;
+    let periodic = domain.periodic().iter().any(|&p| p).then_some(domain);
+    let opts = MinimizeOptions { max_iterations: 8, gradient_tolerance: 1e-12, value_tolerance: 0.0 };
+    // One process.
+    let set = ParticleSet::new(points.to_vec(), metrics.to_vec()).map_err(e)?;
+    let pairs = NeighborList::gather(&set, reach, periodic).map_err(e)?.symmetrized().map_err(e)?;
+    let mut serial = PairEnergy::new(set.metrics(), &pairs, Some(domain), Morse::new(2.0).map_err(e)?, 0.3)
+        .map_err(e)?
+        .with_walls(walls);
+    let x0: Vec<f64> = points.iter().flat_map(|p| p.iter().copied()).collect();
+    let mut g0 = vec![0.0; x0.len()];
+    let v0 = serial.value_and_gradient(&x0, &mut g0);
+    let mut xs = x0.clone();
+    let rs = Lbfgs::new(Backtracking::default()).minimize(&mut serial, &mut xs, &opts, &mut ()).map_err(e)?;
+    // Distributed: every rank starts from every size-th particle.
+    let share: Vec<usize> = (c.rank()..n).step_by(c.size()).collect();
+    let pos: Vec<[f64; D]> = share.iter().map(|&i| points[i]).collect();
+    let met: Vec<Tensor<D>> = share.iter().map(|&i| metrics[i]).collect();
+    let ids: Vec<u64> = share.iter().map(|&i| i as u64).collect();
+    let dec = Decomposition::balanced(c, &pos, periodic).map_err(e)?;
+    let owned = dist::migrate(c, &dec, &pos, &met, &ids, &[]).map_err(e)?;
+    let width = dist::pair_ghost_width(c, &owned.local.owned_metrics(), reach);
+    let local = owned.local.with_ghosts(c, &dec, width).map_err(e)?;
+    let lp = NeighborList::gather(local.set(), reach, periodic).map_err(e)?.symmetrized().map_err(e)?;
+    let mut en = dist::DistPairEnergy::new(c, &local, &lp, Some(domain), Morse::new(2.0).map_err(e)?, 0.3)
+        .map_err(e)?
+        .with_walls(walls);
+    let mut x: Vec<f64> = local.owned_positions().iter().flat_map(|p| p.iter().copied()).collect();
+    let mut g = vec![0.0; x.len()];
+    let v = en.value_and_gradient(&x, &mut g);
+    let own = local.owned_ids();
+    let by_axis = |x: &[f64], k: usize| -> Result<Option<Vec<f64>>, String> {
+        let vals: Vec<f64> = x.chunks(D).map(|p| p[k]).collect();
+        dist::gather(c, &own, &vals, n).map_err(e)
+    };
+    let grads: Vec<Option<Vec<f64>>> = (0..D).map(|k| by_axis(&g, k)).collect::<Result<_, _>>()?;
+    let rd = Lbfgs::new(Backtracking::default()).minimize(&mut en, &mut x, &opts, &mut ()).map_err(e)?;
+    if let Some(err) = en.take_error() {
+        return Err(err.to_string());
+    }
+    let moved: Vec<Option<Vec<f64>>> = (0..D).map(|k| by_axis(&x, k)).collect::<Result<_, _>>()?;
+    let iterations = (rd.iterations, rs.iterations);
+    if c.rank() != 0 {
+        return Ok(EnergyChecked { value: 0.0, gradient: 0.0, positions: 0.0, iterations });
+    }
+    let gmax = g0.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+    let mut dg: f64 = 0.0;
+    let mut dx: f64 = 0.0;
+    for k in 0..D {
+        let missing = || "rank 0 gathered no field".to_string();
+        let (gk, xk) = (grads[k].as_ref().ok_or_else(missing)?, moved[k].as_ref().ok_or_else(missing)?);
+        for i in 0..n {
+            dg = dg.max((gk[i] - g0[i * D + k]).abs() / gmax);
+            dx = dx.max((xk[i] - xs[i * D + k]).abs());
+        }
+    }
+    Ok(EnergyChecked { value: (v - v0).abs() / v0.abs(), gradient: dg, positions: dx, iterations })
+}
