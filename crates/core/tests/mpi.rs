@@ -55,6 +55,24 @@ fn main() {
             println!("[{} ranks] {line}", comm.size());
         }
     }
+    for (name, r) in shared::relax_cases(&comm) {
+        let line = match &r {
+            Ok((dx, de, sd, ss)) if *dx < 1e-10 && *de < 1e-12 && sd == ss => {
+                format!("ok    {name}: {sd} steps as one process (positions {dx:.1e}, reference energy {de:.1e})")
+            }
+            Ok(v) => {
+                failed += 1;
+                format!("FAIL  {name}: {v:?}")
+            }
+            Err(e) => {
+                failed += 1;
+                format!("FAIL  {name}: {e}")
+            }
+        };
+        if comm.rank() == 0 {
+            println!("[{} ranks] {line}", comm.size());
+        }
+    }
     drop(comm);
     if failed > 0 {
         std::process::exit(1);

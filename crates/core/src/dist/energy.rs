@@ -16,16 +16,21 @@
 //! longest semi-axis over every rank's particles. As in one process, the list is built once
 //! per relaxation and stays valid while no particle moves more than half the skin.
 
+use std::time::Instant;
+
 use nalgebra::Const;
 
 use super::Pack;
 use super::comm::Comm;
+use super::decomposition::Decomposition;
 use super::local::LocalSet;
 use crate::error::{Error, Result, check_len};
 use crate::metric::Kernel;
 use crate::neighbors::{NeighborList, PeriodicBox};
-use crate::optim::{Objective, dot};
-use crate::organize::{Morse, PairEnergy, PairPotential, PairWeight, Walls};
+use crate::observe::Observer;
+use crate::optim::{MinimizeOptions, Minimizer, Objective, Termination, dot};
+use crate::organize::stages::{Relaxation, largest_move, periodic_of};
+use crate::organize::{Morse, OrganizeOptions, PairEnergy, PairPotential, PairWeight, Walls};
 use crate::space::{Real, SpaceDim};
 
 /// The ghost width every rank needs for a pair list of reach `reach` (in each particle's
@@ -160,4 +165,65 @@ where
     fn dot(&self, a: &[Real], b: &[Real]) -> Real {
         self.total(dot(a, b))
     }
+}
+
+/// Stage 4b of self-organization on the ranks ([`stages::relax`](crate::organize::stages::relax)
+/// distributed): ghosts of the pair list's reach around `owned` (its own ghosts, if any, are
+/// dropped first), the symmetric pair list over owned particles and ghosts, then `minimizer` on
+/// [`DistPairEnergy`] with the metrics frozen: `o.steps_per_outer` steps, then more in chunks of
+/// that size up to `max_steps` while no particle of any rank has moved half the list's skin.
+/// Returns the owned particles' new positions (owned order) and what the relaxation did (the same
+/// numbers on every rank). Particles that crossed a face stay with their rank until the caller
+/// [`migrate`](super::migrate)s them.
+#[allow(clippy::too_many_arguments)]
+pub fn relax<C: Comm, const D: usize, M: Kernel<D> + Pack, Min: Minimizer, P: PairPotential, Obs: Observer>(
+    comm: &C,
+    dec: &Decomposition<D>,
+    owned: &LocalSet<D, M>,
+    minimizer: &mut Min,
+    potential: P,
+    o: &OrganizeOptions<D>,
+    max_steps: usize,
+    observer: &mut Obs,
+) -> Result<(Vec<[Real; D]>, Relaxation)>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let periodic = periodic_of(o);
+    let t = Instant::now();
+    let reach = o.r_star * (1.0 + o.skin);
+    let width = pair_ghost_width(comm, &owned.owned_metrics(), reach);
+    let local = owned.with_ghosts(comm, dec, width)?;
+    let pairs = comm.agree(NeighborList::gather(local.set(), reach, periodic).and_then(|l| l.symmetrized()))?;
+    let list_seconds = t.elapsed().as_secs_f64();
+    let mut energy = DistPairEnergy::new(comm, &local, &pairs, Some(&o.domain), potential, o.max_move)?
+        .with_weight(o.pair_weight)
+        .with_walls(o.walls);
+    let start = local.owned_positions();
+    let own_metrics = local.owned_metrics();
+    let mut x: Vec<Real> = start.iter().flat_map(|p| p.iter().copied()).collect();
+    let opts = MinimizeOptions { max_iterations: o.steps_per_outer, gradient_tolerance: 1e-12, value_tolerance: 0.0 };
+    let mut rep = minimizer.minimize(&mut energy, &mut x, &opts, observer)?;
+    let mut taken = rep.iterations;
+    while taken < max_steps
+        && rep.termination == Termination::MaxIterations
+        && comm.max(&[largest_move(&x, &start, &own_metrics, periodic)])[0] < 0.5 * o.skin * o.r_star
+    {
+        rep = minimizer.minimize(&mut energy, &mut x, &opts, observer)?;
+        taken += rep.iterations;
+    }
+    comm.agree(energy.take_error().map_or(Ok(()), Err))?;
+    let reference_energy = energy.reference_energy(&x)?;
+    let moved = x.chunks(D).map(|c| std::array::from_fn(|k| c[k])).collect();
+    Ok((
+        moved,
+        Relaxation {
+            steps: taken,
+            energy: rep.value,
+            gradient_norm: rep.gradient_norm,
+            reference_energy,
+            stopped: rep.termination == Termination::Stopped,
+            list_seconds,
+        },
+    ))
 }

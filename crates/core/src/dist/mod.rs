@@ -27,6 +27,7 @@
 //!    process (to rounding). Its ghost rule is in the metric too: a pair is in the list when
 //!    either particle's metric puts the other within the list's reach `ρ = r* (1 + skin)`, so
 //!    the width is `ρ` times the longest semi-axis of any particle ([`pair_ghost_width`]).
+//!    [`relax`] is the organizer's relaxation stage on the ranks.
 //!
 //! Transport is the [`Comm`] trait: [`Solo`] (one process), [`threads`] (ranks as threads of one
 //! process: what the library's own tests run on), and with the `mpi` feature `MpiComm`
@@ -43,7 +44,7 @@ mod mpi;
 
 pub use comm::{Comm, Solo, Threads, threads};
 pub use decomposition::Decomposition;
-pub use energy::{DistPairEnergy, pair_ghost_width};
+pub use energy::{DistPairEnergy, pair_ghost_width, relax};
 pub use local::{LocalSet, Owned, apply, gather, leading_term, migrate, rebalance, stencils};
 #[cfg(feature = "mpi")]
 pub use mpi::MpiComm;

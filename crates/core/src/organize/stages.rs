@@ -382,7 +382,7 @@ where
 
 /// The largest move from `before` to the flat positions `x`, each measured in its particle's
 /// metric (minimum image on periodic axes).
-fn largest_move<const D: usize, M: Kernel<D>>(
+pub(crate) fn largest_move<const D: usize, M: Kernel<D>>(
     x: &[Real],
     before: &[[Real; D]],
     metrics: &[M],

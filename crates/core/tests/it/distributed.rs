@@ -254,3 +254,18 @@ fn distributed_pair_energy_is_the_energy_of_one_process() {
         }
     }
 }
+
+/// The organizer's relaxation stage on 2 and 3 ranks takes the steps of one process.
+#[test]
+fn distributed_relaxation_takes_the_steps_of_one_process() {
+    for ranks in [2, 3] {
+        let out = dist::threads(ranks, shared::relax_cases);
+        for (name, r) in &out[0] {
+            let (dx, de, sd, ss) = r.as_ref().unwrap_or_else(|m| panic!("{name}, {ranks} ranks: {m}"));
+            assert_eq!(sd, ss, "{name}, {ranks} ranks: steps");
+            assert!(*ss > 5, "{name}: the chunked loop ran ({ss} steps)");
+            assert!(*dx < 1e-10, "{name}, {ranks} ranks: positions differ by {dx:e}");
+            assert!(*de < 1e-12, "{name}, {ranks} ranks: reference energy differs by {de:e}");
+        }
+    }
+}

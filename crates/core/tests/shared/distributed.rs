@@ -252,3 +252,65 @@ where
     }
     Ok(EnergyChecked { value: (v - v0).abs() / v0.abs(), gradient: dg, positions: dx, iterations })
 }
+
+/// The organizer's relaxation stage on the ranks ([`dist::relax`]) against
+/// [`stages::relax`](aniso_particles::organize::stages::relax) on one process: up to 40 L-BFGS
+/// steps in chunks of 5 on a shuffled jittered 36² lattice with random tensors in a box with
+/// mirror walls (2D) and a 9³ one in the cube (3D). Returns (largest position difference, reference-energy
+/// difference relative, steps distributed, steps of one process), on rank 0.
+pub fn relax_cases<C: Comm>(c: &C) -> Vec<(&'static str, Result<RelaxChecked, String>)> {
+    // Near equilibrium (a lattice of the metric's spacing, jittered), so that the moves stay
+    // within the skin and the chunked loop runs past its first chunk.
+    let (p2, h2) = sample::distorted_grid::<2>(36, 0.0, 1.0, 0.1, 41).expect("points");
+    let p2 = sample::shuffled(p2, 45);
+    let t2 = sample::random_tensors::<2>(p2.len(), h2, 1.2, 42).expect("tensors");
+    let (p3, h3) = sample::distorted_grid::<3>(9, 0.0, 1.0, 0.1, 43).expect("points");
+    // In 3D the truncated potential settles at 0.85 of its metric (an FCC-like packing).
+    let t3 = sample::random_tensors::<3>(p3.len(), h3 / 0.85, 1.2, 44).expect("tensors");
+    vec![("2D relax, mirror walls", relax_case(c, &p2, &t2)), ("3D relax, mirror walls", relax_case(c, &p3, &t3))]
+}
+
+/// Largest position difference, reference-energy difference (relative), steps distributed and
+/// on one process.
+pub type RelaxChecked = (f64, f64, usize, usize);
+
+fn relax_case<C: Comm, const D: usize>(
+    c: &C,
+    points: &[[f64; D]],
+    metrics: &[Tensor<D>],
+) -> Result<RelaxChecked, String>
+where
+    Const<D>: SpaceDim<D>,
+{
+    use aniso_particles::optim::{Backtracking, Lbfgs};
+    use aniso_particles::organize::{Morse, OrganizeOptions, PairPotential, Walls, stages};
+    let e = |e: Error| e.to_string();
+    let n = points.len();
+    let domain = PeriodicBox::new([0.0; D], [1.0; D], [false; D]).map_err(e)?;
+    let mut o = OrganizeOptions::new(domain);
+    o.walls = Walls::Mirror;
+    let potential = Morse::new(2.0).map_err(e)?.truncated(o.potential_cutoff).map_err(e)?;
+    let mut serial_pos = points.to_vec();
+    let rs =
+        stages::relax(&mut Lbfgs::new(Backtracking::default()), potential, &mut serial_pos, metrics, &o, 40, &mut ())
+            .map_err(e)?;
+    let share: Vec<usize> = (c.rank()..n).step_by(c.size()).collect();
+    let pos: Vec<[f64; D]> = share.iter().map(|&i| points[i]).collect();
+    let met: Vec<Tensor<D>> = share.iter().map(|&i| metrics[i]).collect();
+    let ids: Vec<u64> = share.iter().map(|&i| i as u64).collect();
+    let dec = Decomposition::balanced(c, &pos, None).map_err(e)?;
+    let owned = dist::migrate(c, &dec, &pos, &met, &ids, &[]).map_err(e)?;
+    let (moved, rd) =
+        dist::relax(c, &dec, &owned.local, &mut Lbfgs::new(Backtracking::default()), potential, &o, 40, &mut ())
+            .map_err(e)?;
+    let own = owned.local.owned_ids();
+    let mut dx: f64 = 0.0;
+    for k in 0..D {
+        let vals: Vec<f64> = moved.iter().map(|p| p[k]).collect();
+        if let Some(all) = dist::gather(c, &own, &vals, n).map_err(e)? {
+            dx = dx.max(all.iter().zip(&serial_pos).map(|(a, b)| (a - b[k]).abs()).fold(0.0, f64::max));
+        }
+    }
+    let de = (rd.reference_energy - rs.reference_energy).abs() / rs.reference_energy.abs();
+    Ok((dx, de, rd.steps, rs.steps))
+}
