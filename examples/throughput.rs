@@ -1,6 +1,9 @@
 //! Speed against error for the foundation: neighbour search, stencil build and apply for an
 //! order-2 gradient on distorted grids, 2D up to 10⁶ and 3D up to 3·10⁵ particles, isotropic and
-//! anisotropic, with the error of the result and a STREAM-style triad measured in the same run.
+//! anisotropic, with the error of the result and a STREAM-style triad measured in the same run;
+//! then ∂x, the gradient, the Laplacian and the Hessian at orders 1–3 on 250 000 shuffled
+//! jittered-grid particles (particles per second next to the error, and the build on one thread
+//! against all). Writes `throughput.csv` and `operators.csv`.
 //!
 //! ```text
 //! cargo run --release --example throughput [-- --quick] [--out DIR]
@@ -72,6 +75,77 @@ where
     rows.push(case(&ParticleSet::new(pts, t).expect("set"), "aniso"));
 }
 
+/// `u = sin 3x cos 2y` and its derivative by name (`dx`, `dy`, `dxx`, `dxy`, `dyy`, `lap`).
+fn exact(name: &str, p: &[f64; 2]) -> f64 {
+    let (s, c, s2, c2) = ((3.0 * p[0]).sin(), (3.0 * p[0]).cos(), (2.0 * p[1]).sin(), (2.0 * p[1]).cos());
+    match name {
+        "dx" => 3.0 * c * c2,
+        "dy" => -2.0 * s * s2,
+        "dxx" => -9.0 * s * c2,
+        "dxy" => -6.0 * c * s2,
+        "dyy" => -4.0 * s * c2,
+        "lap" => -13.0 * s * c2,
+        _ => f64::NAN,
+    }
+}
+
+/// Particles per second of search + build + apply and the max error (relative to the largest
+/// exact value, every particle) for operator families and orders on one 2D set, and the build
+/// (search included) on one thread against the machine's threads.
+fn operators(set: &ParticleSet<2, Iso>, csv: &mut String) {
+    let u: Vec<f64> = set.positions().iter().map(|p| (3.0 * p[0]).sin() * (2.0 * p[1]).cos()).collect();
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("pool");
+    println!(
+        "
+2D, N = {}, u = sin 3x cos 2y, supports by count: operators and orders",
+        set.len()
+    );
+    println!(
+        "{:>9} {:>5} {:>6} | {:>9} {:>9} {:>9} | {:>9} {:>9} | {:>10}",
+        "operator", "order", "nbrs", "search s", "build s", "apply s", "all Mp/s", "1→N thr", "max err"
+    );
+    let families: [(&str, Vec<Derivative<2>>); 4] = [
+        ("dx", vec![Derivative::dx()]),
+        ("gradient", Derivative::gradient()),
+        ("lap", vec![Derivative::laplacian()]),
+        ("hessian", Derivative::hessian()),
+    ];
+    for (name, ops) in &families {
+        for order in 1..=3 {
+            let dcpse = DcPse::new(order).expect("dcpse");
+            let (t_nb, list) = support::time(3, || dcpse.supports(set, ops, None).expect("supports").list);
+            let (t_all, st) = support::time(3, || dcpse.stencils(set, ops, None).expect("stencils"));
+            let (t_one, _) = support::time(3, || one.install(|| dcpse.stencils(set, ops, None).expect("stencils")));
+            let mut outs = vec![vec![0.0; set.len()]; ops.len()];
+            let (t_ap, _) = support::time(5, || {
+                for (s, o) in st.stencils.iter().zip(outs.iter_mut()) {
+                    s.apply(&u, o).expect("apply");
+                }
+            });
+            let mut err: f64 = 0.0;
+            for (s, o) in st.stencils.iter().zip(&outs) {
+                let want: Vec<f64> = set.positions().iter().map(|p| exact(s.name(), p)).collect();
+                let scale = want.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+                err = err.max(o.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max) / scale);
+            }
+            let all = set.len() as f64 / (t_all + t_ap);
+            let speedup = t_one / t_all;
+            println!(
+                "{name:>9} {order:>5} {:>6.1} | {t_nb:>9.4} {:>9.4} {t_ap:>9.5} | {:>9.2} {speedup:>8.2}x | {err:>10.2e}",
+                list.support_stats().mean,
+                (t_all - t_nb).max(0.0),
+                all / 1e6
+            );
+            csv.push_str(&format!(
+                "{name},{order},{},{},{},{t_ap},{all},{speedup},{err}\n",
+                list.support_stats().mean,
+                t_nb,
+                (t_all - t_nb).max(0.0)
+            ));
+        }
+    }
+}
+
 fn main() {
     let quick = support::flag("quick");
     let dir = support::out_dir("throughput");
@@ -136,6 +210,14 @@ fn main() {
             r.err
         );
     }
+    let (pts, h) = sample::distorted_grid::<2>(if quick { 200 } else { 500 }, 0.0, 1.0, 0.25, 5).expect("grid");
+    let set = ParticleSet::with_uniform_metric(sample::shuffled(pts, 9), Iso::new(h).expect("h")).expect("set");
+    let mut ops_csv = String::from(
+        "operator,order,mean_support,neighbors_s,stencil_s,apply_s,particles_per_s,threads_speedup,max_rel_error\n",
+    );
+    operators(&set, &mut ops_csv);
+    let path = dir.join("operators.csv");
+    std::fs::write(&path, ops_csv).unwrap_or_else(|e| eprintln!("cannot write {}: {e}", path.display()));
     let path = dir.join("throughput.csv");
     std::fs::write(&path, csv).unwrap_or_else(|e| eprintln!("cannot write {}: {e}", path.display()));
     println!("\nwrote {}", path.display());
