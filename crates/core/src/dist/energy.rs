@@ -29,7 +29,7 @@ use crate::metric::Kernel;
 use crate::neighbors::{NeighborList, PeriodicBox};
 use crate::observe::Observer;
 use crate::optim::{MinimizeOptions, Minimizer, Objective, Termination, dot};
-use crate::organize::stages::{Relaxation, largest_move, periodic_of};
+use crate::organize::stages::{Relaxation, check_contract, largest_move, periodic_of};
 use crate::organize::{Morse, OrganizeOptions, PairEnergy, PairPotential, PairWeight, Walls};
 use crate::space::{Real, SpaceDim};
 
@@ -213,6 +213,7 @@ where
         taken += rep.iterations;
     }
     comm.agree(energy.take_error().map_or(Ok(()), Err))?;
+    comm.agree(check_contract(&x, &start, &own_metrics, o, taken))?;
     let reference_energy = energy.reference_energy(&x)?;
     let moved = x.chunks(D).map(|c| std::array::from_fn(|k| c[k])).collect();
     Ok((

@@ -43,7 +43,7 @@ use super::driver::{OrganizeOptions, StartRule, interpolation_stencil_with};
 use super::potential::{PairEnergy, PairPotential};
 use super::target::TargetMetric;
 use crate::dcpse::{DcPse, Derivative};
-use crate::error::{Result, check_len};
+use crate::error::{Error, Result, check_len};
 use crate::kernel::{Kernel, Window};
 use crate::monitor::{FieldSample, Monitor};
 use crate::neighbors::{NeighborList, PeriodicBox};
@@ -270,6 +270,7 @@ where
         rep = minimizer.minimize(&mut energy, &mut x, &opts, observer)?;
         taken += rep.iterations;
     }
+    check_contract(&x, pos, met, o, taken)?;
     let reference_energy = energy.reference_energy(&x);
     *pos = x.chunks(D).map(|c| std::array::from_fn(|k| c[k])).collect();
     Ok(Relaxation {
@@ -280,6 +281,55 @@ where
         stopped: rep.termination == Termination::Stopped,
         list_seconds,
     })
+}
+
+/// The contract of a [`Minimizer`] on the pair energy, checked after every relaxation (it costs
+/// one pass over the particles): every particle stays in the box (the minimizer called
+/// [`Objective::project`](crate::optim::Objective::project)) and moved, in its own metric, at
+/// most `max_move` per step taken ([`Objective::max_step`](crate::optim::Objective::max_step)),
+/// so that the pair list built before the relaxation still holds its pairs. A minimizer that
+/// breaks it gets an error naming the particle, instead of a set whose pairs went unseen.
+pub(crate) fn check_contract<const D: usize, M: Kernel<D>>(
+    x: &[Real],
+    before: &[[Real; D]],
+    metrics: &[M],
+    o: &OrganizeOptions<D>,
+    steps: usize,
+) -> Result<()>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let periodic = periodic_of(o);
+    let (lo, hi, per) = (o.domain.lo(), o.domain.hi(), o.domain.periodic());
+    let bound = steps as Real * o.max_move * (1.0 + 1e-9);
+    for (p, ((xp, b), m)) in x.chunks(D).zip(before).zip(metrics).enumerate() {
+        if let Some(k) = (0..D).find(|&k| !per[k] && !(lo[k]..=hi[k]).contains(&xp[k])) {
+            return Err(Error::param(
+                "minimizer",
+                format!(
+                    "particle {p} left the box along axis {k} ({} outside [{}, {}]): a minimizer must project its \
+                     trial points (Objective::project)",
+                    xp[k], lo[k], hi[k]
+                ),
+            ));
+        }
+        let mut dx: [Real; D] = std::array::from_fn(|k| xp[k] - b[k]);
+        if let Some(bx) = periodic {
+            dx = bx.min_image(dx);
+        }
+        let moved = m.to_reference(&crate::space::Vector::<D>::from(dx)).norm();
+        if moved > bound {
+            return Err(Error::param(
+                "minimizer",
+                format!(
+                    "particle {p} moved {moved:.3e} of its axes in {steps} steps, more than max_move = {} per step \
+                     allows: a minimizer must cap its steps by Objective::max_step",
+                    o.max_move
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Whether the last ten outer iterations of `history` cycle: the count steady (within 0.2 %),

@@ -244,3 +244,61 @@ fn a_user_minimizer_on_the_public_driver() {
     assert_monotone(&v, "scaled SD");
     assert!(dot(&[1.0, 2.0], &[3.0, 4.0]) == 11.0 && norm(&[3.0, 4.0]) == 5.0);
 }
+
+/// A minimizer that breaks the contract (no step cap, no projection) is caught by the
+/// organizer's relaxation with an error naming a particle; the built-in ones pass the same check.
+#[test]
+fn relaxation_checks_the_minimizer_contract() {
+    use aniso_particles::optim::{
+        Backtracking, Lbfgs, MinimizeOptions, MinimizeReport, Minimizer, Objective, Termination,
+    };
+    use aniso_particles::organize::{Morse, OrganizeOptions, stages};
+    use aniso_particles::prelude::{PeriodicBox, Tensor, sample};
+    /// Ten plain gradient steps of length `scale`, ignoring max_step and project.
+    struct Reckless(f64);
+    impl Minimizer for Reckless {
+        fn minimize<O: Objective, Obs: aniso_particles::observe::Observer>(
+            &mut self,
+            objective: &mut O,
+            x: &mut [f64],
+            options: &MinimizeOptions,
+            _observer: &mut Obs,
+        ) -> aniso_particles::Result<MinimizeReport> {
+            let mut g = vec![0.0; x.len()];
+            let mut f = 0.0;
+            for _ in 0..options.max_iterations {
+                f = objective.value_and_gradient(x, &mut g);
+                let n = aniso_particles::optim::norm(&g).max(1e-300);
+                for (x, g) in x.iter_mut().zip(&g) {
+                    *x -= self.0 * g / n;
+                }
+            }
+            Ok(MinimizeReport {
+                iterations: options.max_iterations,
+                evaluations: options.max_iterations,
+                value: f,
+                gradient_norm: 0.0,
+                termination: Termination::MaxIterations,
+            })
+        }
+        fn reset(&mut self) {}
+        fn name(&self) -> &'static str {
+            "reckless"
+        }
+    }
+    let (pts, h) = sample::distorted_grid::<2>(20, 0.0, 1.0, 0.3, 2).unwrap();
+    let metrics = vec![Tensor::isotropic(h).unwrap(); pts.len()];
+    let domain = PeriodicBox::new([0.0; 2], [1.0; 2], [false; 2]).unwrap();
+    let o = OrganizeOptions::new(domain);
+    let morse = Morse::new(2.0).unwrap();
+    for scale in [0.5, 5.0] {
+        let mut pos = pts.clone();
+        let err =
+            stages::relax(&mut Reckless(scale), morse, &mut pos, &metrics, &o, 5, &mut ()).unwrap_err().to_string();
+        assert!(err.contains("particle") && (err.contains("max_step") || err.contains("project")), "{scale}: {err}");
+    }
+    let mut pos = pts.clone();
+    let r =
+        stages::relax(&mut Lbfgs::new(Backtracking::default()), morse, &mut pos, &metrics, &o, 40, &mut ()).unwrap();
+    assert!(r.steps >= 5);
+}
