@@ -69,40 +69,33 @@ pub trait Operator<const D: usize>: Sync {
     }
 }
 
-impl<const D: usize, T: Operator<D> + ?Sized> Operator<D> for &T {
-    fn name(&self) -> &str {
-        (**self).name()
-    }
-    fn multi_indices(&self) -> Vec<MultiIndex<D>> {
-        (**self).multi_indices()
-    }
-    fn coefficients(&self, x: &[Real; D], c: &mut [Real]) {
-        (**self).coefficients(x, c)
-    }
-    fn is_constant(&self) -> bool {
-        (**self).is_constant()
-    }
-    fn degree(&self) -> usize {
-        (**self).degree()
-    }
+/// References and boxes of operators are operators (so a mixed list is `&[&dyn Operator<D>]` or
+/// `Vec<Box<dyn Operator<D> + Send>>`).
+macro_rules! forward_operator {
+    ($($ty:ty where $($bound:path),*;)*) => {$(
+        impl<const D: usize, T: Operator<D> + ?Sized $(+ $bound)*> Operator<D> for $ty {
+            fn name(&self) -> &str {
+                (**self).name()
+            }
+            fn multi_indices(&self) -> Vec<MultiIndex<D>> {
+                (**self).multi_indices()
+            }
+            fn coefficients(&self, x: &[Real; D], c: &mut [Real]) {
+                (**self).coefficients(x, c)
+            }
+            fn is_constant(&self) -> bool {
+                (**self).is_constant()
+            }
+            fn degree(&self) -> usize {
+                (**self).degree()
+            }
+        }
+    )*};
 }
 
-impl<const D: usize, T: Operator<D> + ?Sized + Send> Operator<D> for Box<T> {
-    fn name(&self) -> &str {
-        (**self).name()
-    }
-    fn multi_indices(&self) -> Vec<MultiIndex<D>> {
-        (**self).multi_indices()
-    }
-    fn coefficients(&self, x: &[Real; D], c: &mut [Real]) {
-        (**self).coefficients(x, c)
-    }
-    fn is_constant(&self) -> bool {
-        (**self).is_constant()
-    }
-    fn degree(&self) -> usize {
-        (**self).degree()
-    }
+forward_operator! {
+    &T where ;
+    Box<T> where Send;
 }
 
 /// The basis of an operator of degree `degree` at order `r` (METHOD §4.1): degrees

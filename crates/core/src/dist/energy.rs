@@ -28,8 +28,8 @@ use crate::error::{Error, Result, check_len};
 use crate::metric::Kernel;
 use crate::neighbors::{NeighborList, PeriodicBox};
 use crate::observe::Observer;
-use crate::optim::{MinimizeOptions, Minimizer, Objective, Termination, dot};
-use crate::organize::stages::{Relaxation, check_contract, largest_move, periodic_of};
+use crate::optim::{Minimizer, Objective, Termination, dot};
+use crate::organize::stages::{Relaxation, check_contract, largest_move, minimize_in_chunks, periodic_of};
 use crate::organize::{Morse, OrganizeOptions, PairEnergy, PairPotential, PairWeight, Walls};
 use crate::space::{Real, SpaceDim};
 
@@ -202,16 +202,9 @@ where
     let start = local.owned_positions();
     let own_metrics = local.owned_metrics();
     let mut x: Vec<Real> = start.iter().flat_map(|p| p.iter().copied()).collect();
-    let opts = MinimizeOptions { max_iterations: o.steps_per_outer, gradient_tolerance: 1e-12, value_tolerance: 0.0 };
-    let mut rep = minimizer.minimize(&mut energy, &mut x, &opts, observer)?;
-    let mut taken = rep.iterations;
-    while taken < max_steps
-        && rep.termination == Termination::MaxIterations
-        && comm.max(&[largest_move(&x, &start, &own_metrics, periodic)])[0] < 0.5 * o.skin * o.r_star
-    {
-        rep = minimizer.minimize(&mut energy, &mut x, &opts, observer)?;
-        taken += rep.iterations;
-    }
+    let (rep, taken) = minimize_in_chunks(minimizer, &mut energy, &mut x, o, max_steps, observer, |x| {
+        comm.max(&[largest_move(x, &start, &own_metrics, periodic)])[0]
+    })?;
     comm.agree(energy.take_error().map_or(Ok(()), Err))?;
     comm.agree(check_contract(&x, &start, &own_metrics, o, taken))?;
     let reference_energy = energy.reference_energy(&x)?;

@@ -583,23 +583,9 @@ where
 /// ellipse is widened by the local source spacing `h` (`T Tᵀ + h² I`, METHOD §6.5: a thin new
 /// ellipse across a coarse old set holds too few, or collinear, old particles), then by ×1.25 until
 /// it holds at least `3m` sources (`m` the basis size); a target whose sources are still in a
-/// degenerate position is widened ×2 until its moment system is well posed.
-pub fn interpolation_stencil<const D: usize, M: Kernel<D>>(
-    targets: &[[Real; D]],
-    metrics: &[M],
-    sources: &[[Real; D]],
-    order: usize,
-    cutoff: Real,
-    periodic: Option<&PeriodicBox<D>>,
-) -> Result<crate::dcpse::Stencil>
-where
-    Const<D>: SpaceDim<D>,
-{
-    interpolation_stencil_with(Gaussian, targets, metrics, sources, order, cutoff, periodic)
-}
-
-/// [`interpolation_stencil`] with the kernel window `window` instead of the Gaussian.
-pub fn interpolation_stencil_with<const D: usize, M: Kernel<D>, W: Window>(
+/// degenerate position is widened ×2 until its moment system is well posed. The kernels' window
+/// is `window` ([`Gaussian`] for the paper's).
+pub fn interpolation_stencil<const D: usize, M: Kernel<D>, W: Window>(
     window: W,
     targets: &[[Real; D]],
     metrics: &[M],

@@ -39,7 +39,7 @@ use std::time::Instant;
 use nalgebra::Const;
 
 use super::adapt::{insertion_candidates, needed_neighbors, removal_mask};
-use super::driver::{OrganizeOptions, StartRule, interpolation_stencil_with};
+use super::driver::{OrganizeOptions, StartRule, interpolation_stencil};
 use super::potential::{PairEnergy, PairPotential};
 use super::target::TargetMetric;
 use crate::dcpse::{DcPse, Derivative};
@@ -48,7 +48,7 @@ use crate::kernel::{Kernel, Window};
 use crate::monitor::{FieldSample, Monitor};
 use crate::neighbors::{NeighborList, PeriodicBox};
 use crate::observe::{Observer, OuterInfo};
-use crate::optim::{MinimizeOptions, Minimizer, Termination};
+use crate::optim::{MinimizeOptions, MinimizeReport, Minimizer, Objective, Termination};
 use crate::particles::ParticleSet;
 use crate::space::{Matrix, Real, SpaceDim};
 
@@ -260,16 +260,9 @@ where
         .with_weight(o.pair_weight)
         .with_walls(o.walls);
     let mut x: Vec<Real> = pos.iter().flat_map(|x| x.iter().copied()).collect();
-    let opts = MinimizeOptions { max_iterations: o.steps_per_outer, gradient_tolerance: 1e-12, value_tolerance: 0.0 };
-    let mut rep = minimizer.minimize(&mut energy, &mut x, &opts, observer)?;
-    let mut taken = rep.iterations;
-    while taken < max_steps
-        && rep.termination == Termination::MaxIterations
-        && largest_move(&x, pos, met, periodic) < 0.5 * o.skin * o.r_star
-    {
-        rep = minimizer.minimize(&mut energy, &mut x, &opts, observer)?;
-        taken += rep.iterations;
-    }
+    let (rep, taken) = minimize_in_chunks(minimizer, &mut energy, &mut x, o, max_steps, observer, |x| {
+        largest_move(x, pos, met, periodic)
+    })?;
     check_contract(&x, pos, met, o, taken)?;
     let reference_energy = energy.reference_energy(&x);
     *pos = x.chunks(D).map(|c| std::array::from_fn(|k| c[k])).collect();
@@ -281,6 +274,29 @@ where
         stopped: rep.termination == Termination::Stopped,
         list_seconds,
     })
+}
+
+/// The minimization of a relaxation: `o.steps_per_outer` steps, then more in chunks of that size
+/// up to `max_steps` while `largest(x)`, the largest move in the particles' metrics, stays below
+/// half the pair list's skin. Returns the last chunk's report and the steps taken.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn minimize_in_chunks<const D: usize, Obj: Objective, Min: Minimizer, Obs: Observer>(
+    minimizer: &mut Min,
+    objective: &mut Obj,
+    x: &mut [Real],
+    o: &OrganizeOptions<D>,
+    max_steps: usize,
+    observer: &mut Obs,
+    largest: impl Fn(&[Real]) -> Real,
+) -> Result<(MinimizeReport, usize)> {
+    let opts = MinimizeOptions { max_iterations: o.steps_per_outer, gradient_tolerance: 1e-12, value_tolerance: 0.0 };
+    let mut rep = minimizer.minimize(objective, x, &opts, observer)?;
+    let mut taken = rep.iterations;
+    while taken < max_steps && rep.termination == Termination::MaxIterations && largest(x) < 0.5 * o.skin * o.r_star {
+        rep = minimizer.minimize(objective, x, &opts, observer)?;
+        taken += rep.iterations;
+    }
+    Ok((rep, taken))
 }
 
 /// The contract of a [`Minimizer`] on the pair energy, checked after every relaxation (it costs
@@ -401,7 +417,7 @@ where
     if fields.is_empty() {
         return Ok(());
     }
-    let interp = interpolation_stencil_with(
+    let interp = interpolation_stencil(
         window,
         set.positions(),
         set.metrics(),
