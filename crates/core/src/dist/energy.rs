@@ -28,7 +28,7 @@ use crate::error::{Error, Result, check_len};
 use crate::metric::Kernel;
 use crate::neighbors::{NeighborList, PeriodicBox};
 use crate::observe::Observer;
-use crate::optim::{Minimizer, Objective, Termination, dot};
+use crate::optim::{Minimizer, Objective, dot};
 use crate::organize::stages::{Relaxation, check_contract, largest_move, minimize_in_chunks, periodic_of};
 use crate::organize::{Morse, OrganizeOptions, PairEnergy, PairPotential, PairWeight, Walls};
 use crate::space::{Real, SpaceDim};
@@ -209,15 +209,5 @@ where
     comm.agree(check_contract(&x, &start, &own_metrics, o, taken))?;
     let reference_energy = energy.reference_energy(&x)?;
     let moved = x.chunks(D).map(|c| std::array::from_fn(|k| c[k])).collect();
-    Ok((
-        moved,
-        Relaxation {
-            steps: taken,
-            energy: rep.value,
-            gradient_norm: rep.gradient_norm,
-            reference_energy,
-            stopped: rep.termination == Termination::Stopped,
-            list_seconds,
-        },
-    ))
+    Ok((moved, Relaxation::of(&rep, taken, reference_energy, list_seconds)))
 }

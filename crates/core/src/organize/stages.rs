@@ -234,6 +234,21 @@ pub struct Relaxation {
     pub list_seconds: Real,
 }
 
+impl Relaxation {
+    /// From the last minimizer report and the steps, reference energy and list time of the
+    /// relaxation.
+    pub(crate) fn of(rep: &MinimizeReport, steps: usize, reference_energy: Real, list_seconds: Real) -> Self {
+        Relaxation {
+            steps,
+            energy: rep.value,
+            gradient_norm: rep.gradient_norm,
+            reference_energy,
+            stopped: rep.termination == Termination::Stopped,
+            list_seconds,
+        }
+    }
+}
+
 /// Stage 4b: moves `pos` by `minimizer` on the pair energy (`potential`, truncated already, with
 /// `o`'s pair weight, walls and largest move) with the metrics `met` frozen:
 /// `o.steps_per_outer` steps, then more in chunks of that size up to `max_steps` while no
@@ -266,14 +281,7 @@ where
     check_contract(&x, pos, met, o, taken)?;
     let reference_energy = energy.reference_energy(&x);
     *pos = x.chunks(D).map(|c| std::array::from_fn(|k| c[k])).collect();
-    Ok(Relaxation {
-        steps: taken,
-        energy: rep.value,
-        gradient_norm: rep.gradient_norm,
-        reference_energy,
-        stopped: rep.termination == Termination::Stopped,
-        list_seconds,
-    })
+    Ok(Relaxation::of(&rep, taken, reference_energy, list_seconds))
 }
 
 /// The minimization of a relaxation: `o.steps_per_outer` steps, then more in chunks of that size
