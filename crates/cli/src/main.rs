@@ -46,17 +46,15 @@ fn main() -> ExitCode {
     };
     #[cfg(not(feature = "mpi"))]
     let ranks = ranks::Ranks::One;
-    if ranks.size() > 1 && !matches!(cli.command, Command::Derive(_)) {
+    if ranks.size() > 1 && matches!(cli.command, Command::Burgers(_)) {
         if ranks.rank() == 0 {
-            eprintln!(
-                "aniso-particles: only `derive` runs on several MPI ranks so far (organize and burgers: one process)"
-            );
+            eprintln!("aniso-particles: `burgers` runs on one process so far (derive and organize: on MPI ranks too)");
         }
         return ExitCode::from(2);
     }
     let result = std::panic::catch_unwind(|| match &cli.command {
         Command::Derive(a) => derive::run(a, &budget, &ranks),
-        Command::Organize(a) => organize::run(a, &budget),
+        Command::Organize(a) => organize::run(a, &budget, &ranks),
         Command::Burgers(a) => burgers::run(a, &budget),
     });
     match result {

@@ -1,5 +1,8 @@
 //! `organize`: self-organized particles for a field (Algorithm 1).
 
+use aniso_particles::dist::Pack;
+#[cfg(feature = "mpi")]
+use aniso_particles::dist::{self, Comm, Decomposition};
 use aniso_particles::io::{csv, vtk};
 use aniso_particles::monitor::{ErrorTarget, GradientAligned, HessianMetric, Isotropic, Monitor, Resolution};
 use aniso_particles::neighbors::local_spacing;
@@ -17,6 +20,7 @@ use crate::args::{Case, MinimizerArg, MonitorArg, OrganizeArgs, PairWeightArg, S
 use crate::budget::{Budget, show};
 use crate::input::{self, AXES, Points};
 use crate::output::Outputs;
+use crate::ranks::Ranks;
 
 /// Heap bytes a particle of self-organization holds at most (positions, target tensor, its share
 /// of the pair and neighbour lists, the minimizer's history), for the memory budget.
@@ -32,6 +36,9 @@ struct Job<'a, const D: usize> {
     exact: Exact<'a, D>,
     periodic: Option<PeriodicBox<D>>,
     budget_particles: usize,
+    /// One process, or the ranks of an MPI run (read by the `mpi` build only).
+    #[cfg_attr(not(feature = "mpi"), allow(dead_code))]
+    ranks: &'a Ranks,
 }
 
 /// Parses `--box lo,hi,...`.
@@ -48,7 +55,8 @@ fn parse_box<const D: usize>(s: &str) -> Result<([f64; D], [f64; D]), String> {
 }
 
 /// Runs `organize`.
-pub fn run(a: &OrganizeArgs, budget: &Budget) -> Result<(), String> {
+/// Runs `organize` (on one process, or on the ranks of an MPI run).
+pub fn run(a: &OrganizeArgs, budget: &Budget, ranks: &Ranks) -> Result<(), String> {
     let mut outputs = Outputs::new();
     if let Some(p) = &a.points {
         outputs.input("--points", p)?;
@@ -75,22 +83,34 @@ pub fn run(a: &OrganizeArgs, budget: &Budget) -> Result<(), String> {
             "--max-anisotropy must be at least 1 (the ratio of the longest to the shortest axis), got {cap}"
         ));
     }
+    if ranks.size() > 1 && a.tolerance.is_some() {
+        return Err(
+            "--tolerance runs on one process (the rounds of organize → estimate are not distributed yet)".into()
+        );
+    }
     let budget_particles = (budget.bytes / BYTES_PER_PARTICLE) as usize;
     match (a.case, &a.points) {
         (Some(Case::Ridge2d), _) => {
             let start = paper::experiments::ridge_start().map_err(|e| e.to_string())?;
             let exact = |x: &[f64; 2]| paper::experiments::ridge(x);
             let domain = ([0.0; 2], [1.0; 2]);
-            let job =
-                Job { args: a, outputs, field: "u".into(), exact: Some(&exact), periodic: None, budget_particles };
+            let job = Job {
+                args: a,
+                outputs,
+                field: "u".into(),
+                exact: Some(&exact),
+                periodic: None,
+                budget_particles,
+                ranks,
+            };
             job.monitor(start, domain, None)
         }
         (None, Some(path)) => {
             let table = input::read_table(path, budget)?;
             if input::dimension(&table, path)? == 3 {
-                points::<3>(a, outputs, table, budget_particles)
+                points::<3>(a, outputs, table, budget_particles, ranks)
             } else {
-                points::<2>(a, outputs, table, budget_particles)
+                points::<2>(a, outputs, table, budget_particles, ranks)
             }
         }
         (None, None) => Err("give --case ridge2d or --points P.csv --field u".into()),
@@ -102,6 +122,7 @@ fn points<const D: usize>(
     outputs: Outputs,
     table: csv::Table,
     budget_particles: usize,
+    ranks: &Ranks,
 ) -> Result<(), String>
 where
     Const<D>: SpaceDim<D>,
@@ -182,7 +203,7 @@ where
             path.display()
         ));
     }
-    let job = Job { args: a, outputs, field, exact: None, periodic, budget_particles };
+    let job = Job { args: a, outputs, field, exact: None, periodic, budget_particles, ranks };
     if has_tensors || a.metric.is_some() {
         let t = match &a.metric {
             Some(m) => aniso_particles::io::gmf::read_metric_for::<D>(m, &pts.positions)
@@ -299,7 +320,7 @@ impl<const D: usize> Job<'_, D>
 where
     Const<D>: SpaceDim<D>,
 {
-    fn monitor<M0: Kernel<D>>(
+    fn monitor<M0: Kernel<D> + Pack>(
         self,
         start: ParticleSet<D, M0>,
         domain: ([f64; D], [f64; D]),
@@ -406,7 +427,7 @@ where
         }
     }
 
-    fn run<Mon: Monitor<D>, Min: Minimizer, M0: Kernel<D>>(
+    fn run<Mon: Monitor<D>, Min: Minimizer, M0: Kernel<D> + Pack>(
         self,
         monitor: Mon,
         minimizer: Min,
@@ -414,10 +435,23 @@ where
         start: &ParticleSet<D, M0>,
         field_scale: f64,
         pts: Option<&Points<D>>,
-    ) -> Result<(), String> {
+    ) -> Result<(), String>
+    where
+        Mon::Metric: Pack,
+    {
         let a = self.args;
         let too_many = |e: Error| run_error(e, a, pts);
         let mut so = SelfOrganizer::new(monitor, minimizer, opts);
+        #[cfg(feature = "mpi")]
+        if let Ranks::Mpi(c) = self.ranks {
+            let progress = a.progress && c.rank() == 0;
+            let r = distributed(c, &mut so, start, &self.field, self.periodic.as_ref(), progress)
+                .map_err(|e| crate::ranks::tagged(e, |e| run_error(e, a, pts)))?;
+            return match r {
+                Some(r) => self.finish(r, start.len(), field_scale, pts, None),
+                None => Ok(()),
+            };
+        }
         let r: Organized<D, Mon::Metric> = if a.progress {
             so.run(start, &self.field, &mut Progress::default())
         } else {
@@ -572,4 +606,70 @@ where
         }
         Ok(())
     }
+}
+
+/// [`SelfOrganizer::run`] on the ranks of `comm` ([`dist::organize`]): every rank read the start
+/// set; each takes every `size`-th particle, the particles migrate to the boxes of a balanced
+/// decomposition, the run is distributed, and the new set is gathered on rank 0 (`Some` there,
+/// `None` elsewhere), numbered rank by rank.
+#[cfg(feature = "mpi")]
+fn distributed<C: Comm, const D: usize, Mon: Monitor<D>, Min: Minimizer, M0: Kernel<D> + Pack>(
+    comm: &C,
+    so: &mut SelfOrganizer<D, Mon, Min>,
+    start: &ParticleSet<D, M0>,
+    field: &str,
+    periodic: Option<&PeriodicBox<D>>,
+    progress: bool,
+) -> Result<Option<Organized<D, Mon::Metric>>>
+where
+    Const<D>: SpaceDim<D>,
+    Mon::Metric: Pack,
+{
+    let n = start.len();
+    let share: Vec<usize> = (comm.rank()..n).step_by(comm.size()).collect();
+    let pos: Vec<[f64; D]> = share.iter().map(|&i| start.positions()[i]).collect();
+    let met: Vec<M0> = share.iter().map(|&i| start.metrics()[i]).collect();
+    let ids: Vec<u64> = share.iter().map(|&i| i as u64).collect();
+    let names: Vec<String> = start.field_names().map(str::to_string).collect();
+    let cols: Vec<Vec<f64>> =
+        names.iter().map(|f| start.field(f).map(|v| share.iter().map(|&i| v[i]).collect())).collect::<Result<_>>()?;
+    let col_refs: Vec<&[f64]> = cols.iter().map(Vec::as_slice).collect();
+    let dec = Decomposition::balanced(comm, &pos, periodic)?;
+    let owned = dist::migrate(comm, &dec, &pos, &met, &ids, &col_refs)?;
+    let fields: Vec<(&str, &[f64])> =
+        names.iter().map(String::as_str).zip(owned.fields.iter().map(Vec::as_slice)).collect();
+    let r = if progress {
+        dist::organize(comm, so, &dec, &owned.local, &fields, field, &mut Progress::default())?
+    } else {
+        dist::organize(comm, so, &dec, &owned.local, &fields, field, &mut ())?
+    };
+    // Gather positions, metrics and fields on rank 0.
+    let mine = &r.organized.set;
+    let (p, m) = (mine.positions(), mine.metrics());
+    let mut words = Vec::with_capacity(m.len() * <Mon::Metric as Pack>::WORDS);
+    for mm in m {
+        mm.pack(&mut words);
+    }
+    let w = <Mon::Metric as Pack>::WORDS;
+    let names: Vec<String> = mine.field_names().map(str::to_string).collect();
+    let mut columns: Vec<Vec<f64>> = (0..D).map(|k| p.iter().map(|x| x[k]).collect()).collect();
+    columns.extend((0..w).map(|j| (0..m.len()).map(|i| words[i * w + j]).collect()));
+    for name in &names {
+        columns.push(mine.field(name)?.to_vec());
+    }
+    let mut gathered = Vec::with_capacity(columns.len());
+    for col in &columns {
+        gathered.push(dist::gather(comm, &r.ids, col, r.total)?);
+    }
+    let Some(g) = gathered.into_iter().collect::<Option<Vec<Vec<f64>>>>() else {
+        return Ok(None);
+    };
+    let positions: Vec<[f64; D]> = (0..r.total).map(|i| std::array::from_fn(|k| g[k][i])).collect();
+    let metrics: Vec<Mon::Metric> =
+        (0..r.total).map(|i| <Mon::Metric as Pack>::unpack(&(0..w).map(|j| g[D + j][i]).collect::<Vec<_>>())).collect();
+    let mut set = ParticleSet::new(positions, metrics)?;
+    for (k, name) in names.iter().enumerate() {
+        set.add_field(name, g[D + w + k].clone())?;
+    }
+    Ok(Some(Organized { set, ..r.organized }))
 }

@@ -73,6 +73,32 @@ fn main() {
             println!("[{} ranks] {line}", comm.size());
         }
     }
+    for (name, r) in shared::organize_cases(&comm) {
+        let line = match &r {
+            Ok(o) if o.ok() => format!(
+                "ok    {name}: mean count {:.0} (one process {:.0}, its spread over the seeds {:.1} %), gradient error \
+                 {:.2e} ({:.2e}), carried field {:.2e} ({:.2e}), no close pair",
+                o.n.1,
+                o.n.0,
+                100.0 * o.spread,
+                o.gradient_error.1,
+                o.gradient_error.0,
+                o.field_error.1,
+                o.field_error.0
+            ),
+            Ok(o) => {
+                failed += 1;
+                format!("FAIL  {name}: {o:?}")
+            }
+            Err(e) => {
+                failed += 1;
+                format!("FAIL  {name}: {e}")
+            }
+        };
+        if comm.rank() == 0 {
+            println!("[{} ranks] {line}", comm.size());
+        }
+    }
     drop(comm);
     if failed > 0 {
         std::process::exit(1);

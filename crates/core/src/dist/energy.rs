@@ -138,11 +138,16 @@ where
             return Real::NAN;
         }
         let mut gl = std::mem::take(&mut self.g);
-        let mine = self.energy.value_and_gradient(&self.x, &mut gl);
+        let mut mine = self.energy.value_and_gradient(&self.x, &mut gl);
         for (i, &l) in self.local.owned_indices().iter().enumerate() {
             g[i * D..(i + 1) * D].copy_from_slice(&gl[l * D..(l + 1) * D]);
         }
         self.g = gl;
+        // A non-finite gradient entry makes the value non-finite on every rank, so that every
+        // rank's minimizer rejects the point (its own checks of the gradient are local).
+        if g.iter().any(|v| !v.is_finite()) {
+            mine = Real::NAN;
+        }
         self.total(mine)
     }
 
@@ -202,9 +207,9 @@ where
     let start = local.owned_positions();
     let own_metrics = local.owned_metrics();
     let mut x: Vec<Real> = start.iter().flat_map(|p| p.iter().copied()).collect();
-    let (rep, taken) = minimize_in_chunks(minimizer, &mut energy, &mut x, o, max_steps, observer, |x| {
+    let (rep, taken) = comm.agree(minimize_in_chunks(minimizer, &mut energy, &mut x, o, max_steps, observer, |x| {
         comm.max(&[largest_move(x, &start, &own_metrics, periodic)])[0]
-    })?;
+    }))?;
     comm.agree(energy.take_error().map_or(Ok(()), Err))?;
     comm.agree(check_contract(&x, &start, &own_metrics, o, taken))?;
     let reference_energy = energy.reference_energy(&x)?;

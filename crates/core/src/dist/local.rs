@@ -307,7 +307,7 @@ where
 }
 
 /// Records of `[id, position, metric, fields]`, as words.
-fn pack_records<const D: usize, M: Pack>(
+pub(super) fn pack_records<const D: usize, M: Pack>(
     idx: &[u32],
     pos: &[[Real; D]],
     met: &[M],
@@ -329,7 +329,7 @@ fn pack_records<const D: usize, M: Pack>(
 }
 
 /// Appends the records in `words`; returns how many there were.
-fn unpack_records<const D: usize, M: Pack>(
+pub(super) fn unpack_records<const D: usize, M: Pack>(
     words: &[u64],
     n_fields: usize,
     pos: &mut Vec<[Real; D]>,

@@ -28,6 +28,9 @@
 //!    either particle's metric puts the other within the list's reach `ρ = r* (1 + skin)`, so
 //!    the width is `ρ` times the longest semi-axis of any particle ([`pair_ghost_width`]).
 //!    [`relax`] is the organizer's relaxation stage on the ranks.
+//! 7. [`organize`]: the whole of self-organization on the ranks (the monitor on a ghost layer of
+//!    the old set, removal and insertion decided consistently at the faces, the relaxation,
+//!    migration after it, termination on global sums); see its module docs for the ghost rules.
 //!
 //! Transport is the [`Comm`] trait: [`Solo`] (one process), [`threads`] (ranks as threads of one
 //! process: what the library's own tests run on), and with the `mpi` feature `MpiComm`
@@ -41,6 +44,7 @@ mod energy;
 mod local;
 #[cfg(feature = "mpi")]
 mod mpi;
+mod organize;
 
 pub use comm::{Comm, Solo, Threads, threads};
 pub use decomposition::Decomposition;
@@ -48,6 +52,7 @@ pub use energy::{DistPairEnergy, pair_ghost_width, relax};
 pub use local::{LocalSet, Owned, apply, gather, leading_term, migrate, rebalance, stencils};
 #[cfg(feature = "mpi")]
 pub use mpi::MpiComm;
+pub use organize::{DistOrganized, organize};
 
 use crate::space::Real;
 

@@ -8,7 +8,8 @@
 //!   gets one new particle in the largest hole near it: of 32 seeded points `x_p + 1.6 D_p y`
 //!   (`y` uniform in the unit ball outside radius 0.3; reflected into the box at walls, wrapped on
 //!   periodic axes; if none of them has the clearance below, 32 more out to `0.975 r*`, and then
-//!   up to 24 steps climbing from the best of them away from the particle nearest to it) the one
+//!   up to 24 steps climbing from the best of them away from the particle nearest to it, within
+//!   `max(0.975 r*, 1.6)` of the mother in her metric) the one
 //!   farthest, in scaled distance, from every existing particle. It is
 //!   accepted only if removal would not delete it at once: at least 1/2 from every existing
 //!   particle and every earlier accepted candidate, in both metrics. (METHOD's rule, a random
@@ -25,8 +26,15 @@
 //!   where 18 fit, and 25 from one length on where 22 fit; on the 3D column the particles short
 //!   of neighbours sat in that band, and insertion fed it in every outer iteration.)
 //!
-//! Random choices come from a generator seeded by `(seed, iteration, particle, try)`, so they do
-//! not depend on the thread count.
+//! Random choices come from a generator seeded by `(seed, iteration, particle, try)`, the particle
+//! named by a hash of its position (not its index), so they depend neither on the thread count
+//! nor on the particles' numbering: a shuffled input, and the ranks of a distributed run, draw the
+//! same numbers for the same particles (their sums may still round differently). Candidates are
+//! kept in the order of their mothers' hashes. Every search here takes
+//! exactly the particles within its reach (a search structure may hand over more, and which
+//! depends on its cells): the clearance of a candidate those within `max(λ_p, λ_max/2)`, where
+//! every particle that can see it closer than 1/2 lies, so the result does not depend on the
+//! structure either.
 
 use nalgebra::Const;
 use rand::Rng;
@@ -42,8 +50,27 @@ use crate::space::{Real, SpaceDim, Vector};
 /// Insertion attempts per short particle.
 const TRIES: u64 = 32;
 
-/// Most steps of the clearance climb from the best attempt when no attempt clears 1/2.
+/// Most steps of the clearance climb from the best attempt when no attempt clears 1/2 (it stays
+/// within the sampled neighbourhood, `0.975 r*` of the mother in its metric).
 const CLIMB: usize = 24;
+
+/// A particle's key for its random draws: a hash of its coordinates' bits. Draws keyed by
+/// position rather than by index do not depend on the particles' numbering (a shuffled input, or
+/// the ranks of a distributed run, whose numbering depends on the decomposition).
+pub(crate) fn position_key<const D: usize>(x: &[Real; D]) -> u64 {
+    let mut h = 0x243F_6A88_85A3_08D3u64;
+    for v in x {
+        h = (h ^ v.to_bits()).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        h ^= h >> 29;
+    }
+    h
+}
+
+/// How far from its mother, in the mother's metric, an insertion candidate can be: the sampled
+/// neighbourhood's rim, `max(0.975 r*, 1.6)` (the climb stays inside it too).
+pub(crate) fn candidate_reach(r_star: Real) -> Real {
+    (0.975 * r_star).max(1.6)
+}
 
 /// A generator for one `(seed, iteration, particle, try)`.
 pub(crate) fn rng_for(seed: u64, a: u64, b: u64, c: u64) -> sample::SeededRng {
@@ -56,7 +83,9 @@ pub(crate) fn rng_for(seed: u64, a: u64, b: u64, c: u64) -> sample::SeededRng {
 }
 
 /// Which particles removal keeps (METHOD Eq. 26). `nn_list` is the gather list with cut-off
-/// `r*`; `close` the symmetrized list with cut-off 1/2.
+/// `r*`; `close` the symmetrized list with cut-off 1/2. The tie-breaking priority of a particle
+/// is drawn for its position (a hash of its coordinates' bits), so the mask does not depend on
+/// the particles' order, and ranks that hold the same particle draw the same.
 pub fn removal_mask<const D: usize, M: Kernel<D>>(
     positions: &[[Real; D]],
     metrics: &[M],
@@ -84,7 +113,7 @@ where
                 .iter()
                 .map(|&q| metrics[p].to_reference(&disp(p, q as usize)).norm())
                 .fold(Real::INFINITY, Real::min);
-            (d, rng_for(seed, iteration, p as u64, u64::MAX).random::<u64>())
+            (d, rng_for(seed, iteration, position_key(&positions[p]), u64::MAX).random::<u64>())
         })
         .collect();
     (0..positions.len())
@@ -201,6 +230,40 @@ pub fn insertion_candidates<const D: usize, M: Kernel<D>>(
 where
     Const<D>: SpaceDim<D>,
 {
+    let lam_max = metrics.iter().map(|m| m.extent()).fold(0.0, Real::max);
+    let cands = hole_candidates(positions, metrics, counts, need, r_star, domain, seed, iteration, lam_max)?;
+    // Decided in the order of their mothers' keys (not their indices: see [`position_key`]),
+    // returned in the mothers' order.
+    let mut order: Vec<usize> = (0..cands.len()).collect();
+    order.sort_by_cached_key(|&i| (position_key(&positions[cands[i].1]), i));
+    let pts: Vec<[Real; D]> = order.iter().map(|&i| cands[i].0).collect();
+    let mets: Vec<M> = order.iter().map(|&i| metrics[cands[i].1]).collect();
+    let mut accepted = vec![false; cands.len()];
+    for (&i, a) in order.iter().zip(accept_in_order(&pts, &mets, domain, lam_max)?) {
+        accepted[i] = a;
+    }
+    Ok(cands.iter().zip(accepted).filter(|(_, a)| *a).map(|(c, _)| (c.0, metrics[c.1])).unzip())
+}
+
+/// The first half of insertion: for every particle `p` short of neighbours (`counts[p] <
+/// need[p]`), the best hole near it, if one clears the removal bound against every particle
+/// given; `(position, p)` in particle order. Random draws are keyed by the mother's position
+/// ([`position_key`]).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn hole_candidates<const D: usize, M: Kernel<D>>(
+    positions: &[[Real; D]],
+    metrics: &[M],
+    counts: &[usize],
+    need: &[usize],
+    r_star: Real,
+    domain: &PeriodicBox<D>,
+    seed: u64,
+    iteration: u64,
+    lam_max: Real,
+) -> Result<Vec<([Real; D], usize)>>
+where
+    Const<D>: SpaceDim<D>,
+{
     let search = AutoSearch::for_queries(positions, metrics, 0.5)?;
     // The clearance of a candidate: its smallest scaled distance to an existing particle, in the
     // candidate's (the mother's) metric or the other particle's, whichever is smaller (Eq. 26).
@@ -211,6 +274,11 @@ where
         let mut visit = |q: u32, xq: &[Real; D]| {
             let dx: [Real; D] = std::array::from_fn(|k| x[k] - xq[k]);
             let dx = Vector::<D>::from(domain.min_image(dx));
+            // Exactly the particles within `r2` (a search may hand over more, and which depends
+            // on its structure: the clearance must not).
+            if dx.norm_squared() > r2 {
+                return;
+            }
             let s = m.to_reference(&dx).norm().min(metrics[q as usize].to_reference(&dx).norm());
             if s < c {
                 c = s;
@@ -234,21 +302,23 @@ where
             }
             let m = &metrics[p];
             let t = m.smoothing_tensor();
-            // Neighbours up to twice as large as the mother can see the candidate as close.
-            let half: [Real; D] = [m.extent() * (1.0 + 1e-9); D];
-            let r2 = m.extent().powi(2) * (1.0 + 1e-9);
+            // Every particle that can see the candidate as close (within 1/2 in its metric or the
+            // mother's) is within `max(λ_p, λ_max / 2)`: exactly those count.
+            let reach = seen_within(m, lam_max);
+            let half: [Real; D] = [reach; D];
+            let r2 = reach * reach;
             let mut best: Option<([Real; D], Real)> = None;
             // First in the ellipse of scaled radius 1.6 (outside 0.3·1.6); where no hole is found
             // there, in the rest of the neighbourhood out to 0.975 r* (a settled set can have
             // its only hole near the rim: measured on the ridge, isotropic Dmax 0.14, one
             // interior particle with 14 of 15 neighbours and none in reach of 1.6).
-            let rim = (0.975 * r_star / 1.6).max(1.0);
+            let rim = candidate_reach(r_star) / 1.6;
             for (stage, inner, outer) in [(0u64, 0.3, 1.0), (1, 1.0, rim)] {
                 if stage == 1 && (best.is_some_and(|b| b.1 >= 0.5) || rim <= 1.0) {
                     break;
                 }
                 for attempt in 0..TRIES {
-                    let mut rng = rng_for(seed, iteration, p as u64, attempt + stage * TRIES);
+                    let mut rng = rng_for(seed, iteration, position_key(&positions[p]), attempt + stage * TRIES);
                     let y = loop {
                         let v = Vector::<D>::from_fn(|_, _| rng.random_range(-outer..outer));
                         let n = v.norm();
@@ -278,6 +348,13 @@ where
                         break;
                     }
                     let y = reflect((Vector::<D>::from(x) + t * z * (step / zn)).into(), domain);
+                    // Within the sampled neighbourhood (a hole beyond it gives the mother no
+                    // neighbour, and a candidate's reach bounds a distributed run's ghosts).
+                    let dy = Vector::<D>::from(domain.min_image(std::array::from_fn(|k| y[k] - positions[p][k])));
+                    if m.to_reference(&dy).norm() > candidate_reach(r_star) {
+                        step *= 0.5;
+                        continue;
+                    }
                     let (cy, _) = clearance(&y, m, &half, r2);
                     if cy > c {
                         (x, c) = (y, cy);
@@ -293,34 +370,65 @@ where
             best.filter(|b| b.1 >= 0.5).map(|b| (b.0, p))
         })
         .collect();
-    let cands: Vec<([Real; D], usize)> = cands.into_iter().flatten().collect();
-    // Sequentially, in particle order, drop candidates too close to an earlier accepted one.
-    let pts: Vec<[Real; D]> = cands.iter().map(|c| c.0).collect();
-    let cell = metrics.iter().map(|m| m.extent()).fold(0.0, Real::max).max(Real::MIN_POSITIVE);
-    let grid = CellList::with_cell_size(&pts, cell)?;
-    let mut accepted = vec![false; cands.len()];
-    for (i, (x, p)) in cands.iter().enumerate() {
-        let m = &metrics[*p];
-        let half: [Real; D] = [m.extent() * (1.0 + 1e-9); D];
-        let mut close = false;
-        grid.for_each_candidate(x, &half, Real::INFINITY, |j, _| {
-            let j = j as usize;
-            if j < i && accepted[j] {
-                let dx = Vector::<D>::from(domain.min_image(std::array::from_fn(|k| x[k] - pts[j][k])));
-                if m.to_reference(&dx).norm() < 0.5 || metrics[cands[j].1].to_reference(&dx).norm() < 0.5 {
-                    close = true;
-                }
+    Ok(cands.into_iter().flatten().collect())
+}
+
+/// The second half of insertion: which candidates (positions `pts`, metrics `mets`, in their
+/// order) are kept: in order, each one not closer than the removal bound (1/2 in either metric)
+/// to an earlier kept one. `lam_max` bounds every metric's longest semi-axis.
+pub(crate) fn accept_in_order<const D: usize, M: Kernel<D>>(
+    pts: &[[Real; D]],
+    mets: &[M],
+    domain: &PeriodicBox<D>,
+    lam_max: Real,
+) -> Result<Vec<bool>>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let cell = mets.iter().map(|m| m.extent()).fold(0.0, Real::max).max(Real::MIN_POSITIVE);
+    let grid = CellList::with_cell_size(pts, cell)?;
+    let mut accepted = vec![false; pts.len()];
+    for i in 0..pts.len() {
+        accepted[i] = !earlier_close(&grid, pts, mets, domain, lam_max, i, |j| accepted[j]);
+    }
+    Ok(accepted)
+}
+
+/// The distance within which a particle of metric `m` and one of any metric with longest
+/// semi-axis at most `lam_max` can be closer than 1/2 in either metric: `max(λ_m, λ_max / 2)`.
+fn seen_within<const D: usize, M: Kernel<D>>(m: &M, lam_max: Real) -> Real
+where
+    Const<D>: SpaceDim<D>,
+{
+    m.extent().max(0.5 * lam_max) * (1.0 + 1e-9)
+}
+
+/// Whether candidate `i` is within the removal bound (1/2 in its metric or the other's) of an
+/// earlier candidate `j < i` for which `counts(j)` holds; `grid` is a cell list of `pts`, and
+/// `lam_max` bounds the candidates' longest semi-axes.
+pub(crate) fn earlier_close<const D: usize, M: Kernel<D>>(
+    grid: &CellList<D>,
+    pts: &[[Real; D]],
+    mets: &[M],
+    domain: &PeriodicBox<D>,
+    lam_max: Real,
+    i: usize,
+    mut counts: impl FnMut(usize) -> bool,
+) -> bool
+where
+    Const<D>: SpaceDim<D>,
+{
+    let (x, m) = (&pts[i], &mets[i]);
+    let reach = seen_within(m, lam_max);
+    let mut close = false;
+    grid.for_each_candidate(x, &[reach; D], reach * reach, |j, _| {
+        let j = j as usize;
+        if !close && j < i && counts(j) {
+            let dx = Vector::<D>::from(domain.min_image(std::array::from_fn(|k| x[k] - pts[j][k])));
+            if m.to_reference(&dx).norm() < 0.5 || mets[j].to_reference(&dx).norm() < 0.5 {
+                close = true;
             }
-        });
-        accepted[i] = !close;
-    }
-    let mut new_pos = Vec::new();
-    let mut new_met = Vec::new();
-    for (i, (x, p)) in cands.iter().enumerate() {
-        if accepted[i] {
-            new_pos.push(*x);
-            new_met.push(metrics[*p]);
         }
-    }
-    Ok((new_pos, new_met))
+    });
+    close
 }

@@ -330,11 +330,32 @@ where
 
     /// The DC-PSE of order `order` on this organizer's window: supports by count, cut-off
     /// [`DEFAULT_CUTOFF`] (with the Gaussian, [`DcPse::new`]).
-    fn dcpse(&self, order: usize) -> Result<DcPse<W>> {
+    pub(crate) fn dcpse(&self, order: usize) -> Result<DcPse<W>> {
         DcPse::with_profile(order, Profile::new(self.window, DEFAULT_CUTOFF)?).map(|d| d.with_support(Support::count()))
     }
 
     fn validate<M0: Kernel<D>>(&self, start: &ParticleSet<D, M0>, field: &str) -> Result<()> {
+        self.validate_options()?;
+        if start.is_empty() {
+            return Err(Error::param("particles", "the start set is empty"));
+        }
+        start.field(field)?;
+        self.check_in_box(start.positions(), |i| i as u64)
+    }
+
+    /// Every position inside the box; a particle outside is named by `name(i)`.
+    pub(crate) fn check_in_box(&self, positions: &[[Real; D]], name: impl Fn(usize) -> u64) -> Result<()> {
+        let (lo, hi) = (self.options.domain.lo(), self.options.domain.hi());
+        for (i, p) in positions.iter().enumerate() {
+            if (0..D).any(|k| p[k] < lo[k] || p[k] > hi[k]) {
+                return Err(Error::param("particles", format!("particle {} at {p:?} is outside the box", name(i))));
+            }
+        }
+        Ok(())
+    }
+
+    /// The options and the monitor's bounds, checked before anything is computed.
+    pub(crate) fn validate_options(&self) -> Result<()> {
         let o = &self.options;
         let (dmin, dmax) = self.monitor.bounds();
         if !(dmin > 0.0 && dmin <= dmax) {
@@ -365,9 +386,6 @@ where
                 format!("need 1 < s_c ≤ r* = {}, got {}", o.r_star, o.potential_cutoff),
             ));
         }
-        if start.is_empty() {
-            return Err(Error::param("particles", "the start set is empty"));
-        }
         // A pair list reaches r*(1 + skin) Dmax: within half of every period.
         let (lo, hi, per) = (o.domain.lo(), o.domain.hi(), o.domain.periodic());
         for k in 0..D {
@@ -380,13 +398,6 @@ where
                         hi[k] - lo[k]
                     ),
                 ));
-            }
-        }
-        start.field(field)?;
-        let (lo, hi) = (o.domain.lo(), o.domain.hi());
-        for (i, p) in start.positions().iter().enumerate() {
-            if (0..D).any(|k| p[k] < lo[k] || p[k] > hi[k]) {
-                return Err(Error::param("particles", format!("particle {i} at {p:?} is outside the box")));
             }
         }
         Ok(())
@@ -438,13 +449,8 @@ where
 
         // 4. Outer iterations: adapt, re-target, relax.
         let potential = self.potential.truncated(o.potential_cutoff)?;
-        let mut history: Vec<OuterInfo> = Vec::new();
-        let mut steps = 0;
-        let mut last_energy: Option<Real> = None;
-        let mut energy_settled = false;
+        let mut outer = stages::OuterLoop::new(&o);
         let mut termination = OrganizeTermination::MaxIterations;
-        let mut last_n = 0;
-        let mut steps_now = o.steps_per_outer;
         for it in 1..=o.max_outer {
             let t = Instant::now();
             let a = stages::adapt(&mut pos, &mut met, &o, it)?;
@@ -458,23 +464,9 @@ where
                     why: why.clone(),
                 });
             }
-            // Converged: the energy settled in the previous iteration and the state it left needs
-            // no removal and no insertion (so the result is checked after its last move).
-            // The check is an iteration of its own in the history (no insertion, no removal, no
-            // move: the energy and gradient of the state it checked).
-            if energy_settled && a.inserted == 0 && a.removed == 0 {
+            if let Some(info) = outer.converged(it, pos.len(), &a) {
                 termination = OrganizeTermination::Converged;
-                if let Some(last) = history.last().copied() {
-                    let info = OuterInfo {
-                        iteration: it,
-                        n: pos.len(),
-                        inserted: 0,
-                        removed: 0,
-                        min_neighbors: a.min_neighbors,
-                        short: a.short,
-                        ..last
-                    };
-                    history.push(info);
+                if let Some(info) = info {
                     let _ = observer.observe(&Event::Outer(info));
                 }
                 break;
@@ -487,49 +479,23 @@ where
             // (Progress::inner_every), and a stop asked for there stops the whole run after this
             // iteration is recorded.
             let t = Instant::now();
-            if pos.len() != last_n {
+            if outer.count_changed(pos.len()) {
                 self.minimizer.reset();
-                last_n = pos.len();
             }
-            let r = stages::relax(&mut self.minimizer, potential, &mut pos, &met, &o, steps_now, observer)?;
+            let r = stages::relax(&mut self.minimizer, potential, &mut pos, &met, &o, outer.steps_now, observer)?;
             timings.lists += r.list_seconds;
             timings.minimize += t.elapsed().as_secs_f64() - r.list_seconds;
-            steps += r.steps;
-            let info = OuterInfo {
-                iteration: it,
-                n: pos.len(),
-                inserted: a.inserted,
-                removed: a.removed,
-                energy: r.energy,
-                gradient_norm: r.gradient_norm,
-                min_neighbors: a.min_neighbors,
-                short: a.short,
-            };
-            history.push(info);
+            let info = outer.record(it, pos.len(), &a, &r);
             if r.stopped || observer.observe(&Event::Outer(info)).is_break() {
                 termination = OrganizeTermination::Stopped;
                 break;
             }
-            // The energy test reads the energy per pair in the reference space: the weighted
-            // energy is dominated by the coarsest particles, a few of which moving between
-            // iterations changed it by ±3 % on 3 300 clustered random points (isotropic, Dmax
-            // 0.08), where the per-pair energy moved by 0.1–1 %; on the ridge sweep the runs
-            // from the fill took 61.5 s with the weighted test and 43.2 s with this one.
-            let e_test = r.reference_energy;
-            let de = last_energy.map_or(Real::INFINITY, |e: Real| (e_test - e).abs() / e.abs().max(Real::MIN_POSITIVE));
-            last_energy = Some(e_test);
-            let per_step = r.steps.max(1) as Real / o.steps_per_outer as Real;
-            energy_settled = steps >= o.min_steps && de < o.energy_tolerance * per_step.max(1.0);
-            steps_now = if a.inserted + a.removed == 0 {
-                (2 * steps_now).min(o.max_steps_per_outer.max(o.steps_per_outer))
-            } else {
-                o.steps_per_outer
-            };
-            if steps >= o.min_steps && stages::cycling(&history) {
+            if outer.advance(&a, &r, &o) {
                 termination = OrganizeTermination::Cycling;
                 break;
             }
         }
+        let (history, steps) = (outer.history, outer.steps);
 
         // 5. Final passes without moving anything (a churning run ends with a minimization that
         // may have just changed both the close pairs and the short particles).

@@ -79,30 +79,46 @@ pub fn derivatives<const D: usize, M: Kernel<D>, W: Window>(
 where
     Const<D>: SpaceDim<D>,
 {
+    let st = dcpse.stencils(set, &derivative_ops::<D>(hessian), periodic)?;
+    Ok(FieldDerivatives::from_rows(&st.apply_all(u)?, set.len(), hessian))
+}
+
+/// The operators of stage 1: the gradient, then (with `hessian`) the Hessian's upper triangle.
+pub(crate) fn derivative_ops<const D: usize>(hessian: bool) -> Vec<Derivative<D>>
+where
+    Const<D>: SpaceDim<D>,
+{
     let mut ops = Derivative::<D>::gradient();
     if hessian {
         ops.extend(Derivative::<D>::hessian());
     }
-    let st = dcpse.stencils(set, &ops, periodic)?;
-    let d = st.apply_all(u)?;
-    let gradient: Vec<[Real; D]> = (0..set.len()).map(|p| std::array::from_fn(|k| d[k][p])).collect();
-    let hessian = hessian.then(|| {
-        (0..set.len())
-            .map(|p| {
-                let mut h = Matrix::<D>::zeros();
-                let mut idx = D;
-                for i in 0..D {
-                    for j in i..D {
-                        h[(i, j)] = d[idx][p];
-                        h[(j, i)] = d[idx][p];
-                        idx += 1;
+    ops
+}
+
+impl<const D: usize> FieldDerivatives<D> {
+    /// From the applied stencils of the gradient, then (with `hessian`) the upper triangle of
+    /// the Hessian row by row (`Derivative::gradient()` then `Derivative::hessian()`), `n` values
+    /// each.
+    pub(crate) fn from_rows(d: &[Vec<Real>], n: usize, hessian: bool) -> Self {
+        let gradient: Vec<[Real; D]> = (0..n).map(|p| std::array::from_fn(|k| d[k][p])).collect();
+        let hessian = hessian.then(|| {
+            (0..n)
+                .map(|p| {
+                    let mut h = Matrix::<D>::zeros();
+                    let mut idx = D;
+                    for i in 0..D {
+                        for j in i..D {
+                            h[(i, j)] = d[idx][p];
+                            h[(j, i)] = d[idx][p];
+                            idx += 1;
+                        }
                     }
-                }
-                h
-            })
-            .collect()
-    });
-    Ok(FieldDerivatives { gradient, hessian })
+                    h
+                })
+                .collect()
+        });
+        FieldDerivatives { gradient, hessian }
+    }
 }
 
 /// Stage 2: the monitor's target resolution tensor for every particle of `set` (field `u`, its
@@ -375,6 +391,101 @@ pub fn cycling(history: &[OuterInfo]) -> bool {
     let net = (w[w.len() - 1].n as Real - n0).abs();
     let undone = 2.0 * net < churn(w) as Real;
     steady && !settling && undone && w.iter().all(|h| h.inserted + h.removed > 0)
+}
+
+/// The bookkeeping of the outer iterations (stage 4), shared by
+/// [`SelfOrganizer::run`](super::SelfOrganizer::run) and the distributed run: the history, the
+/// descent steps, the energy test and the steps of the next relaxation.
+#[derive(Clone, Debug)]
+pub(crate) struct OuterLoop {
+    pub history: Vec<OuterInfo>,
+    pub steps: usize,
+    last_energy: Option<Real>,
+    energy_settled: bool,
+    pub steps_now: usize,
+    last_n: usize,
+}
+
+impl OuterLoop {
+    pub fn new<const D: usize>(o: &OrganizeOptions<D>) -> Self {
+        OuterLoop {
+            history: Vec::new(),
+            steps: 0,
+            last_energy: None,
+            energy_settled: false,
+            steps_now: o.steps_per_outer,
+            last_n: 0,
+        }
+    }
+
+    /// Converged: the energy settled in the previous iteration and the adaptation `a` of
+    /// iteration `it` (leaving `n` particles) removed and inserted nothing (so the result is
+    /// checked after its last move). The check is an iteration of its own in the history (no
+    /// insertion, no removal, no move: the energy and gradient of the state it checked), returned
+    /// for the observer.
+    pub fn converged(&mut self, it: usize, n: usize, a: &Adaptation) -> Option<Option<OuterInfo>> {
+        if !(self.energy_settled && a.inserted == 0 && a.removed == 0) {
+            return None;
+        }
+        let info = self.history.last().copied().map(|last| OuterInfo {
+            iteration: it,
+            n,
+            inserted: 0,
+            removed: 0,
+            min_neighbors: a.min_neighbors,
+            short: a.short,
+            ..last
+        });
+        self.history.extend(info);
+        Some(info)
+    }
+
+    /// Whether the minimizer starts afresh: the particle count changed since its last run.
+    pub fn count_changed(&mut self, n: usize) -> bool {
+        let changed = n != self.last_n;
+        self.last_n = n;
+        changed
+    }
+
+    /// Records iteration `it` (adaptation `a`, relaxation `r`, `n` particles) and returns its
+    /// entry of the history.
+    pub fn record(&mut self, it: usize, n: usize, a: &Adaptation, r: &Relaxation) -> OuterInfo {
+        self.steps += r.steps;
+        let info = OuterInfo {
+            iteration: it,
+            n,
+            inserted: a.inserted,
+            removed: a.removed,
+            energy: r.energy,
+            gradient_norm: r.gradient_norm,
+            min_neighbors: a.min_neighbors,
+            short: a.short,
+        };
+        self.history.push(info);
+        info
+    }
+
+    /// After a recorded iteration the observer did not stop: the energy test, the next
+    /// relaxation's steps; returns whether the run cycles ([`cycling`]).
+    pub fn advance<const D: usize>(&mut self, a: &Adaptation, r: &Relaxation, o: &OrganizeOptions<D>) -> bool {
+        // The energy test reads the energy per pair in the reference space: the weighted
+        // energy is dominated by the coarsest particles, a few of which moving between
+        // iterations changed it by ±3 % on 3 300 clustered random points (isotropic, Dmax
+        // 0.08), where the per-pair energy moved by 0.1–1 %; on the ridge sweep the runs
+        // from the fill took 61.5 s with the weighted test and 43.2 s with this one.
+        let e_test = r.reference_energy;
+        let de =
+            self.last_energy.map_or(Real::INFINITY, |e: Real| (e_test - e).abs() / e.abs().max(Real::MIN_POSITIVE));
+        self.last_energy = Some(e_test);
+        let per_step = r.steps.max(1) as Real / o.steps_per_outer as Real;
+        self.energy_settled = self.steps >= o.min_steps && de < o.energy_tolerance * per_step.max(1.0);
+        self.steps_now = if a.inserted + a.removed == 0 {
+            (2 * self.steps_now).min(o.max_steps_per_outer.max(o.steps_per_outer))
+        } else {
+            o.steps_per_outer
+        };
+        self.steps >= o.min_steps && cycling(&self.history)
+    }
 }
 
 /// Stage 5: up to 8 passes without moving anything: remove close pairs, then (with `insert`)

@@ -269,3 +269,76 @@ fn distributed_relaxation_takes_the_steps_of_one_process() {
         }
     }
 }
+
+/// Self-organization on 2 and 3 ranks (threads) ends as one process does: over three seeds,
+/// the mean particle count within 1 % and the mean gradient error within 10 %, no two particles
+/// closer than the removal bound (across the faces too), every particle numbered once (the
+/// gather checks it) and in the box.
+#[test]
+fn self_organization_on_2_and_3_ranks_matches_one_process() {
+    for size in [2, 3] {
+        let results = dist::threads(size, shared::organize_cases);
+        for (name, r) in results.into_iter().next().expect("rank 0") {
+            let r = r.unwrap_or_else(|e| panic!("{size} ranks, {name}: {e}"));
+            eprintln!(
+                "{size} ranks, {name}: {r:?} (one process's counts spread {:.1} % over the seeds)",
+                100.0 * r.spread
+            );
+            assert!(r.ok(), "{size} ranks, {name}: {r:?}");
+        }
+    }
+}
+
+/// On one rank the distributed organizer is one process's, particle for particle: the monitor
+/// on the ghost layer, the coarsened start, removal and insertion keyed by position, the
+/// relaxation on the distributed energy, the carried field.
+#[test]
+fn self_organization_on_one_rank_is_one_process_bitwise() {
+    use aniso_particles::monitor::{GradientAligned, Resolution};
+    use aniso_particles::optim::{Backtracking, Lbfgs};
+    use aniso_particles::organize::{OrganizeOptions, SelfOrganizer};
+    let points = random_points::<2>(1500, 61);
+    let h = (1.0 / 1500f64).sqrt();
+    let monitor = GradientAligned::new(Resolution::new(0.02, 0.1, 2.0).unwrap(), 4.0).unwrap();
+    let opts = OrganizeOptions::new(PeriodicBox::new([0.0; 2], [1.0; 2], [false; 2]).unwrap());
+    let org = || SelfOrganizer::new(monitor, Lbfgs::new(Backtracking::default()), opts);
+    let mut set = ParticleSet::with_uniform_metric(points.clone(), Iso::new(h).unwrap()).unwrap();
+    set.add_field("u", points.iter().map(|x| shared::front(x).0).collect()).unwrap();
+    let serial = org().run(&set, "u", &mut ()).unwrap();
+    let (dist_set, carried) = shared::organize_on_ranks(&dist::Solo, &points, &mut org()).unwrap().unwrap();
+    assert_eq!(dist_set.len(), serial.set.len());
+    assert_eq!(dist_set.positions(), serial.set.positions());
+    assert_eq!(carried.as_slice(), serial.set.field("u").unwrap());
+}
+
+/// Bad input to the distributed organizer fails on every rank with a typed error, naming the
+/// cause: a field that is not there, field values of the wrong length.
+#[test]
+fn distributed_organizer_refuses_bad_input_on_every_rank() {
+    use aniso_particles::monitor::{Isotropic, Resolution};
+    use aniso_particles::optim::{Backtracking, Lbfgs};
+    use aniso_particles::organize::{OrganizeOptions, SelfOrganizer};
+    let points = random_points::<2>(400, 71);
+    let results = dist::threads(2, |c| {
+        let share: Vec<usize> = (c.rank()..points.len()).step_by(2).collect();
+        let pos: Vec<[f64; 2]> = share.iter().map(|&i| points[i]).collect();
+        let met = vec![Iso::new(0.05).unwrap(); pos.len()];
+        let ids: Vec<u64> = share.iter().map(|&i| i as u64).collect();
+        let dec = Decomposition::balanced(c, &pos, None).unwrap();
+        let owned = dist::migrate(c, &dec, &pos, &met, &ids, &[]).unwrap();
+        let u = vec![0.0; owned.local.owned()];
+        let monitor = Isotropic { resolution: Resolution::new(0.02, 0.1, 2.0).unwrap() };
+        let opts = OrganizeOptions::new(PeriodicBox::new([0.0; 2], [1.0; 2], [false; 2]).unwrap());
+        let mut org = SelfOrganizer::new(monitor, Lbfgs::new(Backtracking::default()), opts);
+        let missing = dist::organize(c, &mut org, &dec, &owned.local, &[("u", &u)], "v", &mut ()).err();
+        // Rank 1 passes one value too many.
+        let long: Vec<f64> = vec![0.0; owned.local.owned() + c.rank()];
+        let wrong = dist::organize(c, &mut org, &dec, &owned.local, &[("u", &long)], "u", &mut ()).err();
+        (missing, wrong)
+    });
+    for (rank, (missing, wrong)) in results.into_iter().enumerate() {
+        assert!(matches!(missing, Some(Error::UnknownField(ref f)) if f == "v"), "rank {rank}: {missing:?}");
+        let wrong = wrong.map(|e| e.to_string()).unwrap_or_default();
+        assert!(wrong.contains("field u") || wrong.contains("rank 1"), "rank {rank}: {wrong}");
+    }
+}

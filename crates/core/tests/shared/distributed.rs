@@ -314,3 +314,192 @@ where
     let de = (rd.reference_energy - rs.reference_energy).abs() / rs.reference_energy.abs();
     Ok((dx, de, rd.steps, rs.steps))
 }
+
+/// Self-organizations on the ranks ([`dist::organize`]) against one process
+/// ([`SelfOrganizer::run`]) from the same points for three seeds, measured on rank 0 on the
+/// gathered sets (0 elsewhere). One run is chaotic in its details (a rounding in a sum taken in
+/// another order flips a close decision, and the runs part), so the counts and errors are
+/// compared as means over the seeds; the spread of one process over the seeds is the scale.
+#[derive(Debug)]
+pub struct OrganizeChecked {
+    /// Mean particles at the end: one process, the ranks.
+    pub n: (f64, f64),
+    /// Relative spread (max − min over mean) of one process's counts over the seeds.
+    pub spread: f64,
+    /// Mean RMS error of the order-2 DC-PSE gradient of the exact field on the new sets, over
+    /// the largest gradient: one process, the ranks.
+    pub gradient_error: (f64, f64),
+    /// Mean RMS error of the carried field (interpolated from the old set): one process, the
+    /// ranks.
+    pub field_error: (f64, f64),
+    /// Pairs closer than the removal bound (1/2 in either particle's metric) in the ranks' sets.
+    pub close_pairs: usize,
+    /// Every particle of the ranks' sets in the box.
+    pub inside: bool,
+}
+
+impl OrganizeChecked {
+    /// The bounds: the count within 1 %, the gradient error and the carried field's within
+    /// 10 %, no close pair.
+    pub fn ok(&self) -> bool {
+        let within = |a: f64, b: f64, f: f64| (a - b).abs() <= f * a;
+        within(self.n.0, self.n.1, 0.01)
+            && within(self.gradient_error.0, self.gradient_error.1, 0.10)
+            && within(self.field_error.0, self.field_error.1, 0.10)
+            && self.close_pairs == 0
+            && self.inside
+    }
+}
+
+/// The organizer on the ranks and on one process: 2 400 uniform random points in the unit square
+/// (walls) carrying a curved front `tanh((|x − c| − 0.3)/0.08)`, isotropic (Dmax 0.08) and
+/// gradient-aligned (anisotropy up to 4).
+pub fn organize_cases<C: Comm>(c: &C) -> Vec<(&'static str, Result<OrganizeChecked, String>)> {
+    use aniso_particles::monitor::{GradientAligned, Isotropic, Resolution};
+    let iso2 = Isotropic { resolution: Resolution::new(0.02, 0.08, 2.0).expect("bounds") };
+    let aligned = GradientAligned::new(Resolution::new(0.02, 0.08, 2.0).expect("bounds"), 4.0).expect("monitor");
+    vec![
+        ("2D organize, isotropic", organize_case::<_, 2, _>(c, &random_points::<2>(2400, 51), iso2)),
+        ("2D organize, gradient-aligned", organize_case::<_, 2, _>(c, &random_points::<2>(2400, 52), aligned)),
+    ]
+}
+
+/// The front `tanh((|x − c| − 0.3)/0.08)` and its gradient.
+pub fn front<const D: usize>(x: &[f64; D]) -> (f64, [f64; D]) {
+    let c = [0.45; D];
+    let r = (0..D).map(|k| (x[k] - c[k]).powi(2)).sum::<f64>().sqrt().max(1e-12);
+    let d = 0.08;
+    let t = ((r - 0.3) / d).tanh();
+    let g = (1.0 - t * t) / d;
+    (t, std::array::from_fn(|k| g * (x[k] - c[k]) / r))
+}
+
+/// The errors of a new set: RMS gradient error over the largest gradient, RMS carried-field
+/// error.
+fn organize_errors<const D: usize, M: Kernel<D>>(set: &ParticleSet<D, M>, carried: &[f64]) -> Result<(f64, f64), Error>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let u: Vec<f64> = set.positions().iter().map(|x| front(x).0).collect();
+    let st = DcPse::new(2)?.stencils(set, &Derivative::<D>::gradient(), None)?;
+    let d = st.apply_all(&u)?;
+    let (mut sq, mut top) = (0.0, 0.0_f64);
+    for (p, x) in set.positions().iter().enumerate() {
+        let g = front(x).1;
+        top = top.max(g.iter().map(|v| v * v).sum::<f64>().sqrt());
+        sq += (0..D).map(|k| (d[k][p] - g[k]).powi(2)).sum::<f64>();
+    }
+    let field = carried.iter().zip(&u).map(|(a, b)| (a - b).powi(2)).sum::<f64>() / set.len() as f64;
+    Ok(((sq / set.len() as f64).sqrt() / top, field.sqrt()))
+}
+
+/// One distributed organization from every `size`-th point on each rank (`Iso` kernels of the
+/// mean spacing, field `u` the front), with the organizer `org`; its result gathered on rank 0
+/// (positions, metrics, the carried field), `None` elsewhere.
+#[allow(clippy::type_complexity)]
+pub fn organize_on_ranks<C: Comm, const D: usize, Mon, Min>(
+    c: &C,
+    points: &[[f64; D]],
+    org: &mut aniso_particles::organize::SelfOrganizer<D, Mon, Min>,
+) -> Result<Option<(ParticleSet<D, Mon::Metric>, Vec<f64>)>, Error>
+where
+    Const<D>: SpaceDim<D>,
+    Mon: aniso_particles::monitor::Monitor<D>,
+    Mon::Metric: Pack,
+    Min: aniso_particles::optim::Minimizer,
+{
+    let n = points.len();
+    let h = (1.0 / n as f64).powf(1.0 / D as f64);
+    let share: Vec<usize> = (c.rank()..n).step_by(c.size()).collect();
+    let pos: Vec<[f64; D]> = share.iter().map(|&i| points[i]).collect();
+    let met = vec![Iso::new(h)?; pos.len()];
+    let ids: Vec<u64> = share.iter().map(|&i| i as u64).collect();
+    let uu: Vec<f64> = share.iter().map(|&i| front(&points[i]).0).collect();
+    let dec = Decomposition::balanced(c, &pos, None)?;
+    let owned = dist::migrate(c, &dec, &pos, &met, &ids, &[&uu])?;
+    let fields = [("u", owned.fields[0].as_slice())];
+    let r = dist::organize(c, org, &dec, &owned.local, &fields, "u", &mut ())?;
+    let own = &r.ids;
+    let set = &r.organized.set;
+    let (p, m) = (set.positions(), set.metrics());
+    let mut cols: Vec<Vec<f64>> = (0..D).map(|k| p.iter().map(|x| x[k]).collect()).collect();
+    let mut words = Vec::new();
+    for w in 0..Mon::Metric::WORDS {
+        cols.push(
+            m.iter()
+                .map(|mm| {
+                    words.clear();
+                    mm.pack(&mut words);
+                    words[w]
+                })
+                .collect(),
+        );
+    }
+    cols.push(set.field("u")?.to_vec());
+    let mut g = Vec::new();
+    for col in &cols {
+        g.push(dist::gather(c, own, col, r.total)?);
+    }
+    let Some(g) = g.into_iter().collect::<Option<Vec<Vec<f64>>>>() else {
+        return Ok(None);
+    };
+    let positions: Vec<[f64; D]> = (0..r.total).map(|i| std::array::from_fn(|k| g[k][i])).collect();
+    let metrics: Vec<Mon::Metric> = (0..r.total)
+        .map(|i| Mon::Metric::unpack(&(0..Mon::Metric::WORDS).map(|w| g[D + w][i]).collect::<Vec<_>>()))
+        .collect();
+    Ok(Some((ParticleSet::new(positions, metrics)?, g[D + Mon::Metric::WORDS].clone())))
+}
+
+fn organize_case<C: Comm, const D: usize, Mon: aniso_particles::monitor::Monitor<D> + Clone>(
+    c: &C,
+    points: &[[f64; D]],
+    monitor: Mon,
+) -> Result<OrganizeChecked, String>
+where
+    Const<D>: SpaceDim<D>,
+    Mon::Metric: Pack,
+{
+    use aniso_particles::optim::{Backtracking, Lbfgs};
+    use aniso_particles::organize::{OrganizeOptions, SelfOrganizer};
+    let e = |e: Error| e.to_string();
+    let n = points.len();
+    let h = (1.0 / n as f64).powf(1.0 / D as f64);
+    let domain = PeriodicBox::new([0.0; D], [1.0; D], [false; D]).map_err(e)?;
+    let seeds = [1u64, 2, 3];
+    let mut serial = Vec::new();
+    let mut ranks = Vec::new();
+    let (mut close_pairs, mut inside) = (0, true);
+    for seed in seeds {
+        let mut opts = OrganizeOptions::new(domain);
+        opts.seed = seed;
+        let mut org = SelfOrganizer::new(monitor.clone(), Lbfgs::new(Backtracking::default()), opts);
+        // One process, on rank 0 only.
+        if c.rank() == 0 {
+            let mut set = ParticleSet::with_uniform_metric(points.to_vec(), Iso::new(h).map_err(e)?).map_err(e)?;
+            set.add_field("u", points.iter().map(|x| front(x).0).collect()).map_err(e)?;
+            let r = org.run(&set, "u", &mut ()).map_err(e)?;
+            let (g, f) = organize_errors(&r.set, r.set.field("u").map_err(e)?).map_err(e)?;
+            serial.push((r.set.len() as f64, g, f));
+        }
+        let mut org = SelfOrganizer::new(monitor.clone(), Lbfgs::new(Backtracking::default()), opts);
+        if let Some((set, carried)) = organize_on_ranks(c, points, &mut org).map_err(e)? {
+            let (g, f) = organize_errors(&set, &carried).map_err(e)?;
+            ranks.push((set.len() as f64, g, f));
+            close_pairs += aniso_particles::neighbors::NeighborList::gather(&set, 0.5, None).map_err(e)?.nnz();
+            inside &= set.positions().iter().all(|x| x.iter().all(|v| (0.0..=1.0).contains(v)));
+        }
+    }
+    let mean =
+        |v: &[(f64, f64, f64)], k: usize| v.iter().map(|t| [t.0, t.1, t.2][k]).sum::<f64>() / v.len().max(1) as f64;
+    let counts: Vec<f64> = serial.iter().map(|t| t.0).collect();
+    let spread = (counts.iter().cloned().fold(0.0, f64::max) - counts.iter().cloned().fold(f64::INFINITY, f64::min))
+        / mean(&serial, 0).max(1.0);
+    Ok(OrganizeChecked {
+        n: (mean(&serial, 0), mean(&ranks, 0)),
+        spread: if serial.is_empty() { 0.0 } else { spread },
+        gradient_error: (mean(&serial, 1), mean(&ranks, 1)),
+        field_error: (mean(&serial, 2), mean(&ranks, 2)),
+        close_pairs,
+        inside,
+    })
+}
