@@ -31,6 +31,9 @@
 //! 7. [`organize`]: the whole of self-organization on the ranks (the monitor on a ghost layer of
 //!    the old set, removal and insertion decided consistently at the faces, the relaxation,
 //!    migration after it, termination on global sums); see its module docs for the ghost rules.
+//! 8. [`burgers`]: Burgers time stepping on the ranks (the Laplacian rebuilt at every stage,
+//!    the step the smallest over the ranks, migration after every step, self-organization by a
+//!    [`DistReorganizer`] on its schedule).
 //!
 //! Transport is the [`Comm`] trait: [`Solo`] (one process), [`threads`] (ranks as threads of one
 //! process: what the library's own tests run on), and with the `mpi` feature `MpiComm`
@@ -41,6 +44,7 @@
 mod comm;
 mod decomposition;
 mod energy;
+mod evolve;
 mod local;
 #[cfg(feature = "mpi")]
 mod mpi;
@@ -49,6 +53,7 @@ mod organize;
 pub use comm::{Comm, Solo, Threads, threads};
 pub use decomposition::Decomposition;
 pub use energy::{DistPairEnergy, pair_ghost_width, relax};
+pub use evolve::{DistEvolved, DistReorganizer, burgers};
 pub use local::{LocalSet, Owned, apply, gather, leading_term, migrate, rebalance, stencils};
 #[cfg(feature = "mpi")]
 pub use mpi::MpiComm;

@@ -342,3 +342,118 @@ fn distributed_organizer_refuses_bad_input_on_every_rank() {
         assert!(wrong.contains("field u") || wrong.contains("rank 1"), "rank {rank}: {wrong}");
     }
 }
+
+/// Burgers on 2 and 3 ranks (threads): without self-organization every step is one process's,
+/// bitwise (positions and values, the same steps). With self-organization every 5 steps, one rank
+/// is one process bitwise; on 2 and 3 ranks (two self-organizations by `t = 0.006`) the runs part
+/// in their details, and keep the particle count within 3 % and the solution's extremes within 2 %
+/// of one process's (measured: 0.9–1.9 % and 0.5 %).
+#[test]
+fn burgers_on_ranks_steps_as_one_process() {
+    use aniso_particles::evolve::{Burgers, EvolveOptions, Lagrangian, NoReorganization};
+    use aniso_particles::monitor::{Isotropic, Resolution};
+    use aniso_particles::optim::{Backtracking, Lbfgs};
+    use aniso_particles::organize::{OrganizeOptions, SelfOrganizer};
+    let m = 24;
+    let h = 1.0 / m as f64;
+    let mut points: Vec<[f64; 2]> =
+        (0..m * m).map(|i| [((i % m) as f64 + 0.5) * h, ((i / m) as f64 + 0.5) * h]).collect();
+    // Jittered and shuffled: the ranks' numbering is not the lattice's.
+    let jitter = random_points::<2>(m * m, 81);
+    for (p, j) in points.iter_mut().zip(&jitter) {
+        p[0] += 0.2 * h * (j[0] - 0.5);
+        p[1] += 0.2 * h * (j[1] - 0.5);
+    }
+    let points = sample::shuffled(points, 82);
+    let tau = std::f64::consts::TAU;
+    let u0: Vec<f64> = points.iter().map(|x| 0.5 * (tau * x[0]).sin() * (tau * x[1]).cos()).collect();
+    let domain = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2]).unwrap();
+    let model = Burgers::new::<2>(5.0).unwrap();
+    let t_end = 0.006;
+    let run_one = |reorganize: bool| {
+        let mut set = ParticleSet::with_uniform_metric(points.clone(), Iso::new(h).unwrap()).unwrap();
+        set.add_field("u", u0.clone()).unwrap();
+        let mut o = EvolveOptions::new(domain);
+        o.reorganize_every = reorganize.then_some(5);
+        o.reorganize_when_widened = None;
+        if reorganize {
+            let res = Resolution::new(0.03, 0.06, 2.0).unwrap();
+            let org = SelfOrganizer::new(
+                Isotropic { resolution: res },
+                Lbfgs::new(Backtracking::default()),
+                OrganizeOptions::new(domain),
+            );
+            let mut sim = Lagrangian::new(set, model, org, o).unwrap();
+            sim.run(t_end, &mut (), |_, _| Ok(())).unwrap();
+            (sim.set().clone(), sim.steps())
+        } else {
+            let mut sim = Lagrangian::new(set, model, NoReorganization, o).unwrap();
+            sim.run(t_end, &mut (), |_, _| Ok(())).unwrap();
+            (sim.set().clone(), sim.steps())
+        }
+    };
+    let run_ranks = |size: usize, reorganize: bool| {
+        let out = dist::threads(size, |c| {
+            let share: Vec<usize> = (c.rank()..points.len()).step_by(size).collect();
+            let pos: Vec<[f64; 2]> = share.iter().map(|&i| points[i]).collect();
+            let met = vec![Iso::new(h).unwrap(); pos.len()];
+            let ids: Vec<u64> = share.iter().map(|&i| i as u64).collect();
+            let uu: Vec<f64> = share.iter().map(|&i| u0[i]).collect();
+            let dec = Decomposition::balanced(c, &pos, Some(&domain)).unwrap();
+            let owned = dist::migrate(c, &dec, &pos, &met, &ids, &[&uu]).unwrap();
+            let mut o = EvolveOptions::new(domain);
+            o.reorganize_every = reorganize.then_some(5);
+            o.reorganize_when_widened = None;
+            let r = if reorganize {
+                let res = Resolution::new(0.03, 0.06, 2.0).unwrap();
+                let mut org = SelfOrganizer::new(
+                    Isotropic { resolution: res },
+                    Lbfgs::new(Backtracking::default()),
+                    OrganizeOptions::new(domain),
+                );
+                dist::burgers(c, &dec, &owned.local, &owned.fields[0], &model, &o, t_end, &mut org).unwrap()
+            } else {
+                dist::burgers(c, &dec, &owned.local, &owned.fields[0], &model, &o, t_end, &mut NoReorganization)
+                    .unwrap()
+            };
+            let own = r.owned.owned_ids();
+            let total = r.n_history.last().unwrap().1;
+            let p = r.owned.owned_positions();
+            let x = dist::gather(c, &own, &p.iter().map(|q| q[0]).collect::<Vec<_>>(), total).unwrap();
+            let y = dist::gather(c, &own, &p.iter().map(|q| q[1]).collect::<Vec<_>>(), total).unwrap();
+            let u = dist::gather(c, &own, &r.u, total).unwrap();
+            (x, y, u, r.steps, r.reorganizations)
+        });
+        let (x, y, u, steps, reorg) = out.into_iter().next().unwrap();
+        (x.unwrap(), y.unwrap(), u.unwrap(), steps, reorg)
+    };
+    let (one, steps) = run_one(false);
+    for size in [2, 3] {
+        let (x, y, u, s, _) = run_ranks(size, false);
+        assert_eq!(s, steps, "{size} ranks");
+        let pos: Vec<[f64; 2]> = x.iter().zip(&y).map(|(a, b)| [*a, *b]).collect();
+        assert_eq!(pos.as_slice(), one.positions(), "{size} ranks: positions");
+        assert_eq!(u.as_slice(), one.field("u").unwrap(), "{size} ranks: u");
+    }
+    let (one, _) = run_one(true);
+    let extremes = |u: &[f64]| u.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |a, &v| (a.0.min(v), a.1.max(v)));
+    let (lo1, hi1) = extremes(one.field("u").unwrap());
+    let (x, y, u, _, reorg) = run_ranks(1, true);
+    assert!(reorg >= 2, "{reorg} self-organizations");
+    let pos: Vec<[f64; 2]> = x.iter().zip(&y).map(|(a, b)| [*a, *b]).collect();
+    assert_eq!(pos.as_slice(), one.positions(), "1 rank, self-organized: positions");
+    assert_eq!(u.as_slice(), one.field("u").unwrap(), "1 rank, self-organized: u");
+    for size in [2, 3] {
+        let (_, _, u, _, reorg) = run_ranks(size, true);
+        assert!(reorg >= 1, "{size} ranks: no self-organization");
+        let (lo, hi) = extremes(&u);
+        let dn = (u.len() as f64 - one.len() as f64).abs() / one.len() as f64;
+        eprintln!(
+            "{size} ranks: N {} (one process {}), u in [{lo:.4}, {hi:.4}] ([{lo1:.4}, {hi1:.4}])",
+            u.len(),
+            one.len()
+        );
+        assert!(dn < 0.03, "{size} ranks: N {} against {}", u.len(), one.len());
+        assert!((lo - lo1).abs() < 0.02 * lo1.abs() && (hi - hi1).abs() < 0.02 * hi1.abs());
+    }
+}
