@@ -154,7 +154,9 @@ def organize(
     relative max error of the order-2 gradient; rounds of organize → estimate → re-target, Dmin and
     Dmax stay bounds). ``box``: ``[lo0, hi0, lo1, hi1, ...]`` (default: the points' bounding box;
     needed when ``periodic``). Returns ``{"positions": (N, d), "tensors": (N, d, d), "fields":
-    {"u": (N,)}, "report": {...}}``.
+    {"u": (N,)}, "report": {...}}``; with ``tolerance`` the report's ``"tolerance"`` lists the
+    ``"rounds"`` and names the one returned (``"chosen"``: the last, or the one before when the last
+    stagnated, more particles for no smaller estimate).
     """
     p = _points(points)
     u = _f64(field, "field", 1)

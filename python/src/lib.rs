@@ -209,7 +209,7 @@ fn stencils<'py>(
 }
 
 /// A tolerance run: ε, met, the last estimate, and (N, estimate, constant) per round.
-type ToleranceOut = (f64, bool, f64, Vec<(usize, f64, f64)>);
+type ToleranceOut = (f64, bool, f64, usize, Vec<(usize, f64, f64)>);
 
 /// What an organization returns: positions, tensors (flat), fields, and the report's entries.
 struct OrganizedOut {
@@ -322,11 +322,11 @@ where
         tol.rounds_from_start = true;
         let eps = et.tolerance;
         let tr = organize_to_tolerance(start, "u", et, min, opts, &tol, |_| Ok(()), &mut ())?;
-        let est = tr.rounds.last().map_or(f64::NAN, |r| r.estimate);
+        let est = tr.rounds.get(tr.chosen).map_or(f64::NAN, |r| r.estimate);
         let rounds = tr.rounds.iter().map(|r| (r.n, r.estimate, r.constant)).collect();
         let met = tr.met;
         let mut o = out_of(tr.organized)?;
-        o.tolerance = Some((eps, met, est, rounds));
+        o.tolerance = Some((eps, met, est, tr.chosen, rounds));
         Ok(o)
     }
     macro_rules! with_minimizer {
@@ -406,11 +406,12 @@ fn organize<'py>(
     report.set_item("termination", o.termination)?;
     report.set_item("iterations", o.iterations)?;
     report.set_item("seconds", o.seconds)?;
-    if let Some((eps, met, est, rounds)) = o.tolerance {
+    if let Some((eps, met, est, chosen, rounds)) = o.tolerance {
         let t = PyDict::new(py);
         t.set_item("tolerance", eps)?;
         t.set_item("met", met)?;
         t.set_item("estimate_max", est)?;
+        t.set_item("chosen", chosen)?;
         let list = PyList::empty(py);
         for (n, e, c) in rounds {
             let r = PyDict::new(py);

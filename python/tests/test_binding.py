@@ -151,7 +151,12 @@ def test_organize_to_a_tolerance_reports_rounds():
     r = ap.organize(x, ridge(x), dmax=0.1, dmin=0.002, tolerance=0.05, minimizer="lbfgs")
     tol = r["report"]["tolerance"]
     assert tol["tolerance"] == 0.05 and len(tol["rounds"]) >= 1
-    assert tol["rounds"][-1]["n"] == r["report"]["n"]
+    # The result is the last round, or the one before when the last stagnated (more particles,
+    # no smaller estimate).
+    chosen = tol["chosen"]
+    assert chosen in (len(tol["rounds"]) - 1, len(tol["rounds"]) - 2)
+    assert tol["rounds"][chosen]["n"] == r["report"]["n"]
+    assert tol["estimate_max"] == tol["rounds"][chosen]["estimate_max"]
     assert tol["met"] == (tol["estimate_max"] <= 0.05)
 
 

@@ -262,6 +262,9 @@ struct Tolerance {
     tolerance: f64,
     met: bool,
     estimate_max: f64,
+    /// The round (0-based) whose particles are the result: the last, or the one before when the
+    /// last stagnated.
+    chosen: usize,
     rounds: Vec<RoundReport>,
 }
 
@@ -504,11 +507,12 @@ where
                 );
             }
         }
-        let est = tr.rounds.last().map_or(f64::NAN, |r| r.estimate);
+        let est = tr.rounds.get(tr.chosen).map_or(f64::NAN, |r| r.estimate);
         let tolerance = Tolerance {
             tolerance: et.tolerance,
             met: tr.met,
             estimate_max: est,
+            chosen: tr.chosen,
             rounds: tr.rounds.iter().map(RoundReport::from).collect(),
         };
         if !tr.met {

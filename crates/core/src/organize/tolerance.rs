@@ -89,13 +89,16 @@ pub struct Round {
 /// The result of [`organize_to_tolerance`].
 #[derive(Clone, Debug)]
 pub struct ToleranceRun<const D: usize> {
-    /// The last round's organized set.
+    /// The result: the last round's organized set, or, when the last round stagnated (more
+    /// particles, no smaller estimate), the round's before it ([`ToleranceRun::chosen`]).
     pub organized: Organized<D, Tensor<D>>,
     /// Every round, in order.
     pub rounds: Vec<Round>,
-    /// Whether the last round's estimate is at most `accept.1 · ε`.
+    /// The round of `rounds` that is the result (the last, or the one before on stagnation).
+    pub chosen: usize,
+    /// Whether the result's estimate is at most `accept.1 · ε`.
     pub met: bool,
-    /// The last round's relative error estimate per particle.
+    /// The result's relative error estimate per particle.
     pub estimates: Vec<Real>,
 }
 
@@ -204,15 +207,18 @@ where
         };
         if stagnant && let Some((best, best_estimates, best_ratio)) = last.take() {
             // The round before had fewer particles and no larger estimate: it is the result.
+            let chosen = rounds.len() - 2;
             return Ok(ToleranceRun {
                 organized: best,
                 rounds,
+                chosen,
                 met: best_ratio <= tol.accept.1,
                 estimates: best_estimates,
             });
         }
         if (ratio >= tol.accept.0 && ratio <= tol.accept.1) || rounds.len() >= tol.max_rounds || stopped || stagnant {
-            return Ok(ToleranceRun { organized, rounds, met: ratio <= tol.accept.1, estimates });
+            let chosen = rounds.len() - 1;
+            return Ok(ToleranceRun { organized, rounds, chosen, met: ratio <= tol.accept.1, estimates });
         }
         if !ratio.is_finite() {
             return Err(Error::param(
