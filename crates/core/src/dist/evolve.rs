@@ -206,13 +206,7 @@ where
         let end = t + dt_all >= t_end;
         let dt = if end { t_end - t } else { dt_all };
         rk.step(&mut y, t, dt, &mut f)?;
-        let pos: Vec<[Real; D]> = (0..n)
-            .map(|p| {
-                let x = domain.wrap(std::array::from_fn(|k| y[p * D + k]));
-                let (lo, hi) = (domain.lo(), domain.hi());
-                std::array::from_fn(|k| if domain.periodic()[k] { x[k] } else { x[k].clamp(lo[k], hi[k]) })
-            })
-            .collect();
+        let pos: Vec<[Real; D]> = (0..n).map(|p| domain.confine(std::array::from_fn(|k| y[p * D + k]))).collect();
         let moved = migrate(comm, dec, &pos, &metrics, &ids, &[&y[n * D..]])?;
         cur = moved.local;
         u = moved.fields.into_iter().next().unwrap_or_default();

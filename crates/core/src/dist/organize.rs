@@ -175,15 +175,7 @@ where
     timings.monitor = t.elapsed().as_secs_f64();
     let own_old = comm.agree(ParticleSet::new(old.owned_positions(), old.owned_metrics()))?;
     let demand: Real = comm.all_gather_real(stages::demand(&own_old, &d_own)).iter().sum();
-    let (max_particles, why) = o.max_particles.bound(demand, total_old);
-    if demand > max_particles as Real {
-        return Err(Error::TooManyParticles {
-            what: "the monitor's demand ∫ 1/det D".into(),
-            requested: demand.min(usize::MAX as Real) as usize,
-            limit: max_particles,
-            why,
-        });
-    }
+    let (max_particles, why) = stages::particle_bound(&o, demand, total_old)?;
 
     // 3. The start: the old set coarsened to 0.9 target spacings, or a fill of every rank's box.
     let t = Instant::now();

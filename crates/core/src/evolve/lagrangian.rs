@@ -356,13 +356,7 @@ where
         }
         self.rk.step(&mut y, self.t, dt, &mut f)?;
         // Positions back into the box; fields checked before anything is replaced.
-        let pos: Vec<[Real; D]> = (0..n)
-            .map(|p| {
-                let x = domain.wrap(std::array::from_fn(|k| y[p * D + k]));
-                let (lo, hi) = (domain.lo(), domain.hi());
-                std::array::from_fn(|k| if domain.periodic()[k] { x[k] } else { x[k].clamp(lo[k], hi[k]) })
-            })
-            .collect();
+        let pos: Vec<[Real; D]> = (0..n).map(|p| domain.confine(std::array::from_fn(|k| y[p * D + k]))).collect();
         let mut next = self.set.clone();
         next.set_positions(pos)?;
         for (i, name) in names.iter().enumerate() {

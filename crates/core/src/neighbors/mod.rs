@@ -271,6 +271,12 @@ impl<const D: usize> PeriodicBox<D> {
         }
         x
     }
+    /// A point brought into the box: wrapped along periodic axes, clamped onto the walls along
+    /// the others.
+    pub fn confine(&self, x: [Real; D]) -> [Real; D] {
+        let x = self.wrap(x);
+        std::array::from_fn(|k| if self.periodic[k] { x[k] } else { x[k].clamp(self.lo[k], self.hi[k]) })
+    }
     fn check_inside(&self, points: &[[Real; D]], what: &str) -> Result<()> {
         for (i, p) in points.iter().enumerate() {
             for k in 0..D {

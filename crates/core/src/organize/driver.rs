@@ -431,15 +431,7 @@ where
         let d_old = stages::target_resolution(&self.monitor, start, u, &d.gradient, d.hessian.as_deref(), periodic)?;
         timings.monitor = t.elapsed().as_secs_f64();
         let demand = stages::demand(start, &d_old);
-        let (max_particles, why) = o.max_particles.bound(demand, start.len());
-        if demand > max_particles as Real {
-            return Err(Error::TooManyParticles {
-                what: "the monitor's demand ∫ 1/det D".into(),
-                requested: demand.min(usize::MAX as Real) as usize,
-                limit: max_particles,
-                why,
-            });
-        }
+        let (max_particles, why) = stages::particle_bound(&o, demand, start.len())?;
 
         // 3. The new set's start.
         let t = Instant::now();

@@ -158,6 +158,26 @@ where
     set.metrics().iter().zip(target).map(|(a, b)| det(a.smoothing_tensor()) / det(b.smoothing_tensor())).sum()
 }
 
+/// The particle bound of a run (`o.max_particles` for the monitor's `demand` and a start of
+/// `start` particles, with the reason), or [`Error::TooManyParticles`] when the demand alone
+/// exceeds it, checked before anything is inserted.
+pub(crate) fn particle_bound<const D: usize>(
+    o: &OrganizeOptions<D>,
+    demand: Real,
+    start: usize,
+) -> Result<(usize, String)> {
+    let (max_particles, why) = o.max_particles.bound(demand, start);
+    if demand > max_particles as Real {
+        return Err(Error::TooManyParticles {
+            what: "the monitor's demand ∫ 1/det D".into(),
+            requested: demand.min(usize::MAX as Real) as usize,
+            limit: max_particles,
+            why,
+        });
+    }
+    Ok((max_particles, why))
+}
+
 /// Stage 3: the first positions and metrics of the new set by `o.start`: the old particles
 /// `old_pos` with their targets `d_old`, coarsened where they are denser than the target (no pair
 /// closer than 0.9 target spacings, so that the final count does not depend on how dense the old
