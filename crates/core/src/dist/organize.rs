@@ -16,8 +16,8 @@
 //!   is removed twice. The tie-breaking priority is drawn for the particle's position.
 //! - **Insertion**: the holes of the rank's short particles are sought on ghosts of width
 //!   `(ρ + 1) λ_max`, `ρ = max(0.975 r*, 1.6)`: a candidate lies within `ρ` of its mother in
-//!   her metric, and its clearance is taken over the particles within `λ` of it (the neighbour
-//!   count needs `r* λ`, less). One process then keeps the candidates in the mothers' order,
+//!   her metric, and its clearance is taken over the particles within `max(λ_p, λ_max/2)` of it
+//!   (every particle that can see it closer than 1/2; the neighbour count needs `r* λ`, less). One process then keeps the candidates in the mothers' order,
 //!   each unless it is within the removal bound of an earlier kept one: a chain that crosses faces.
 //!   (Mothers are ordered by a hash of their positions, in one process too.) On the ranks, every
 //!   candidate goes to the ranks within `(ρ + 1) λ_max` of it, and each rank
@@ -38,9 +38,8 @@
 //! process up to the rounding of sums taken in another order (the minimizer's inner products,
 //! the energy), which can flip a close decision late in a run. Measured: see the tests
 //! (`it/distributed.rs`) and BENCHMARKS. The decomposition stays that of the old set during the
-//! run (the old
-//! set's ghost layer is built once); [`rebalance`](super::rebalance) the result where the counts
-//! drift. The fill start ([`StartRule::Fill`]) fills every rank's box on its own (walls at the
+//! run (the old set's ghost layer is built once); [`rebalance`](super::rebalance) the result where
+//! the counts drift. The fill start ([`StartRule::Fill`]) fills every rank's box on its own (walls at the
 //! box's faces), and the first removal and insertion passes mend the seams.
 
 use std::time::Instant;
