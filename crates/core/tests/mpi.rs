@@ -12,7 +12,11 @@ fn main() {
     let mut failed = 0;
     for (name, r) in shared::cases(&comm) {
         let line = match &r {
-            Ok(c) if c.diff == 0.0 && c.estimate_diff.unwrap_or(0.0) == 0.0 && c.ghost_fraction < 0.6 => {
+            Ok(c)
+                if c.diff == 0.0
+                    && c.estimate_diff.unwrap_or(0.0) == 0.0
+                    && c.ghost_fraction <= shared::most_ghosts(name, comm.size()) =>
+            {
                 format!(
                     "ok    {name}: bitwise equal to one process{}, ghosts {:.3} of owned, {} build(s)",
                     if c.estimate_diff.is_some() { " (estimated errors too)" } else { "" },

@@ -414,15 +414,17 @@ where
             Ok(own_set.metrics().iter().map(|m| reach(m, rc)).fold(0.0, Real::max))
         }
         // A sample of the owned particles searched among the owned alone (a subset's k-th
-        // nearest is no nearer): their largest reach, with a margin, is the first width; a
-        // support the sample missed that reaches farther is caught by the check below.
+        // nearest is no nearer), without periodic images (fewer candidates: no nearer either;
+        // and a bound past half the period, which a thin box of anisotropic particles gives, is
+        // no error of the true supports): their largest reach, with a margin, is the first
+        // width; a support the sample missed that reaches farther is caught by the check below.
         (Support::Count { tie, .. }, Some(k)) if n_own > k => {
             let step = n_own.div_ceil(WIDTH_SAMPLE).max(1);
             let ids: Vec<usize> = (0..n_own).step_by(step).collect();
             let mets: Vec<M> = ids.iter().map(|&i| own_set.metrics()[i]).collect();
             AutoSearch::for_count(own_set.positions(), &mets, |i| own_set.positions()[ids[i]], k)
                 .and_then(|search| {
-                    NeighborList::by_count_subset(&search, &own_set, &ids, &mets, CountRule { k, tie }, periodic)
+                    NeighborList::by_count_subset(&search, &own_set, &ids, &mets, CountRule { k, tie }, None)
                 })
                 .map(|c| WIDTH_MARGIN * c.radius.iter().zip(&mets).map(|(&r, m)| reach(m, r)).fold(0.0, Real::max))
         }

@@ -25,11 +25,9 @@ fn stencils_match_one_process_bitwise_on_2_and_3_ranks() {
                 c.estimate_diff
             );
             assert_eq!(c.estimate_diff.is_some(), name.contains("estimates"), "{name}: moments as asked");
-            // Ghosts are the union of the supports that cross a face: at these sizes (1000–2000
-            // particles a rank, 3D supports of ~30) under 60 % of the owned particles; the
-            // width alone, untrimmed, gave more ghosts than owned particles.
+            let most = shared::most_ghosts(name, ranks);
             assert!(
-                c.ghost_fraction > 0.0 && c.ghost_fraction < 0.6,
+                c.ghost_fraction > 0.0 && c.ghost_fraction <= most,
                 "{name}, {ranks} ranks: ghosts {}",
                 c.ghost_fraction
             );

@@ -119,6 +119,11 @@ pub fn cases<C: Comm>(c: &C) -> Vec<(&'static str, Result<Checked, String>)> {
     let b = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2]).expect("box");
     let ops2 = [Derivative::dx(), Derivative::laplacian()];
     let ops3 = [Derivative::dx(), Derivative::laplacian()];
+    // Long axes across the faces of the ranks' boxes (0.4 along x, 0.04 along y, periodic):
+    // searched among a box's own particles, a support near a face must go far along the short
+    // axis, so that bound reaches past half the period although the true supports do not.
+    let across = sample::uniform_random::<2>(900, [0.0; 2], [1.0; 2], 23).expect("points");
+    let long_x = Tensor::from_axes([Vector::<2>::x(), Vector::<2>::y()], [0.4, 0.04]).expect("tensor");
     // Above the size where searches and builds run along a space-filling curve (4096 targets),
     // on one process and on every rank: the rows must not depend on the order.
     let big = random_points::<2>(12_000, 13);
@@ -128,9 +133,19 @@ pub fn cases<C: Comm>(c: &C) -> Vec<(&'static str, Result<Checked, String>)> {
         ("2D aniso, count, estimates", check(c, &pts2, &t2, &moments, &[Derivative::dx(), Derivative::dxx()], None)),
         ("2D aniso, radius widened", check(c, &pts2, &t2, &radius, &[Derivative::dx(), Derivative::dxx()], None)),
         ("2D aniso periodic, count", check(c, &pts2, &t2, &count, &[Derivative::dy()], Some(&b))),
+        ("2D long axes across the faces, periodic", check(c, &across, &vec![long_x; 900], &count, &ops2, Some(&b))),
         ("3D iso, count", check(c, &pts3, &iso(4000), &count, &ops3, None)),
         ("3D aniso, count, estimates", check(c, &pts3, &t3, &moments, &ops3, None)),
     ]
+}
+
+/// The most ghosts a case of [`cases`] may take, over its owned particles: the union of the
+/// supports that cross a face, at these sizes (1000–2000 particles a rank, 3D supports of ~30)
+/// under 60 %; the width alone, untrimmed, gave more ghosts than owned particles. Supports whose
+/// long axes reach across most of a box (the `across` case: 0.28 of a 0.5 box) take nearly every
+/// particle of the other ranks: at most all of them.
+pub fn most_ghosts(name: &str, ranks: usize) -> f64 {
+    if name.contains("across") { (ranks - 1) as f64 } else { 0.6 }
 }
 
 /// `n` uniform random points in `[0, 1]^D` (seeded).
