@@ -272,8 +272,9 @@ pub struct OrganizeArgs {
     /// Output CSV.
     #[arg(long, value_name = "O.csv")]
     pub out: Option<PathBuf>,
-    /// VTK PolyData for ParaView: fields, smoothing_tensor (Tensor Glyph), neighbors.
-    #[arg(long, value_name = "V.vtp")]
+    /// VTK PolyData for ParaView: fields, smoothing_tensor (Tensor Glyph), neighbors; on K MPI
+    /// ranks a .pvtp with one .vtp piece per rank beside it (NAME_0.vtp, …; no neighbors).
+    #[arg(long, value_name = "V.vtp|V.pvtp")]
     pub vtk: Option<PathBuf>,
     /// JSON report: n, errors (cases with a known gradient), timings, iterations, termination.
     #[arg(long, value_name = "R.json")]
@@ -360,7 +361,8 @@ pub struct BurgersArgs {
     /// Most particles the run may create (default: 4 × the monitor's demand + 2 × the start).
     #[arg(long, value_name = "N")]
     pub max_particles: Option<usize>,
-    /// VTK PolyData every --vtk-every steps and at the end, with a .pvd series.
+    /// VTK PolyData every --vtk-every steps and at the end, with a .pvd series (on K MPI ranks:
+    /// one .vtp piece per rank under a .pvtp per snapshot).
     #[arg(long, value_name = "DIR")]
     pub vtk_dir: Option<PathBuf>,
     /// Steps between VTK files (0: first and last only).

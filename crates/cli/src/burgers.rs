@@ -1,4 +1,7 @@
-//! `burgers`: the paper's 2D Burgers case against its pseudo-spectral reference.
+//! `burgers`: the paper's 2D Burgers case against its pseudo-spectral reference, on one process
+//! or on the ranks of an MPI run (`mpirun -n K`, the `mpi` build: every rank solves the reference,
+//! the run is [`paper::burgers::run_ranks`], rank 0 writes the report; VTK output is one piece per
+//! rank under a `.pvtp` per snapshot).
 
 use aniso_particles::evolve::Scheme;
 use aniso_particles::monitor::Vicinity;
@@ -12,6 +15,7 @@ use crate::args::{BurgersArgs, MonitorArg, SchemeArg, StartArg, VicinityArg};
 use crate::budget::{Budget, show};
 use crate::organize::BYTES_PER_PARTICLE;
 use crate::output::Outputs;
+use crate::ranks::Ranks;
 
 #[derive(Serialize)]
 struct Timings {
@@ -36,11 +40,12 @@ struct Report {
     steps: usize,
     reorganizations: usize,
     reference_n: usize,
+    ranks: usize,
     timings_s: Timings,
 }
 
-/// Runs `burgers`.
-pub fn run(a: &BurgersArgs, budget: &Budget) -> Result<(), String> {
+/// Runs `burgers` (on one process, or on the ranks of an MPI run).
+pub fn run(a: &BurgersArgs, budget: &Budget, ranks: &Ranks) -> Result<(), String> {
     let mut outputs = Outputs::new();
     if let Some(d) = &a.vtk_dir {
         outputs.output_folder("--vtk-dir", d)?;
@@ -88,6 +93,9 @@ pub fn run(a: &BurgersArgs, budget: &Budget) -> Result<(), String> {
     case.reorganize_every = a.reorganize_every;
     case.reference_n = a.reference_n;
     case.seed = a.seed;
+    if ranks.size() > 1 && a.tolerance.is_some() {
+        return Err("--tolerance runs on one process so far (not under mpirun -n K with K > 1)".into());
+    }
     case.start = match a.start {
         StartArg::Fill => StartRule::Fill(FillOptions { seed: a.seed, ..FillOptions::default() }),
         StartArg::Coarsened => StartRule::Coarsened,
@@ -126,13 +134,9 @@ pub fn run(a: &BurgersArgs, budget: &Budget) -> Result<(), String> {
             None => None,
         },
     };
-    let r = if a.progress {
-        burgers::run(&case, &reference, &output, &mut Progress::default())
-    } else {
-        burgers::run(&case, &reference, &output, &mut ())
-    }
-    .map_err(|e| e.to_string())?;
-    if let Some(path) = &a.report {
+    let r = evolve(a, &case, &reference, &output, ranks)?;
+    let report = if ranks.writes() { a.report.as_ref() } else { None };
+    let written = report.map_or(Ok(()), |path| {
         let tm = r.timings;
         let report = Report {
             n: r.n,
@@ -145,6 +149,7 @@ pub fn run(a: &BurgersArgs, budget: &Budget) -> Result<(), String> {
             steps: r.steps,
             reorganizations: r.reorganizations,
             reference_n: case.reference_n,
+            ranks: ranks.size(),
             timings_s: Timings {
                 reference: t_reference,
                 initial_organize: tm.initial_organize,
@@ -156,9 +161,14 @@ pub fn run(a: &BurgersArgs, budget: &Budget) -> Result<(), String> {
             },
         };
         let json = serde_json::to_string_pretty(&report).map_err(|e| e.to_string())? + "\n";
-        outputs.write_file(path, |w| w.write_all(json.as_bytes()).map_err(|e| e.to_string()))?;
-    }
+        outputs.write_file(path, |w| w.write_all(json.as_bytes()).map_err(|e| e.to_string()))
+    });
+    // Every rank commits its files, or none does.
+    ranks.agree(written)?;
     outputs.commit()?;
+    if !ranks.writes() {
+        return Ok(());
+    }
     println!(
         "burgers ({}): N = {}, {} steps, {} self-organizations, max error {:.3e}, RMS error {:.3e} (relative to max |u_ref| = {:.4}), {:.2} s",
         r.label,
@@ -171,4 +181,32 @@ pub fn run(a: &BurgersArgs, budget: &Budget) -> Result<(), String> {
         r.timings.total + t_reference
     );
     Ok(())
+}
+
+/// The run itself: [`burgers::run`] on one process, [`burgers::run_ranks`] on MPI ranks
+/// (progress printed by rank 0).
+fn evolve(
+    a: &BurgersArgs,
+    case: &BurgersCase,
+    reference: &paper::spectral::SpectralSolution,
+    output: &BurgersOutput,
+    ranks: &Ranks,
+) -> Result<burgers::BurgersRun, String> {
+    #[cfg(feature = "mpi")]
+    if let Ranks::Mpi(c) = ranks {
+        use aniso_particles::dist::Comm;
+        let r = if a.progress && c.rank() == 0 {
+            burgers::run_ranks(c, case, reference, output, &mut Progress::default())
+        } else {
+            burgers::run_ranks(c, case, reference, output, &mut ())
+        };
+        return r.map_err(|e| crate::ranks::tagged(e, |e| e.to_string()));
+    }
+    let _ = ranks;
+    if a.progress {
+        burgers::run(case, reference, output, &mut Progress::default())
+    } else {
+        burgers::run(case, reference, output, &mut ())
+    }
+    .map_err(|e| e.to_string())
 }

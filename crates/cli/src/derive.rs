@@ -177,19 +177,31 @@ pub fn run(a: &DeriveArgs, budget: &Budget, ranks: &Ranks) -> Result<(), String>
 /// The files `--vtp` writes: the file itself on one rank; on `K` ranks the `.pvtp` first, then
 /// one piece per rank beside it (`NAME_0.vtp`, …).
 fn vtp_paths(v: &std::path::Path, k: usize) -> Result<Vec<PathBuf>, String> {
+    match k {
+        1 if v.extension().and_then(|e| e.to_str()) != Some("vtp") => {
+            Err(format!("--vtp {}: a single process writes a .vtp", v.display()))
+        }
+        _ => piece_paths("--vtp", v, k),
+    }
+}
+
+/// The files of a VTK option `label` with path `v` on `k` ranks: `v` itself on one; on more the
+/// `.pvtp` first, then one piece per rank beside it (`NAME_0.vtp`, …); refused unless `v` is a
+/// `.pvtp` there.
+pub fn piece_paths(label: &str, v: &std::path::Path, k: usize) -> Result<Vec<PathBuf>, String> {
     let ext = v.extension().and_then(|e| e.to_str()).unwrap_or("");
     match (k, ext) {
-        (1, "vtp") => Ok(vec![v.to_path_buf()]),
-        (1, _) => Err(format!("--vtp {}: a single process writes a .vtp", v.display())),
+        (1, _) => Ok(vec![v.to_path_buf()]),
         (_, "pvtp") => {
             let stem = v.file_stem().and_then(|s| s.to_str()).unwrap_or("piece");
             let mut out = vec![v.to_path_buf()];
             out.extend((0..k).map(|r| v.with_file_name(format!("{stem}_{r}.vtp"))));
             Ok(out)
         }
-        _ => {
-            Err(format!("--vtp {}: a run on {k} ranks writes a .pvtp (one .vtp piece per rank beside it)", v.display()))
-        }
+        _ => Err(format!(
+            "{label} {}: a run on {k} ranks writes a .pvtp (one .vtp piece per rank beside it)",
+            v.display()
+        )),
     }
 }
 

@@ -46,16 +46,10 @@ fn main() -> ExitCode {
     };
     #[cfg(not(feature = "mpi"))]
     let ranks = ranks::Ranks::One;
-    if ranks.size() > 1 && matches!(cli.command, Command::Burgers(_)) {
-        if ranks.rank() == 0 {
-            eprintln!("aniso-particles: `burgers` runs on one process so far (derive and organize: on MPI ranks too)");
-        }
-        return ExitCode::from(2);
-    }
     let result = std::panic::catch_unwind(|| match &cli.command {
         Command::Derive(a) => derive::run(a, &budget, &ranks),
         Command::Organize(a) => organize::run(a, &budget, &ranks),
-        Command::Burgers(a) => burgers::run(a, &budget),
+        Command::Burgers(a) => burgers::run(a, &budget, &ranks),
     });
     match result {
         Ok(Ok(())) => ExitCode::SUCCESS,

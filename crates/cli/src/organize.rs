@@ -64,9 +64,14 @@ pub fn run(a: &OrganizeArgs, budget: &Budget, ranks: &Ranks) -> Result<(), Strin
     if let Some(m) = &a.metric {
         outputs.input("--metric", m)?;
     }
-    for (label, path) in [("--out", &a.out), ("--vtk", &a.vtk), ("--report", &a.report)] {
+    for (label, path) in [("--out", &a.out), ("--report", &a.report)] {
         if let Some(p) = path {
             outputs.output(label, p)?;
+        }
+    }
+    if let Some(v) = &a.vtk {
+        for (i, p) in crate::derive::piece_paths("--vtk", v, ranks.size())?.iter().enumerate() {
+            outputs.output(if i == 0 { "--vtk" } else { "--vtk (a piece)" }, p)?;
         }
     }
     // Options that do not apply to the chosen monitor are refused, not ignored.
@@ -448,11 +453,35 @@ where
         #[cfg(feature = "mpi")]
         if let Ranks::Mpi(c) = self.ranks {
             let progress = a.progress && c.rank() == 0;
-            let r = distributed(c, &mut so, start, &self.field, self.periodic.as_ref(), progress)
+            let (r, mine) = distributed(c, &mut so, start, &self.field, self.periodic.as_ref(), progress)
                 .map_err(|e| crate::ranks::tagged(e, |e| run_error(e, a, pts)))?;
+            // One VTK piece per rank beside the `.pvtp` (rank 0), no neighbour counts.
+            let mut job = self;
+            let mut pieces = Ok(());
+            if let Some(v) = &a.vtk {
+                let paths = crate::derive::piece_paths("--vtk", v, c.size())?;
+                let mut write = |path: &std::path::Path, text: String| {
+                    job.outputs.write_file(path, |w| w.write_all(text.as_bytes()).map_err(|e| e.to_string()))
+                };
+                pieces = vtk::vtp_string(&mine, None)
+                    .map_err(|e| e.to_string())
+                    .and_then(|text| write(&paths[1 + c.rank()], text));
+                if c.rank() == 0 && pieces.is_ok() {
+                    let names: Vec<String> = paths[1..]
+                        .iter()
+                        .map(|p| p.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default())
+                        .collect();
+                    let fields: Vec<String> = mine.field_names().map(str::to_string).collect();
+                    pieces = write(&paths[0], vtk::pvtp_string(&names, &fields, false));
+                }
+            }
             return match r {
-                Some(r) => self.finish(r, start.len(), field_scale, pts, None),
-                None => Ok(()),
+                Some(r) => job.finish_after(pieces, r, start.len(), field_scale, pts, None),
+                // The other ranks commit their pieces when rank 0's outputs are written too.
+                None => {
+                    job.ranks.agree(pieces)?;
+                    job.outputs.commit().map(|_| ())
+                }
             };
         }
         let r: Organized<D, Mon::Metric> = if a.progress {
@@ -526,13 +555,59 @@ where
     }
 
     fn finish<M: Kernel<D>>(
-        mut self,
+        self,
         r: Organized<D, M>,
         start_len: usize,
         field_scale: f64,
         pts: Option<&Points<D>>,
         tolerance: Option<Tolerance>,
     ) -> Result<(), String> {
+        self.finish_after(Ok(()), r, start_len, field_scale, pts, tolerance)
+    }
+
+    /// [`Job::finish`] after `pending` (what this process wrote before: an MPI run's VTK
+    /// piece): the outputs are committed when every rank has written its own.
+    fn finish_after<M: Kernel<D>>(
+        mut self,
+        pending: Result<(), String>,
+        r: Organized<D, M>,
+        start_len: usize,
+        field_scale: f64,
+        pts: Option<&Points<D>>,
+        tolerance: Option<Tolerance>,
+    ) -> Result<(), String> {
+        let errors = pending.and_then(|_| self.write_outputs(&r, start_len, field_scale, pts, tolerance));
+        self.ranks.agree(errors.as_ref().map(|_| ()).map_err(Clone::clone))?;
+        let errors = errors?;
+        self.outputs.commit()?;
+        match errors {
+            Some((mx, rms)) => println!(
+                "N = {}, max gradient error {mx:.3e}, rms {rms:.3e}, {:.2} s, {:?}",
+                r.set.len(),
+                r.timings.total,
+                r.termination
+            ),
+            None => println!("N = {}, {:.2} s, {:?}", r.set.len(), r.timings.total, r.termination),
+        }
+        if r.short > 0 {
+            eprintln!(
+                "aniso-particles: warning: {} particles lack the neighbours their stencils need (the domain may be thinner than the target resolution)",
+                r.short
+            );
+        }
+        Ok(())
+    }
+
+    /// The CSV, the VTK file (one process) and the report of `r`, staged; returns the gradient
+    /// errors of a case with a known gradient.
+    fn write_outputs<M: Kernel<D>>(
+        &mut self,
+        r: &Organized<D, M>,
+        start_len: usize,
+        field_scale: f64,
+        pts: Option<&Points<D>>,
+        tolerance: Option<Tolerance>,
+    ) -> Result<Option<(f64, f64)>, String> {
         let a = self.args;
         let s = |e: Error| match pts {
             Some(p) => input::describe(&e, p),
@@ -557,7 +632,7 @@ where
             }
             self.outputs.write_file(out, |w| csv::write_to(w, &header, &cols).map_err(|e| e.to_string()))?;
         }
-        if let Some(path) = &a.vtk {
+        if let Some(path) = a.vtk.as_ref().filter(|_| self.ranks.size() == 1) {
             let nn = NeighborList::gather(&r.set, 2.0, self.periodic.as_ref()).map_err(|e| e.to_string())?;
             let text = vtk::vtp_string(&r.set, Some(&nn)).map_err(|e| e.to_string())?;
             self.outputs.write_file(path, |w| w.write_all(text.as_bytes()).map_err(|e| e.to_string()))?;
@@ -592,30 +667,19 @@ where
             let json = serde_json::to_string_pretty(&report).map_err(|e| e.to_string())? + "\n";
             self.outputs.write_file(path, |w| w.write_all(json.as_bytes()).map_err(|e| e.to_string()))?;
         }
-        self.outputs.commit()?;
-        match errors {
-            Some((mx, rms)) => println!(
-                "N = {}, max gradient error {mx:.3e}, rms {rms:.3e}, {:.2} s, {:?}",
-                r.set.len(),
-                r.timings.total,
-                r.termination
-            ),
-            None => println!("N = {}, {:.2} s, {:?}", r.set.len(), r.timings.total, r.termination),
-        }
-        if r.short > 0 {
-            eprintln!(
-                "aniso-particles: warning: {} particles lack the neighbours their stencils need (the domain may be thinner than the target resolution)",
-                r.short
-            );
-        }
-        Ok(())
+        Ok(errors)
     }
 }
+
+/// What [`distributed`] returns: the whole new set on rank 0 (`None` elsewhere), and this rank's
+/// own new particles.
+#[cfg(feature = "mpi")]
+type Gathered<const D: usize, M> = (Option<Organized<D, M>>, ParticleSet<D, M>);
 
 /// [`SelfOrganizer::run`] on the ranks of `comm` ([`dist::organize`]): every rank read the start
 /// set; each takes every `size`-th particle, the particles migrate to the boxes of a balanced
 /// decomposition, the run is distributed, and the new set is gathered on rank 0 (`Some` there,
-/// `None` elsewhere), numbered rank by rank.
+/// `None` elsewhere), numbered rank by rank; beside it, this rank's own new particles.
 #[cfg(feature = "mpi")]
 fn distributed<C: Comm, const D: usize, Mon: Monitor<D>, Min: Minimizer, M0: Kernel<D> + Pack>(
     comm: &C,
@@ -624,7 +688,7 @@ fn distributed<C: Comm, const D: usize, Mon: Monitor<D>, Min: Minimizer, M0: Ker
     field: &str,
     periodic: Option<&PeriodicBox<D>>,
     progress: bool,
-) -> Result<Option<Organized<D, Mon::Metric>>>
+) -> Result<Gathered<D, Mon::Metric>>
 where
     Const<D>: SpaceDim<D>,
     Mon::Metric: Pack,
@@ -648,32 +712,9 @@ where
         dist::organize(comm, so, &dec, &owned.local, &fields, field, &mut ())?
     };
     // Gather positions, metrics and fields on rank 0.
-    let mine = &r.organized.set;
-    let (p, m) = (mine.positions(), mine.metrics());
-    let mut words = Vec::with_capacity(m.len() * <Mon::Metric as Pack>::WORDS);
-    for mm in m {
-        mm.pack(&mut words);
-    }
-    let w = <Mon::Metric as Pack>::WORDS;
-    let names: Vec<String> = mine.field_names().map(str::to_string).collect();
-    let mut columns: Vec<Vec<f64>> = (0..D).map(|k| p.iter().map(|x| x[k]).collect()).collect();
-    columns.extend((0..w).map(|j| (0..m.len()).map(|i| words[i * w + j]).collect()));
-    for name in &names {
-        columns.push(mine.field(name)?.to_vec());
-    }
-    let mut gathered = Vec::with_capacity(columns.len());
-    for col in &columns {
-        gathered.push(dist::gather(comm, &r.ids, col, r.total)?);
-    }
-    let Some(g) = gathered.into_iter().collect::<Option<Vec<Vec<f64>>>>() else {
-        return Ok(None);
+    let Some(set) = dist::gather_set(comm, &r.organized.set, &r.ids, r.total)? else {
+        return Ok((None, r.organized.set));
     };
-    let positions: Vec<[f64; D]> = (0..r.total).map(|i| std::array::from_fn(|k| g[k][i])).collect();
-    let metrics: Vec<Mon::Metric> =
-        (0..r.total).map(|i| <Mon::Metric as Pack>::unpack(&(0..w).map(|j| g[D + j][i]).collect::<Vec<_>>())).collect();
-    let mut set = ParticleSet::new(positions, metrics)?;
-    for (k, name) in names.iter().enumerate() {
-        set.add_field(name, g[D + w + k].clone())?;
-    }
-    Ok(Some(Organized { set, ..r.organized }))
+    let mine = r.organized.set.clone();
+    Ok((Some(Organized { set, ..r.organized }), mine))
 }

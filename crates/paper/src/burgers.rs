@@ -15,6 +15,7 @@ use nalgebra::Const;
 
 use crate::experiments::{MonitorKind, lattice_start};
 use crate::spectral::{SpectralBurgers, SpectralSolution};
+use aniso_particles::dist::{self, Comm, Decomposition, DistEvolved};
 use aniso_particles::error::{Error, Result};
 use aniso_particles::evolve::lagrangian::{EvolveOptions, Lagrangian};
 use aniso_particles::evolve::models::Burgers;
@@ -477,4 +478,229 @@ fn picture<M: Kernel<2>>(dir: &Path, stem: &str, set: &ParticleSet<2, M>, title:
         ([0.0; 2], [1.0; 2]),
     )?;
     Ok(vec![png, svg])
+}
+
+/// [`run`] on the ranks of `comm` (every stage distributed: [`dist::organize`] to `u₀` from the
+/// lattice, whose points are dealt out round-robin and migrated to a balanced decomposition;
+/// [`dist::burgers`] with [`SelfOrganizer`] as the [`DistReorganizer`](dist::DistReorganizer),
+/// re-balancing after self-organizations; the score by global reductions). Every rank passes
+/// the same `case` and `reference`. The counts, times, errors and the `(t, N)` history are the
+/// run's on every rank; the particle arrays (`positions`, `tensors`, `values`, `reference`) are
+/// every particle's in global order on rank 0 and empty elsewhere. VTK output is one piece per
+/// rank (`STEM_R.vtp`, written by rank `R`) and a `STEM.pvtp` over them (rank 0), with a `.pvd`
+/// of the `.pvtp`s; the pieces carry no neighbour counts. Pictures are drawn by rank 0. A run to
+/// a tolerance (`case.tolerance`) is refused: it runs on one process so far.
+pub fn run_ranks<C: Comm, Obs: Observer>(
+    comm: &C,
+    case: &BurgersCase,
+    reference: &SpectralSolution,
+    output: &BurgersOutput,
+    observer: &mut Obs,
+) -> Result<BurgersRun> {
+    comm.agree(
+        if (reference.t - case.t_end).abs() > 1e-12 * case.t_end.abs().max(1.0) {
+            Err(Error::param("reference", format!("solved to t = {}, the case ends at {}", reference.t, case.t_end)))
+        } else {
+            case.validate()
+        }
+        .and_then(|_| match case.tolerance {
+            Some(_) => Err(Error::param("tolerance", "a run to a tolerance runs on one process so far")),
+            None => Ok(()),
+        }),
+    )?;
+    let mut res = Resolution::new(case.dmin, case.dmax, R_STAR)?;
+    res.vicinity = case.vicinity;
+    match case.monitor {
+        MonitorKind::Iso => ranks_with(comm, case, Isotropic { resolution: res }, reference, output, observer),
+        MonitorKind::Aniso(cap) => ranks_with(comm, case, GradientAligned::new(res, cap)?, reference, output, observer),
+        MonitorKind::Hessian { c, cap } => {
+            ranks_with(comm, case, HessianMetric::new(res, c, cap)?, reference, output, observer)
+        }
+    }
+}
+
+/// This rank's owned particles of `state` as a set with the fields `fields` (name, owned values).
+fn owned_set<M: Kernel<2> + dist::Pack>(
+    owned: &dist::LocalSet<2, M>,
+    fields: &[(&str, &[Real])],
+) -> Result<ParticleSet<2, M>> {
+    let mut set = ParticleSet::new(owned.owned_positions(), owned.owned_metrics())?;
+    for (name, v) in fields {
+        set.add_field(name, v.to_vec())?;
+    }
+    Ok(set)
+}
+
+/// Writes this rank's piece `dir/STEM_R.vtp` of `set` and, on rank 0, `dir/STEM.pvtp` over the
+/// pieces of all ranks; returns the `.pvtp`'s path (on every rank) and the files this rank wrote.
+fn write_pieces<C: Comm, M: Kernel<2>>(
+    comm: &C,
+    dir: &Path,
+    stem: &str,
+    set: &ParticleSet<2, M>,
+) -> Result<(PathBuf, Vec<PathBuf>)> {
+    let piece = dir.join(format!("{stem}_{}.vtp", comm.rank()));
+    let pvtp = dir.join(format!("{stem}.pvtp"));
+    let wrote = write_vtp(&piece, set, None).and_then(|_| {
+        if comm.rank() > 0 {
+            return Ok(vec![piece.clone()]);
+        }
+        let pieces: Vec<String> = (0..comm.size()).map(|r| format!("{stem}_{r}.vtp")).collect();
+        let fields: Vec<String> = set.field_names().map(str::to_string).collect();
+        std::fs::write(&pvtp, aniso_particles::io::vtk::pvtp_string(&pieces, &fields, false))
+            .map_err(|e| Error::Io(format!("cannot write {}: {e}", pvtp.display())))?;
+        Ok(vec![pvtp.clone(), piece.clone()])
+    });
+    Ok((pvtp, comm.agree(wrote)?))
+}
+
+fn ranks_with<C: Comm, Mon: Monitor<2> + Clone, Obs: Observer>(
+    comm: &C,
+    case: &BurgersCase,
+    monitor: Mon,
+    reference: &SpectralSolution,
+    output: &BurgersOutput,
+    observer: &mut Obs,
+) -> Result<BurgersRun>
+where
+    Mon::Metric: dist::Pack,
+{
+    let t_total = Instant::now();
+    let mut timings = BurgersTimings::default();
+    let domain = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2])?;
+    comm.agree(output.create_dirs())?;
+    let label = case.label();
+    let size = comm.size();
+
+    // Self-organize to u₀ on the ranks, then sample u₀ exactly on the new particles.
+    let t = Instant::now();
+    let start = lattice_start::<2>(case.start_n, |x| u0(x[0], x[1]))?;
+    let share: Vec<usize> = (comm.rank()..start.len()).step_by(size).collect();
+    let pos: Vec<[Real; 2]> = share.iter().map(|&i| start.positions()[i]).collect();
+    let met: Vec<_> = share.iter().map(|&i| start.metrics()[i]).collect();
+    let ids: Vec<u64> = share.iter().map(|&i| i as u64).collect();
+    let u: Vec<Real> = pos.iter().map(|p| u0(p[0], p[1])).collect();
+    let dec = Decomposition::balanced(comm, &pos, Some(&domain))?;
+    let owned = dist::migrate(comm, &dec, &pos, &met, &ids, &[&u])?;
+    let opts = case.organize_options(domain);
+    let mut organizer = SelfOrganizer::new(monitor.clone(), Lbfgs::new(Backtracking::default()), opts);
+    let r = dist::organize(comm, &mut organizer, &dec, &owned.local, &[("u", &owned.fields[0])], "u", &mut ())?;
+    let local = r.local(size)?;
+    let exact: Vec<Real> = local.owned_positions().iter().map(|p| u0(p[0], p[1])).collect();
+    // The boxes were balanced on the lattice; the organizer re-cut them by its demand where the
+    // shares were apart, and the count left after the final passes is evened out here.
+    let mut state = DistEvolved::start(comm, r.decomposition.clone(), &local, &exact)?;
+    state.balance(comm)?;
+    timings.initial_organize = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    let mut files = Vec::new();
+    let mut series: Vec<(Real, PathBuf)> = Vec::new();
+    if let Some(dir) = &output.vtk_dir {
+        let set = owned_set(&state.owned, &[("u", &state.u)])?;
+        let (pvtp, wrote) = write_pieces(comm, dir, &format!("burgers_{label}_00000"), &set)?;
+        series.push((0.0, pvtp));
+        files.extend(wrote);
+    }
+    if let Some(dir) = &output.png_dir {
+        let set = owned_set(&state.owned, &[("u", &state.u)])?;
+        if let Some(all) = dist::gather_set(comm, &set, &state.owned.owned_ids(), state.total())? {
+            files.extend(comm.agree(picture(dir, &format!("burgers_{label}_t0"), &all, "t = 0"))?);
+        } else {
+            comm.agree(Ok(()))?;
+        }
+    }
+    timings.output += t.elapsed().as_secs_f64();
+
+    let later = case.later_options(opts);
+    let mut reorganizer = SelfOrganizer::new(monitor, Lbfgs::new(Backtracking::default()), later);
+    let mut evolve = EvolveOptions::new(domain);
+    evolve.scheme = case.scheme;
+    evolve.reorganize_every = Some(case.reorganize_every);
+    let model = Burgers::new::<2>(case.re)?;
+    let mut out_seconds = 0.0;
+    let state = dist::burgers(comm, state, &model, &evolve, case.t_end, &mut reorganizer, observer, |s, info| {
+        if let Some(dir) = &output.vtk_dir
+            && output.vtk_every > 0
+            && info.step % output.vtk_every == 0
+            && s.t < case.t_end
+        {
+            let c = Instant::now();
+            let set = owned_set(&s.owned, &[("u", &s.u)])?;
+            let (pvtp, wrote) = write_pieces(comm, dir, &format!("burgers_{label}_{:05}", info.step), &set)?;
+            series.push((s.t, pvtp));
+            files.extend(wrote);
+            out_seconds += c.elapsed().as_secs_f64();
+        }
+        Ok(())
+    })?;
+    timings.output += out_seconds;
+    timings.rates = state.timings.rates;
+    timings.reorganize = state.timings.reorganize;
+
+    // Score: every rank its own particles, the sums over the ranks in rank order.
+    let t = Instant::now();
+    let positions = state.owned.owned_positions();
+    let refv = reference.eval_many(&positions);
+    let scale = reference.max_abs();
+    let (mut max_e, mut sum2): (Real, Real) = (0.0, 0.0);
+    for (v, r) in state.u.iter().zip(&refv) {
+        max_e = max_e.max((v - r).abs());
+        sum2 += (v - r).powi(2);
+    }
+    let n = state.total();
+    let max_e = comm.max(&[max_e])[0];
+    let sum2: Real = comm.all_gather_real(sum2).iter().sum();
+    let (max_error, rms_error) = (max_e / scale, (sum2 / n as Real).sqrt() / scale);
+    timings.scoring = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    let error: Vec<Real> = state.u.iter().zip(&refv).map(|(v, r)| v - r).collect();
+    let set = owned_set(&state.owned, &[("u", &state.u), ("u_reference", &refv), ("error", &error)])?;
+    if let Some(dir) = &output.vtk_dir {
+        let (pvtp, wrote) = write_pieces(comm, dir, &format!("burgers_{label}_final"), &set)?;
+        series.push((case.t_end, pvtp));
+        files.extend(wrote);
+        if comm.rank() == 0 {
+            let pvd = dir.join(format!("burgers_{label}.pvd"));
+            comm.agree(aniso_particles::io::vtk::write_pvd(&pvd, &series))?;
+            files.push(pvd);
+        } else {
+            comm.agree(Ok(()))?;
+        }
+    }
+    let all = dist::gather_set(comm, &set, &state.owned.owned_ids(), n)?;
+    if let (Some(dir), Some(all)) = (&output.png_dir, &all) {
+        let title = format!("t = 0.126/Re, {label}, N = {n}, max error {max_error:.2e}");
+        files.extend(comm.agree(picture(dir, &format!("burgers_{label}_final"), all, &title))?);
+    } else if output.png_dir.is_some() {
+        comm.agree(Ok(()))?;
+    }
+    timings.output += t.elapsed().as_secs_f64();
+    timings.total = t_total.elapsed().as_secs_f64();
+    let (steps, reorganizations, n_history) = (state.steps, state.reorganizations, state.n_history);
+    let (positions, tensors, values, reference) = match all {
+        Some(all) => (
+            all.positions().to_vec(),
+            all.metrics().iter().map(|m| m.smoothing_tensor()).collect(),
+            all.field("u")?.to_vec(),
+            all.field("u_reference")?.to_vec(),
+        ),
+        None => Default::default(),
+    };
+    Ok(BurgersRun {
+        label,
+        n,
+        n_history,
+        steps,
+        reorganizations,
+        max_error,
+        rms_error,
+        timings,
+        positions,
+        tensors,
+        values,
+        reference,
+        files,
+    })
 }

@@ -37,6 +37,36 @@ impl<const D: usize> Decomposition<D> {
     /// given, else the particles' bounding box. Fails (on every rank) on a non-finite position,
     /// naming it by its index in this rank's share.
     pub fn balanced<C: Comm>(comm: &C, positions: &[[Real; D]], periodic: Option<&PeriodicBox<D>>) -> Result<Self> {
+        Self::build(comm, positions, None, periodic)
+    }
+
+    /// The decomposition balanced by weight instead of count: every rank's box holds about
+    /// `1/K` of the total weight (`weights`: one per particle of this rank's share, finite and
+    /// non-negative), each cut found by bisection on its coordinate to the spacing of `f64`, the
+    /// sums taken in rank order (the same on every rank). What a self-organization balances on
+    /// before it creates its particles: each old particle weighted by the new particles its
+    /// target resolution asks for. Fails (on every rank) on a bad weight or a length mismatch.
+    pub fn balanced_weighted<C: Comm>(
+        comm: &C,
+        positions: &[[Real; D]],
+        weights: &[Real],
+        periodic: Option<&PeriodicBox<D>>,
+    ) -> Result<Self> {
+        comm.agree(crate::error::check_len("weights (one per particle)", positions.len(), weights.len()).and_then(
+            |_| match weights.iter().position(|w| !(w.is_finite() && *w >= 0.0)) {
+                Some(i) => Err(Error::NonFinite { what: "weight (finite, ≥ 0)".into(), index: i, value: weights[i] }),
+                None => Ok(()),
+            },
+        ))?;
+        Self::build(comm, positions, Some(weights), periodic)
+    }
+
+    fn build<C: Comm>(
+        comm: &C,
+        positions: &[[Real; D]],
+        weights: Option<&[Real]>,
+        periodic: Option<&PeriodicBox<D>>,
+    ) -> Result<Self> {
         let bad = positions.iter().enumerate().find_map(|(i, p)| p.iter().find(|v| !v.is_finite()).map(|v| (i, *v)));
         comm.agree(match bad {
             Some((i, v)) => Err(Error::NonFinite { what: "position".into(), index: i, value: v }),
@@ -62,16 +92,18 @@ impl<const D: usize> Decomposition<D> {
         let mut d = Decomposition { lo, hi, periodic: periodic.copied(), nodes: Vec::new(), boxes: Vec::new() };
         d.boxes = vec![(lo, hi); comm.size()];
         let local: Vec<[Real; D]> = positions.iter().map(|p| d.wrapped(*p)).collect();
-        d.split(comm, &local, lo, hi, 0, comm.size());
+        d.split(comm, &local, weights, lo, hi, 0, comm.size());
         Ok(d)
     }
 
-    /// Builds the node of ranks `r0..r1` over the box `[lo, hi]` holding `pts` of this rank;
-    /// returns its index.
+    /// Builds the node of ranks `r0..r1` over the box `[lo, hi]` holding `pts` of this rank
+    /// (with their `weights`, or counted); returns its index.
+    #[allow(clippy::too_many_arguments)]
     fn split<C: Comm>(
         &mut self,
         comm: &C,
         pts: &[[Real; D]],
+        weights: Option<&[Real]>,
         lo: [Real; D],
         hi: [Real; D],
         r0: usize,
@@ -85,19 +117,41 @@ impl<const D: usize> Decomposition<D> {
         }
         self.nodes.push(Node::Leaf(r0));
         let axis = (0..D).fold(0, |a, k| if hi[k] - lo[k] > hi[a] - lo[a] { k } else { a });
-        let total = comm.sum(&[pts.len() as u64])[0];
         let (k, kl) = ((r1 - r0) as u64, ((r1 - r0) / 2) as u64);
-        let target = (total * kl + k / 2) / k;
-        let mut xs: Vec<Real> = pts.iter().map(|p| p[axis]).collect();
-        xs.sort_by(|a, b| a.total_cmp(b));
+        let mut order: Vec<usize> = (0..pts.len()).collect();
+        order.sort_by(|&a, &b| pts[a][axis].total_cmp(&pts[b][axis]));
+        let xs: Vec<Real> = order.iter().map(|&i| pts[i][axis]).collect();
+        // The measure below a cut: a count (exact, in integers), or the weights' sum, over the
+        // ranks in rank order.
+        let prefix: Option<Vec<Real>> = weights.map(|w| {
+            let mut acc = 0.0;
+            std::iter::once(0.0)
+                .chain(order.iter().map(|&i| {
+                    acc += w[i];
+                    acc
+                }))
+                .collect()
+        });
+        let below = |cut: Real| -> (u64, Real) {
+            let j = xs.partition_point(|&x| x < cut);
+            match &prefix {
+                None => (comm.sum(&[j as u64])[0], 0.0),
+                Some(p) => (0, comm.all_gather_real(p[j]).iter().sum()),
+            }
+        };
+        let total = match &prefix {
+            None => (comm.sum(&[pts.len() as u64])[0], 0.0),
+            Some(p) => (0, comm.all_gather_real(p[p.len() - 1]).iter().sum::<Real>()),
+        };
+        let target = ((total.0 * kl + k / 2) / k, total.1 * kl as Real / k as Real);
         let (mut a, mut b) = (lo[axis], hi[axis]);
         let mut cut = 0.5 * (a + b);
         for _ in 0..CUT_STEPS {
-            let below = comm.sum(&[xs.partition_point(|&x| x < cut) as u64])[0];
-            if below == target {
+            let (n, w) = below(cut);
+            if prefix.is_none() && n == target.0 {
                 break;
             }
-            if below < target {
+            if (prefix.is_none() && n < target.0) || (prefix.is_some() && w < target.1) {
                 a = cut;
             } else {
                 b = cut;
@@ -108,14 +162,24 @@ impl<const D: usize> Decomposition<D> {
             }
             cut = next;
         }
-        let (left_pts, right_pts): (Vec<[Real; D]>, Vec<[Real; D]>) = pts.iter().partition(|p| p[axis] < cut);
+        let mut left = (Vec::new(), Vec::new());
+        let mut right = (Vec::new(), Vec::new());
+        for (i, p) in pts.iter().enumerate() {
+            let side = if p[axis] < cut { &mut left } else { &mut right };
+            side.0.push(*p);
+            if let Some(w) = weights {
+                side.1.push(w[i]);
+            }
+        }
         let (mut lhi, mut rlo) = (hi, lo);
         lhi[axis] = cut;
         rlo[axis] = cut;
         let r_mid = r0 + (r1 - r0) / 2;
-        let left = self.split(comm, &left_pts, lo, lhi, r0, r_mid);
-        let right = self.split(comm, &right_pts, rlo, hi, r_mid, r1);
-        self.nodes[id] = Node::Split { axis, cut, left, right };
+        let lw = weights.map(|_| left.1.as_slice());
+        let rw = weights.map(|_| right.1.as_slice());
+        let l = self.split(comm, &left.0, lw, lo, lhi, r0, r_mid);
+        let r = self.split(comm, &right.0, rw, rlo, hi, r_mid, r1);
+        self.nodes[id] = Node::Split { axis, cut, left: l, right: r };
         id
     }
 
@@ -212,6 +276,37 @@ mod tests {
         }
         let one = Decomposition::balanced(&Solo, &pts, None).unwrap();
         assert!(pts.iter().all(|p| one.owner(p) == 0));
+    }
+
+    #[test]
+    fn balanced_by_weight() {
+        // Uniform points, the weight 9 on the left fifth: each of K boxes holds 1/K of the weight
+        // (to a particle's weight), the same on every rank whatever the share.
+        let pts = sample::uniform_random::<2>(4000, [0.0; 2], [1.0; 2], 5).unwrap();
+        let w = |p: &[Real; 2]| if p[0] < 0.2 { 9.0 } else { 1.0 };
+        let total: Real = pts.iter().map(w).sum();
+        for k in [2, 3, 4] {
+            let ds = threads(k, |c| {
+                let mine: Vec<[Real; 2]> = pts.iter().skip(c.rank()).step_by(c.size()).copied().collect();
+                let wm: Vec<Real> = mine.iter().map(w).collect();
+                Decomposition::balanced_weighted(c, &mine, &wm, None).unwrap()
+            });
+            assert!(ds.windows(2).all(|x| x[0] == x[1]), "the same decomposition on every rank");
+            let mut sums = vec![0.0; k];
+            for p in &pts {
+                sums[ds[0].owner(p)] += w(p);
+            }
+            for s in &sums {
+                assert!((s - total / k as Real).abs() <= 9.0 * (k as Real), "{k} ranks: weights {sums:?}");
+            }
+        }
+        // A bad weight fails on every rank.
+        let r = threads(2, |c| {
+            let mine = vec![[0.5; 2]; 3];
+            let wm = if c.rank() == 1 { vec![1.0, Real::NAN, 1.0] } else { vec![1.0; 3] };
+            Decomposition::balanced_weighted(c, &mine, &wm, None).is_err()
+        });
+        assert!(r.iter().all(|&e| e));
     }
 
     #[test]

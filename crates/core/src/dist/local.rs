@@ -595,3 +595,45 @@ pub fn gather<C: Comm>(comm: &C, ids: &[u64], values: &[Real], n: usize) -> Resu
     };
     comm.agree(out)
 }
+
+/// Gathers the ranks' particles onto rank 0 as one set in global order: every rank passes the
+/// particles it owns (`set`: positions, metrics and fields, the same field names in the same
+/// order on every rank) and their global numbers `ids` (`0..n` over the ranks, each once).
+/// `Some(set)` on rank 0 (particle `i` is global number `i`; metrics travel as their [`Pack`]
+/// words, so they arrive bitwise), `None` elsewhere.
+pub fn gather_set<C: Comm, const D: usize, M: Kernel<D> + Pack>(
+    comm: &C,
+    set: &ParticleSet<D, M>,
+    ids: &[u64],
+    n: usize,
+) -> Result<Option<ParticleSet<D, M>>>
+where
+    Const<D>: SpaceDim<D>,
+{
+    let (p, m) = (set.positions(), set.metrics());
+    let w = M::WORDS;
+    let mut words = Vec::with_capacity(m.len() * w);
+    for mm in m {
+        mm.pack(&mut words);
+    }
+    let names: Vec<&str> = set.field_names().collect();
+    let mut columns: Vec<Vec<Real>> = (0..D).map(|k| p.iter().map(|x| x[k]).collect()).collect();
+    columns.extend((0..w).map(|j| (0..m.len()).map(|i| words[i * w + j]).collect()));
+    for name in &names {
+        columns.push(set.field(name)?.to_vec());
+    }
+    let mut gathered = Vec::with_capacity(columns.len());
+    for col in &columns {
+        gathered.push(gather(comm, ids, col, n)?);
+    }
+    let Some(g) = gathered.into_iter().collect::<Option<Vec<Vec<Real>>>>() else {
+        return Ok(None);
+    };
+    let positions: Vec<[Real; D]> = (0..n).map(|i| std::array::from_fn(|k| g[k][i])).collect();
+    let metrics: Vec<M> = (0..n).map(|i| M::unpack(&(0..w).map(|j| g[D + j][i]).collect::<Vec<_>>())).collect();
+    let mut all = ParticleSet::new(positions, metrics)?;
+    for (k, name) in names.iter().enumerate() {
+        all.add_field(name, g[D + w + k].clone())?;
+    }
+    Ok(Some(all))
+}

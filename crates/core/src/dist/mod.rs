@@ -33,7 +33,8 @@
 //!    migration after it, termination on global sums); see its module docs for the ghost rules.
 //! 8. [`burgers`]: Burgers time stepping on the ranks (the Laplacian rebuilt at every stage,
 //!    the step the smallest over the ranks, migration after every step, self-organization by a
-//!    [`DistReorganizer`] on its schedule).
+//!    [`DistReorganizer`] on its schedule, the decomposition re-balanced after it where the
+//!    shares have drifted apart).
 //!
 //! Transport is the [`Comm`] trait: [`Solo`] (one process), [`threads`] (ranks as threads of one
 //! process: what the library's own tests run on), and with the `mpi` feature `MpiComm`
@@ -53,8 +54,8 @@ mod organize;
 pub use comm::{Comm, Solo, Threads, threads};
 pub use decomposition::Decomposition;
 pub use energy::{DistPairEnergy, pair_ghost_width, relax};
-pub use evolve::{DistEvolved, DistReorganizer, burgers};
-pub use local::{LocalSet, Owned, apply, gather, leading_term, migrate, rebalance, stencils};
+pub use evolve::{DistEvolved, DistReorganizer, REBALANCE_ABOVE, burgers};
+pub use local::{LocalSet, Owned, apply, gather, gather_set, leading_term, migrate, rebalance, stencils};
 #[cfg(feature = "mpi")]
 pub use mpi::MpiComm;
 pub use organize::{DistOrganized, organize};

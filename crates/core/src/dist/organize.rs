@@ -37,9 +37,13 @@
 //! so the decisions do not depend on the decomposition: a run on `K` ranks takes the steps of one
 //! process up to the rounding of sums taken in another order (the minimizer's inner products,
 //! the energy), which can flip a close decision late in a run. Measured: see the tests
-//! (`it/distributed.rs`) and BENCHMARKS. The decomposition stays that of the old set during the
-//! run (the old set's ghost layer is built once); [`rebalance`](super::rebalance) the result where
-//! the counts drift. The fill start ([`StartRule::Fill`]) fills every rank's box on its own (walls at the
+//! (`it/distributed.rs`) and BENCHMARKS. **Balance**: once the targets are known, every old
+//! particle asks for `det T_old / det T_target` new ones (the demand's terms); where the ranks'
+//! shares of that demand are apart by more than [`REBALANCE_ABOVE`](super::REBALANCE_ABOVE), the
+//! boxes are cut again by those weights ([`Decomposition::balanced_weighted`]) and the old set
+//! migrates to them with its fields and targets before anything is created, so the new set comes
+//! out balanced ([`DistOrganized::decomposition`] is the one it lives in). The decomposition then
+//! stays during the run (the old set's ghost layer is built once). The fill start ([`StartRule::Fill`]) fills every rank's box on its own (walls at the
 //! box's faces), and the first removal and insertion passes mend the seams.
 
 use std::time::Instant;
@@ -82,6 +86,9 @@ pub struct DistOrganized<const D: usize, M> {
     pub ids: Vec<u64>,
     /// The new particles on all ranks.
     pub total: usize,
+    /// The decomposition the new particles live in: the one given, or, where the demand was
+    /// out of balance in it, the one balanced by the demand (module docs).
+    pub decomposition: Decomposition<D>,
 }
 
 impl<const D: usize, M: Kernel<D> + Pack> DistOrganized<D, M>
@@ -170,11 +177,52 @@ where
             .map_err(|e| e.globalized(wide.ids()));
     let target_wide = comm.agree(target_wide)?;
     let d_own: Vec<Mon::Metric> = wide.owned_indices().iter().map(|&l| target_wide[l]).collect();
+    let own_old = comm.agree(ParticleSet::new(old.owned_positions(), old.owned_metrics()))?;
+    let asks = stages::demand_terms(&own_old, &d_own);
+    let shares = comm.all_gather_real(asks.iter().sum());
+    let demand: Real = shares.iter().sum();
+    let (max_particles, why) = stages::particle_bound(&o, demand, total_old)?;
+    // 2b. Balance by the demand: where the boxes' shares of the new particles (each old particle
+    // asks for det T_old / det T_target of them) are apart by more than `REBALANCE_ABOVE`, the
+    // boxes are cut again by those weights and the old set migrates to them with its fields and
+    // targets (its ghost layer built again), so that every rank creates and moves about as many
+    // new particles as the others.
+    let most = shares.iter().copied().fold(0.0, Real::max);
+    let balanced = (comm.size() > 1 && most > super::REBALANCE_ABOVE * demand / comm.size() as Real)
+        .then(|| -> Result<_> {
+            let nd = Decomposition::balanced_weighted(comm, &old.owned_positions(), &asks, dec.periodic())?;
+            let w = <Mon::Metric as Pack>::WORDS;
+            let mut words = Vec::with_capacity(n_old * w);
+            for m in &d_own {
+                m.pack(&mut words);
+            }
+            let packed: Vec<Vec<Real>> = (0..w).map(|j| (0..n_old).map(|i| words[i * w + j]).collect()).collect();
+            let cols: Vec<&[Real]> = fields.iter().map(|(_, v)| *v).chain(packed.iter().map(Vec::as_slice)).collect();
+            let moved = migrate(comm, &nd, &old.owned_positions(), &old.owned_metrics(), &old_ids, &cols)?;
+            let nf = fields.len();
+            let n = moved.local.owned();
+            let d_own: Vec<Mon::Metric> = (0..n)
+                .map(|i| <Mon::Metric as Pack>::unpack(&(0..w).map(|j| moved.fields[nf + j][i]).collect::<Vec<_>>()))
+                .collect();
+            let values: Vec<Vec<Real>> = moved.fields[..nf].to_vec();
+            Ok((nd, moved.local, d_own, values))
+        })
+        .transpose()?;
+    let (dec, old, d_own, wide, moved_fields) = match balanced {
+        Some((nd, moved, d_own, values)) => {
+            let wide = moved.with_ghosts(comm, &nd, 1.5 * o.r_star * (dmax + lambda_old))?;
+            (std::borrow::Cow::Owned(nd), moved, d_own, wide, Some(values))
+        }
+        None => (std::borrow::Cow::Borrowed(dec), old, d_own, wide, None),
+    };
+    let dec: &Decomposition<D> = &dec;
+    let fields: Vec<(&str, &[Real])> = match &moved_fields {
+        Some(values) => fields.iter().zip(values).map(|((name, _), v)| (*name, v.as_slice())).collect(),
+        None => fields.to_vec(),
+    };
+    let old_ids = old.owned_ids();
     let d_old = refreshed_metrics(comm, &wide, &d_own)?;
     timings.monitor = t.elapsed().as_secs_f64();
-    let own_old = comm.agree(ParticleSet::new(old.owned_positions(), old.owned_metrics()))?;
-    let demand: Real = comm.all_gather_real(stages::demand(&own_old, &d_own)).iter().sum();
-    let (max_particles, why) = stages::particle_bound(&o, demand, total_old)?;
 
     // 3. The start: the old set coarsened to 0.9 target spacings, or a fill of every rank's box.
     let t = Instant::now();
@@ -336,7 +384,7 @@ where
         max_particles,
         timings,
     };
-    Ok(DistOrganized { organized, ids: cur.owned_ids(), total })
+    Ok(DistOrganized { organized, ids: cur.owned_ids(), total, decomposition: dec.clone() })
 }
 
 /// The metrics of every particle of `local` (owned and ghosts) from those of its owned ones,

@@ -154,8 +154,16 @@ pub fn demand<const D: usize, M0: Kernel<D>, M: Kernel<D>>(set: &ParticleSet<D, 
 where
     Const<D>: SpaceDim<D>,
 {
+    demand_terms(set, target).iter().sum()
+}
+
+/// The terms of [`demand`]: the new particles each old particle asks for, `det T_p / det D_p`.
+pub fn demand_terms<const D: usize, M0: Kernel<D>, M: Kernel<D>>(set: &ParticleSet<D, M0>, target: &[M]) -> Vec<Real>
+where
+    Const<D>: SpaceDim<D>,
+{
     let det = |m: Matrix<D>| <Const<D> as SpaceDim<D>>::determinant(&m).abs();
-    set.metrics().iter().zip(target).map(|(a, b)| det(a.smoothing_tensor()) / det(b.smoothing_tensor())).sum()
+    set.metrics().iter().zip(target).map(|(a, b)| det(a.smoothing_tensor()) / det(b.smoothing_tensor())).collect()
 }
 
 /// The particle bound of a run (`o.max_particles` for the monitor's `demand` and a start of

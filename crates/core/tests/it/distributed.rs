@@ -2,7 +2,8 @@
 //! with the `mpi` feature, `.ci/mpi`) against one process holding every particle: the same
 //! supports, row by row in the same order, and bitwise the same derivatives.
 
-use aniso_particles::dist::{self, Comm, Decomposition};
+use aniso_particles::dist::{self, Comm, Decomposition, DistEvolved};
+use aniso_particles::observe::StepInfo;
 use aniso_particles::prelude::*;
 
 use crate::common::random_points;
@@ -402,6 +403,18 @@ fn burgers_on_ranks_steps_as_one_process() {
             let mut o = EvolveOptions::new(domain);
             o.reorganize_every = reorganize.then_some(5);
             o.reorganize_when_widened = None;
+            let mut state = DistEvolved::start(c, dec, &owned.local, &owned.fields[0]).unwrap();
+            // Re-balance after every self-organization that leaves the shares apart by more than
+            // a particle: the shares seen after it are then within one particle of each other.
+            state.rebalance_above = 1.0;
+            let balanced_after = |s: &DistEvolved<2, Iso>, info: &StepInfo| {
+                if info.reorganized && s.rebalances > 0 {
+                    let loads: Vec<u64> = c.all_gather(&[s.owned.owned() as u64]).iter().map(|l| l[0]).collect();
+                    let (lo, hi) = (loads.iter().min().unwrap(), loads.iter().max().unwrap());
+                    assert!(hi - lo <= 1, "step {}: shares {loads:?} after re-balancing", info.step);
+                }
+                Ok(())
+            };
             let r = if reorganize {
                 let res = Resolution::new(0.03, 0.06, 2.0).unwrap();
                 let mut org = SelfOrganizer::new(
@@ -409,11 +422,11 @@ fn burgers_on_ranks_steps_as_one_process() {
                     Lbfgs::new(Backtracking::default()),
                     OrganizeOptions::new(domain),
                 );
-                dist::burgers(c, &dec, &owned.local, &owned.fields[0], &model, &o, t_end, &mut org).unwrap()
+                dist::burgers(c, state, &model, &o, t_end, &mut org, &mut (), balanced_after).unwrap()
             } else {
-                dist::burgers(c, &dec, &owned.local, &owned.fields[0], &model, &o, t_end, &mut NoReorganization)
-                    .unwrap()
+                dist::burgers(c, state, &model, &o, t_end, &mut NoReorganization, &mut (), balanced_after).unwrap()
             };
+            assert!(!reorganize || size == 1 || r.rebalances > 0, "{size} ranks: never re-balanced");
             let own = r.owned.owned_ids();
             let total = r.n_history.last().unwrap().1;
             let p = r.owned.owned_positions();
@@ -453,5 +466,55 @@ fn burgers_on_ranks_steps_as_one_process() {
         );
         assert!(dn < 0.03, "{size} ranks: N {} against {}", u.len(), one.len());
         assert!((lo - lo1).abs() < 0.02 * lo1.abs() && (hi - hi1).abs() < 0.02 * hi1.abs());
+    }
+}
+
+/// A feature on one side of the box: the boxes balanced on the uniform start would give one rank
+/// most of the new particles; the organizer re-cuts them by its demand before it creates any, so
+/// the new set's shares on 2 and 3 ranks are within 15 % of each other (they would be 3:1 and
+/// worse on the start's boxes), and the count is one process's within 3 %.
+#[test]
+fn self_organization_balances_a_lopsided_demand() {
+    use aniso_particles::monitor::{Isotropic, Resolution};
+    use aniso_particles::optim::{Backtracking, Lbfgs};
+    use aniso_particles::organize::{OrganizeOptions, SelfOrganizer};
+    let pts = random_points::<2>(2000, 61);
+    let h = (1.0 / pts.len() as f64).sqrt();
+    let bump = |x: &[f64; 2]| ((((x[0] - 0.2).powi(2) + (x[1] - 0.5).powi(2)).sqrt() - 0.12) / 0.04).tanh();
+    let u: Vec<f64> = pts.iter().map(bump).collect();
+    let domain = PeriodicBox::new([0.0; 2], [1.0; 2], [false; 2]).unwrap();
+    let organizer = || {
+        let res = Resolution::new(0.012, 0.08, 2.0).unwrap();
+        SelfOrganizer::new(
+            Isotropic { resolution: res },
+            Lbfgs::new(Backtracking::default()),
+            OrganizeOptions::new(domain),
+        )
+    };
+    let mut set = ParticleSet::with_uniform_metric(pts.clone(), Iso::new(h).unwrap()).unwrap();
+    set.add_field("u", u.clone()).unwrap();
+    let one = organizer().run(&set, "u", &mut ()).unwrap().set.len();
+    for size in [2, 3] {
+        let out = dist::threads(size, |c| {
+            let share: Vec<usize> = (c.rank()..pts.len()).step_by(size).collect();
+            let pos: Vec<[f64; 2]> = share.iter().map(|&i| pts[i]).collect();
+            let met = vec![Iso::new(h).unwrap(); pos.len()];
+            let ids: Vec<u64> = share.iter().map(|&i| i as u64).collect();
+            let uu: Vec<f64> = share.iter().map(|&i| u[i]).collect();
+            let dec = Decomposition::balanced(c, &pos, None).unwrap();
+            let owned = dist::migrate(c, &dec, &pos, &met, &ids, &[&uu]).unwrap();
+            let r = dist::organize(c, &mut organizer(), &dec, &owned.local, &[("u", &owned.fields[0])], "u", &mut ())
+                .unwrap();
+            // Every new particle lies in the box of its rank in the decomposition returned.
+            let own = r.organized.set.positions().iter().all(|x| r.decomposition.owner(x) == c.rank());
+            (r.organized.set.len(), r.total, r.decomposition != dec, own)
+        });
+        let shares: Vec<usize> = out.iter().map(|o| o.0).collect();
+        let total = out[0].1;
+        eprintln!("{size} ranks: shares {shares:?}, N {total} (one process {one})");
+        assert!(out.iter().all(|o| o.2 && o.3), "{size} ranks: not re-balanced, or a particle outside its box");
+        let (lo, hi) = (*shares.iter().min().unwrap() as f64, *shares.iter().max().unwrap() as f64);
+        assert!(hi <= 1.15 * lo, "{size} ranks: shares {shares:?}");
+        assert!((total as f64 / one as f64 - 1.0).abs() < 0.03, "{size} ranks: N {total} against {one}");
     }
 }

@@ -1,9 +1,10 @@
 //! Time stepping: design order of the Runge–Kutta schemes, the reference solver's exactness and
 //! convergence, periodic boundaries, a collapsing time step, and the files users look at.
 
+use aniso_particles::dist;
 use aniso_particles::evolve::models::laplacian_method;
 use aniso_particles::evolve::*;
-use aniso_particles::io::vtk::{read_pvd, read_vtp_summary};
+use aniso_particles::io::vtk::{read_pvd, read_pvtp, read_vtp_summary};
 use aniso_particles::monitor::{Isotropic, Resolution};
 use aniso_particles::optim::{Backtracking, Lbfgs};
 use aniso_particles::organize::{OrganizeOptions, SelfOrganizer};
@@ -220,4 +221,80 @@ fn burgers_to_a_tolerance() {
     assert!(runs[1].n > runs[0].n, "N {} then {}", runs[0].n, runs[1].n);
     assert!(runs[1].max_error < runs[0].max_error, "errors {:.2e} then {:.2e}", runs[0].max_error, runs[1].max_error);
     assert!(BurgersCase { tolerance: Some(1.5), ..BurgersCase::paper(MonitorKind::Iso) }.validate().is_err());
+}
+
+/// The Burgers experiment on the ranks ([`burgers::run_ranks`], ranks as threads): on one rank
+/// it is one process's run bitwise (particles, values, errors). On two and three ranks, with the
+/// decomposition re-balanced after self-organizations, the particle count is one process's within
+/// 1.5 % on the mean over three seeds (one seed's count varies by about ±1.2 % on one process
+/// alone) and 4 % each, the max error within a quarter of one process's, and the VTK output is
+/// one piece per rank under a `.pvtp` per snapshot, the `.pvd` listing them, the last holding
+/// every particle.
+#[test]
+fn burgers_on_ranks_matches_one_process() {
+    let mut case = BurgersCase::paper(MonitorKind::Aniso(5.0));
+    case.t_end = 0.03 / case.re;
+    case.dmin = 0.03;
+    case.start_n = 24;
+    case.reference_n = 64;
+    case.reorganize_every = 3;
+    let reference = case.reference().unwrap();
+    let none = BurgersOutput::default();
+    let one = burgers::run(&case, &reference, &none, &mut ()).unwrap();
+    let solo = dist::threads(1, |c| burgers::run_ranks(c, &case, &reference, &none, &mut ()).unwrap()).remove(0);
+    assert_eq!(solo.positions, one.positions);
+    assert_eq!(solo.values, one.values);
+    assert_eq!((solo.max_error, solo.rms_error, solo.steps), (one.max_error, one.rms_error, one.steps));
+    for size in [2, 3] {
+        let mut ratios = Vec::new();
+        for seed in 1..=3 {
+            let case = BurgersCase { seed, ..case };
+            let one = if seed == 1 { one.clone() } else { burgers::run(&case, &reference, &none, &mut ()).unwrap() };
+            let dir = std::env::temp_dir().join(format!("aniso-burgers-ranks-{}-{size}", std::process::id()));
+            let out = BurgersOutput { vtk_dir: Some(dir.clone()), vtk_every: 2, png_dir: None };
+            let out = if seed == 1 { &out } else { &none };
+            let runs = dist::threads(size, |c| burgers::run_ranks(c, &case, &reference, out, &mut ()).unwrap());
+            let r = &runs[0];
+            eprintln!(
+                "{size} ranks, seed {seed}: N {} (one process {}), max error {:.3e} ({:.3e}), {} steps ({})",
+                r.n, one.n, r.max_error, one.max_error, r.steps, one.steps
+            );
+            let alike = |(k, x): (usize, &burgers::BurgersRun)| {
+                x.n == r.n && x.max_error == r.max_error && x.positions.is_empty() == (k > 0)
+            };
+            assert!(runs.iter().enumerate().all(alike), "the ranks disagree, or a rank other than 0 holds particles");
+            assert_eq!(r.positions.len(), r.n);
+            let ratio = r.n as f64 / one.n as f64;
+            assert!((ratio - 1.0).abs() < 0.04, "{size} ranks, seed {seed}: N {} against {}", r.n, one.n);
+            assert!(
+                (r.max_error - one.max_error).abs() < 0.25 * one.max_error,
+                "{size} ranks: max error {:.3e}",
+                r.max_error
+            );
+            ratios.push(ratio);
+            if seed > 1 {
+                continue;
+            }
+            let series = read_pvd(&dir.join("burgers_aniso.pvd")).unwrap();
+            assert_eq!(series.len(), 1 + (r.steps - 1) / 2 + 1, "{} steps", r.steps);
+            for (_, f) in &series {
+                assert_eq!(f.extension().unwrap(), "pvtp");
+            }
+            let last = read_pvtp(&series.last().unwrap().1).unwrap();
+            assert_eq!(last.points, r.n);
+            for name in ["u", "u_reference", "error", "smoothing_tensor"] {
+                assert!(last.array(name).is_some(), "{name} missing from the last snapshot");
+            }
+            for rank in 0..size {
+                assert!(dir.join(format!("burgers_aniso_final_{rank}.vtp")).is_file());
+            }
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+        let mean = ratios.iter().sum::<f64>() / ratios.len() as f64;
+        assert!((mean - 1.0).abs() < 0.015, "{size} ranks: N / N(one process) {ratios:?}");
+    }
+    // A run to a tolerance is refused on the ranks, on every rank alike.
+    let tol = BurgersCase { tolerance: Some(0.1), ..case };
+    let errs = dist::threads(2, |c| burgers::run_ranks(c, &tol, &reference, &none, &mut ()).is_err());
+    assert!(errs.iter().all(|&e| e));
 }
