@@ -421,11 +421,7 @@ fn evolve_and_score<
     let values = set.field("u")?.to_vec();
     let refv = reference.eval_many(&positions);
     let scale = reference.max_abs();
-    let (mut max_e, mut sum2): (Real, Real) = (0.0, 0.0);
-    for (v, r) in values.iter().zip(&refv) {
-        max_e = max_e.max((v - r).abs());
-        sum2 += (v - r).powi(2);
-    }
+    let (max_e, sum2) = deviations(&values, &refv);
     let n = positions.len();
     let (max_error, rms_error) = (max_e / scale, (sum2 / n as Real).sqrt() / scale);
     timings.scoring = t.elapsed().as_secs_f64();
@@ -464,6 +460,11 @@ fn evolve_and_score<
         reference: refv,
         files,
     })
+}
+
+/// The largest `|v − r|` and the sum of `(v − r)²` over the pairs of `values` and `reference`.
+fn deviations(values: &[Real], reference: &[Real]) -> (Real, Real) {
+    values.iter().zip(reference).fold((0.0, 0.0), |(m, s), (v, r)| (Real::max(m, (v - r).abs()), s + (v - r).powi(2)))
 }
 
 fn picture<M: Kernel<2>>(dir: &Path, stem: &str, set: &ParticleSet<2, M>, title: &str) -> Result<Vec<PathBuf>> {
@@ -643,11 +644,7 @@ where
     let positions = state.owned.owned_positions();
     let refv = reference.eval_many(&positions);
     let scale = reference.max_abs();
-    let (mut max_e, mut sum2): (Real, Real) = (0.0, 0.0);
-    for (v, r) in state.u.iter().zip(&refv) {
-        max_e = max_e.max((v - r).abs());
-        sum2 += (v - r).powi(2);
-    }
+    let (max_e, sum2) = deviations(&state.u, &refv);
     let n = state.total();
     let max_e = comm.max(&[max_e])[0];
     let sum2: Real = comm.all_gather_real(sum2).iter().sum();

@@ -163,18 +163,20 @@ fn collapsing_time_step_is_an_error() {
     ));
 }
 
+/// The paper's case, gradient-aligned, cut short and coarse for a test: t = 0.03/Re, Dmin 0.03,
+/// a 24² start, a 64² reference, self-organized every 3 steps.
+fn short_case() -> BurgersCase {
+    let paper = BurgersCase::paper(MonitorKind::Aniso(5.0));
+    BurgersCase { t_end: 0.03 / paper.re, dmin: 0.03, start_n: 24, reference_n: 64, reorganize_every: 3, ..paper }
+}
+
 /// A short Burgers run writes a VTK series with a `.pvd` collection (read back: one entry per
 /// snapshot, every file with the particles of its time, the fields and the 3×3 smoothing tensor)
 /// and an SVG picture with one mark per particle; its error against the reference is small.
 #[test]
 fn burgers_files_and_accuracy() {
     let dir = std::env::temp_dir().join(format!("aniso-evolve-test-{}", std::process::id()));
-    let mut case = BurgersCase::paper(MonitorKind::Aniso(5.0));
-    case.t_end = 0.03 / case.re;
-    case.dmin = 0.03;
-    case.start_n = 24;
-    case.reference_n = 64;
-    case.reorganize_every = 3;
+    let case = short_case();
     let reference = case.reference().unwrap();
     let out = BurgersOutput { vtk_dir: Some(dir.join("vtk")), vtk_every: 2, png_dir: Some(dir.clone()) };
     let r = burgers::run(&case, &reference, &out, &mut ()).unwrap();
@@ -232,12 +234,7 @@ fn burgers_to_a_tolerance() {
 /// every particle.
 #[test]
 fn burgers_on_ranks_matches_one_process() {
-    let mut case = BurgersCase::paper(MonitorKind::Aniso(5.0));
-    case.t_end = 0.03 / case.re;
-    case.dmin = 0.03;
-    case.start_n = 24;
-    case.reference_n = 64;
-    case.reorganize_every = 3;
+    let case = short_case();
     let reference = case.reference().unwrap();
     let none = BurgersOutput::default();
     let one = burgers::run(&case, &reference, &none, &mut ()).unwrap();
