@@ -71,7 +71,7 @@ pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
     cuts.push(body.len());
     cuts.dedup();
     let newlines: Vec<usize> =
-        cuts.windows(2).map(|w| body[w[0]..w[1]].iter().filter(|&&b| b == b'\n').count()).collect();
+        cuts.par_windows(2).map(|w| body[w[0]..w[1]].iter().filter(|&&b| b == b'\n').count()).collect();
     let mut first_line = vec![lines_before; newlines.len()];
     for i in 1..newlines.len() {
         first_line[i] = first_line[i - 1] + newlines[i - 1];
@@ -107,21 +107,13 @@ fn parse_sequential(data: &[u8], file: &str, line_offset: usize, header: Option<
         column,
         reason,
     };
-    let mut rd = ::csv::ReaderBuilder::new().has_headers(false).flexible(true).trim(::csv::Trim::All).from_reader(data);
+    // Fields are trimmed here, as slices: the reader's own trimming copies every record (it was
+    // a quarter of the parse of 10⁶ rows, in allocations).
+    let mut rd = ::csv::ReaderBuilder::new().has_headers(false).flexible(true).from_reader(data);
     let mut rec = ::csv::ByteRecord::new();
     let mut header: Option<Vec<String>> = header.map(|h| h.to_vec());
     let mut columns: Vec<Vec<Real>> = vec![Vec::new(); header.as_ref().map_or(0, |h| h.len())];
     let mut lines = Vec::new();
-    // Lines counted from the bytes (monotone record offsets), blank lines included.
-    let (mut seen, mut line_at) = (0usize, 1usize);
-    let mut line_of = |byte: usize| {
-        let byte = byte.min(data.len());
-        if byte > seen {
-            line_at += data[seen..byte].iter().filter(|&&b| b == b'\n').count();
-            seen = byte;
-        }
-        line_at
-    };
     loop {
         let more = rd.read_byte_record(&mut rec).map_err(|e| {
             let line = e.position().map_or(1, |p| p.line() as usize);
@@ -130,20 +122,20 @@ fn parse_sequential(data: &[u8], file: &str, line_offset: usize, header: Option<
         if !more {
             break;
         }
-        // A record after blank lines starts (in the reader's positions) at the first of them: its
-        // line is that of its first content byte.
-        let mut b = rec.position().map_or(0, |p| p.byte() as usize);
+        // A record after blank lines starts (in the reader's positions, which count the lines)
+        // at the first of them: its line is that of its first content byte.
+        let (mut b, mut line) = rec.position().map_or((0, 1), |p| (p.byte() as usize, p.line() as usize));
         while b < data.len() && (data[b] == b'\n' || data[b] == b'\r') {
+            line += usize::from(data[b] == b'\n');
             b += 1;
         }
-        let line = line_of(b);
-        if rec.iter().all(|f| f.is_empty()) {
+        if rec.iter().all(|f| f.trim_ascii().is_empty()) {
             continue;
         }
         match &header {
             None => {
                 let mut h = Vec::with_capacity(rec.len());
-                for (j, f) in rec.iter().enumerate() {
+                for (j, f) in rec.iter().map(<[u8]>::trim_ascii).enumerate() {
                     let name =
                         std::str::from_utf8(f).map_err(|_| err(line, j + 1, "column name is not UTF-8".into()))?;
                     if name.is_empty() {
@@ -165,7 +157,7 @@ fn parse_sequential(data: &[u8], file: &str, line_offset: usize, header: Option<
                         format!("expected {} values, found {}", h.len(), rec.len()),
                     ));
                 }
-                for (j, f) in rec.iter().enumerate() {
+                for (j, f) in rec.iter().map(<[u8]>::trim_ascii).enumerate() {
                     let t = std::str::from_utf8(f).unwrap_or("");
                     let v: Real = t
                         .parse()
@@ -202,7 +194,11 @@ fn push_number(out: &mut Vec<u8>, buf: &mut ryu::Buffer, exp: &mut String, v: Re
         // ryu writes integers as `1.0`; drop the `.0` (a shorter, equally exact form).
         let s = s.strip_suffix(".0").unwrap_or(s);
         // Only zero padding (`0.0000123`, `12300000`) can be shorter with an exponent.
-        if s.len() > 6 && (s.contains("0000") || s.starts_with("0.00") || s.starts_with("-0.00")) {
+        // (Byte windows: a `str` pattern search built its searcher for every number, 7 % of a
+        // write of 10⁶ rows.)
+        if s.len() > 6
+            && (s.as_bytes().windows(4).any(|w| w == b"0000") || s.starts_with("0.00") || s.starts_with("-0.00"))
+        {
             // `{:e}` is the shortest round-trip mantissa with an exponent: `1e10`, `1.5e-7`.
             exp.clear();
             let _ = write!(exp, "{v:e}");
@@ -283,4 +279,38 @@ pub fn write(path: &Path, header: &[String], columns: &[Vec<Real>]) -> Result<()
         Error::Io(m) => Error::Io(format!("cannot write {}: {m}", path.display())),
         other => other,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Spaces around fields and names, CRLF line ends, blank lines, a byte-order mark and a quoted
+    /// field: the values, and the 1-based line of every row and of a bad value.
+    #[test]
+    fn trims_fields_and_names_the_lines() {
+        let text = "\u{feff} x , y \r\n\r\n 1 ,\t2.5\r\n\"3\" , -4e1 \r\n\r\n\r\n5,6\r\n";
+        let t = parse(text, "t").unwrap();
+        assert_eq!(t.header, ["x", "y"]);
+        assert_eq!(t.columns, [vec![1.0, 3.0, 5.0], vec![2.5, -40.0, 6.0]]);
+        assert_eq!(t.lines, [3, 4, 7]);
+        let bad = "x,y\n\n1,2\n\n3, oops \n";
+        let e = parse(bad, "bad").unwrap_err();
+        assert!(matches!(e, Error::Parse { line: 5, column: 2, .. }), "{e}");
+        assert!(e.to_string().contains("`oops`"), "{e}");
+        let blank_name = "x, ,y\n1,2,3\n";
+        assert!(matches!(parse(blank_name, "b").unwrap_err(), Error::Parse { line: 1, column: 2, .. }));
+    }
+
+    /// Numbers that ryu writes with zero padding take the exponent where that is shorter, and
+    /// every number reads back exactly.
+    #[test]
+    fn writes_the_shortest_exact_form() {
+        let v = vec![1e10, 1.5e-7, 0.000123, 12300000.0, 0.1, -2.0, 1e300, 123456789.0];
+        let mut out = Vec::new();
+        write_to(&mut out, &["v".to_string()], std::slice::from_ref(&v)).unwrap();
+        let text = String::from_utf8(out).unwrap();
+        assert_eq!(text, "v\n1e10\n1.5e-7\n1.23e-4\n1.23e7\n0.1\n-2\n1e300\n123456789\n");
+        assert_eq!(parse(&text, "v").unwrap().columns[0], v);
+    }
 }
