@@ -86,9 +86,14 @@ pub struct Basis<const D: usize> {
     max_degree: usize,
     lookup: Vec<u32>,
     /// For every term `γ`: `(parent, axis)` with `z^γ = z^{parent} · z_axis`, where `parent`
-    /// indexes an earlier term or is `u32::MAX` for the constant 1 (one product per monomial).
+    /// indexes an earlier term, or is `u32::MAX` where the parent is the constant 1 outside the
+    /// basis (`z^γ = z_axis`), or [`CONSTANT`] for the constant term itself (one product per
+    /// monomial).
     recurrence: Option<Vec<(u32, u8)>>,
 }
+
+/// The parent index of a term of the recurrence that is the constant 1 (no parent, no factor).
+const CONSTANT: u32 = u32::MAX - 1;
 
 impl<const D: usize> Basis<D> {
     /// The graded basis of degrees `min_degree ..= max_degree`.
@@ -110,7 +115,7 @@ impl<const D: usize> Basis<D> {
                 .iter()
                 .map(|t| {
                     let Some(k) = (0..D).find(|&k| t.0[k] > 0) else {
-                        return (u32::MAX, 0);
+                        return (CONSTANT, 0);
                     };
                     let mut parent = *t;
                     parent.0[k] -= 1;
@@ -160,10 +165,17 @@ impl<const D: usize> Basis<D> {
     #[inline]
     pub fn eval_into(&self, z: &[Real; D], out: &mut [Real]) {
         if let Some(rec) = &self.recurrence {
-            for j in 0..self.terms.len() {
+            // The term's degree is read from its parent: the constant has the marker `CONSTANT`,
+            // a first-degree term `u32::MAX` (computing `|γ|` for every term and neighbour was a
+            // third of this function).
+            let out = &mut out[..rec.len()];
+            for j in 0..rec.len() {
                 let (parent, axis) = rec[j];
-                let base = if parent == u32::MAX { 1.0 } else { out[parent as usize] };
-                out[j] = if self.terms[j].degree() == 0 { 1.0 } else { base * z[axis as usize] };
+                out[j] = match parent {
+                    CONSTANT => 1.0,
+                    u32::MAX => z[axis as usize],
+                    p => out[p as usize] * z[axis as usize],
+                };
             }
             return;
         }
@@ -180,5 +192,29 @@ impl<const D: usize> Basis<D> {
             }
             *o = v;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The recurrence (bases from degree 0 or 1) and the power table (higher lowest degrees) give
+    /// every monomial as `z^γ` computed directly, in 2D and 3D.
+    #[test]
+    fn eval_into_matches_the_monomials() {
+        fn check<const D: usize>(z: [Real; D]) {
+            for (lo, hi) in [(0, 0), (0, 1), (0, 4), (1, 1), (1, 3), (2, 4), (3, 3)] {
+                let b = Basis::<D>::graded(lo, hi).unwrap();
+                let mut out = vec![Real::NAN; b.len()];
+                b.eval_into(&z, &mut out);
+                for (t, v) in b.terms().iter().zip(&out) {
+                    let exact = t.monomial(&z);
+                    assert!((v - exact).abs() <= 1e-15 * exact.abs().max(1.0), "{t} of {lo}..{hi}: {v} vs {exact}");
+                }
+            }
+        }
+        check([0.3, -0.7]);
+        check([-0.45, 0.8, 0.55]);
     }
 }

@@ -78,28 +78,58 @@ pub(crate) fn min_norm_solve_many(
 /// The 1-norm condition number `‖R‖₁ ‖R⁻¹‖₁` of the triangular factor (equal to that of `B` up
 /// to a factor of at most `m`); infinite when a diagonal entry vanishes.
 pub(crate) fn condition(a: &[f64], n: usize, m: usize, rdiag: &[f64], work: &mut [f64]) -> f64 {
-    let r = |i: usize, k: usize| if i == k { rdiag[k] } else { a[k * n + i] };
-    let mut norm_r = 0.0_f64;
-    for k in 0..m {
-        let s: f64 = (0..=k).map(|i| r(i, k).abs()).sum();
-        norm_r = norm_r.max(s);
-    }
     if rdiag[..m].iter().any(|&d| d == 0.0 || !d.is_finite()) {
         return f64::INFINITY;
     }
+    // Column k of R: `a[k n .. k n + k]` above the diagonal, `rdiag[k]` on it (direct slices: a
+    // closure choosing between them per entry was most of this function's time).
+    let mut norm_r = 0.0_f64;
+    for k in 0..m {
+        let s: f64 = a[k * n..k * n + k].iter().map(|v| v.abs()).sum::<f64>() + rdiag[k].abs();
+        norm_r = norm_r.max(s);
+    }
     let mut norm_inv = 0.0_f64;
+    let x = &mut work[..m];
     for col in 0..m {
         // Solve R x = e_col by back substitution; x_i = 0 for i > col.
-        let x = &mut work[..m];
-        x.fill(0.0);
         for i in (0..=col).rev() {
             let mut s = if i == col { 1.0 } else { 0.0 };
             for k in (i + 1)..=col {
-                s -= r(i, k) * x[k];
+                s -= a[k * n + i] * x[k];
             }
             x[i] = s / rdiag[i];
         }
-        norm_inv = norm_inv.max(x.iter().map(|v| v.abs()).sum());
+        norm_inv = norm_inv.max(x[..=col].iter().map(|v| v.abs()).sum());
     }
     norm_r * norm_inv
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The condition of the factor equals `‖R‖₁ ‖R⁻¹‖₁` from nalgebra's QR and inverse, and the
+    /// minimum-norm solution satisfies `Bᵀ y = b`.
+    #[test]
+    fn condition_and_min_norm_solution_against_nalgebra() {
+        let (n, m) = (9, 5);
+        let b_mat = nalgebra::DMatrix::<f64>::from_fn(n, m, |i, j| {
+            ((i * 7 + j * 3) as f64 * 0.37).sin() + (i == j) as u8 as f64
+        });
+        let mut a: Vec<f64> = b_mat.as_slice().to_vec();
+        let (mut tau, mut rdiag, mut work) = (vec![0.0; m], vec![0.0; m], vec![0.0; m]);
+        factorize(&mut a, n, m, &mut tau, &mut rdiag);
+        let cond = condition(&a, n, m, &rdiag, &mut work);
+        let r = b_mat.clone().qr().r();
+        let one_norm = |x: &nalgebra::DMatrix<f64>| (0..x.ncols()).map(|j| x.column(j).abs().sum()).fold(0.0, f64::max);
+        let expected = one_norm(&r) * one_norm(&r.clone().try_inverse().unwrap());
+        assert!((cond - expected).abs() <= 1e-12 * expected, "{cond} vs {expected}");
+        let rhs = [1.0, -0.5, 0.25, 2.0, 0.0];
+        let (mut c, mut y) = (vec![0.0; m], vec![0.0; n]);
+        min_norm_solve_many(&a, n, m, &tau, &rdiag, &rhs, 1, &mut c, &mut y);
+        let bty = b_mat.transpose() * nalgebra::DVector::from_column_slice(&y);
+        for k in 0..m {
+            assert!((bty[k] - rhs[k]).abs() < 1e-13, "row {k}: {} vs {}", bty[k], rhs[k]);
+        }
+    }
 }
