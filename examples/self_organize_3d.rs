@@ -4,7 +4,10 @@
 //! particles). The new set starts from a fill in the target metric (METHOD §10; `--lattice`: from
 //! the coarsened lattice, the paper's start). Prints N, max and RMS gradient error, time, how the
 //! run stopped, its outer iterations and the particles left short of neighbours; writes a CSV and
-//! an error-against-N plot.
+//! an error-against-N plot. Then an accuracy asked for (issue 13): the error-target monitor
+//! ([`organize_to_tolerance`](paper::experiments::organize_to_tolerance), cap 5, Dmax 0.35 as a
+//! bound) at ε = 0.15, 0.1 and 0.07 (`--quick`: 0.15) from the same lattice, with the true max
+//! error against ε, on the same plot.
 //!
 //! ```text
 //! cargo run --release --example self_organize_3d [-- --quick] [--lattice] [--out DIR]
@@ -15,7 +18,9 @@ mod support;
 use aniso_particles::io::plot::{Series, loglog};
 use aniso_particles::optim::{Backtracking, Lbfgs};
 use aniso_particles::organize::{FillOptions, StartRule};
-use paper::experiments::{MonitorKind, OrganizedRun, column, count_at_error, lattice_start, organize_field_from};
+use paper::experiments::{
+    MonitorKind, OrganizedRun, column, count_at_error, lattice_start, organize_field_from, organize_to_tolerance,
+};
 
 fn main() {
     let quick = support::flag("quick");
@@ -93,6 +98,43 @@ fn main() {
         );
     }
     println!("whole sweep: {:.1} s", t0.elapsed().as_secs_f64());
+
+    // An accuracy asked for: the error target at each tolerance, the true error measured.
+    let tolerances: &[f64] = if quick { &[0.15] } else { &[0.15, 0.1, 0.07] };
+    println!(
+        "\n{:>6} | {:>7} {:>9} {:>6} {:>9} {:>6} {:>8} {:>16} | {:>8}",
+        "ε", "N", "max err", "err/ε", "estimate", "rounds", "time s", "stop (outer)", "iso N@err"
+    );
+    let mut s_tol = Vec::new();
+    for &eps in tolerances {
+        let r = organize_to_tolerance(&start, column, eps, 0.35, 5.0, Lbfgs::new(Backtracking::default()), 5)
+            .unwrap_or_else(|e| {
+                eprintln!("tolerance {eps}: {e}");
+                std::process::exit(2)
+            });
+        let run = &r.run;
+        let estimate = r.rounds.last().map_or(f64::NAN, |x| x.estimate);
+        let iso =
+            count_at_error(&iso_pts, run.max_error).map_or("-".to_string(), |n| format!("{:.2}", n / run.n as f64));
+        println!(
+            "{eps:>6} | {:>7} {:>9.3e} {:>6.2} {:>9.3e} {:>6} {:>8.2} {:>16} | {:>8}{}",
+            run.n,
+            run.max_error,
+            run.max_error / eps,
+            estimate,
+            r.rounds.len(),
+            run.seconds,
+            stop(run),
+            iso,
+            if r.met { "" } else { "  (not met)" }
+        );
+        csv += &format!(
+            "{eps},tolerance,{},{},{},{},{:?},{},{}\n",
+            run.n, run.max_error, run.rms_error, run.seconds, run.termination, run.outer, run.short
+        );
+        s_tol.push((run.n as f64, run.max_error));
+    }
+    println!("(iso N@err: isotropic particles of the Dmax sweep for the same error, per particle here)");
     let path = dir.join("self_organize_3d.csv");
     std::fs::write(&path, csv).unwrap_or_else(|e| eprintln!("cannot write {}: {e}", path.display()));
     println!(
@@ -102,6 +144,7 @@ fn main() {
     let s = vec![
         Series { label: "isotropic".into(), points: s_iso, reference: false },
         Series { label: "anisotropic".into(), points: s_aniso, reference: false },
+        Series { label: "error target (tolerances)".into(), points: s_tol, reference: false },
     ];
     match loglog(&dir.join("error_vs_n_3d"), "3D column: max gradient error against N", "N", "relative max error", &s) {
         Ok((png, svg)) => println!("wrote {} and {}", png.display(), svg.display()),
