@@ -14,6 +14,7 @@
 //! An operator of order `r` reproduces the `β`-th derivative of every polynomial of degree
 //! `≤ |β| + r − 1` exactly (up to rounding) and converges as `O(h^r)` for kernels scaled with `h`.
 
+use std::cell::OnceCell;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
@@ -425,24 +426,33 @@ impl<W: Window> DcPse<W> {
             st.diagnostics.radius = sup.radius;
             return Ok(finish(st));
         };
-        // The search structure for re-queries, built once; widening re-queries only the
-        // particles it grows.
+        // The search structure for re-queries, built once, when the first particle needs one
+        // (a set whose every system solves needs none: building it anyway was 5 % of the build
+        // of 10⁶ particles); widening re-queries only the particles it grows.
         enum Search<const D: usize> {
             Radius(AutoSearch<D>),
             Count(AutoSearch<D>, CountRule),
         }
-        let search = match rule {
-            None => Search::Radius(AutoSearch::for_queries(set.positions(), set.metrics(), rc)?),
-            Some(r) => {
-                Search::Count(AutoSearch::for_count(set.positions(), set.metrics(), |i| set.positions()[i], r.k)?, r)
+        let search: OnceCell<Search<D>> = OnceCell::new();
+        let search_structure = || -> Result<&Search<D>> {
+            if let Some(s) = search.get() {
+                return Ok(s);
             }
+            let s = match rule {
+                None => Search::Radius(AutoSearch::for_queries(set.positions(), set.metrics(), rc)?),
+                Some(r) => Search::Count(
+                    AutoSearch::for_count(set.positions(), set.metrics(), |i| set.positions()[i], r.k)?,
+                    r,
+                ),
+            };
+            Ok(search.get_or_init(|| s))
         };
         // Grows the supports of `ids` (sorted) by `factor`: the radius, or the neighbour count.
         let mut scale = vec![1.0; rows];
         let grow = |sup: &mut Supports, ids: &[usize], scale: &mut [Real]| -> Result<()> {
             let mut rows = vec![Vec::new(); ids.len()];
             let mut radii = vec![0.0; ids.len()];
-            match &search {
+            match search_structure()? {
                 Search::Radius(s) => {
                     let grown: Vec<M> = ids.iter().map(|&p| set.metrics()[at(p)].scaled(scale[p] * factor)).collect();
                     let particles: Vec<usize> = ids.iter().map(|&p| at(p)).collect();
@@ -483,7 +493,7 @@ impl<W: Window> DcPse<W> {
             Ok(())
         };
         // In the radius rule, particles short of m + 2 neighbours are widened before the build.
-        if matches!(search, Search::Radius(_)) {
+        if rule.is_none() {
             let reachable = (m + 2).min(n.saturating_sub(1));
             for _ in 0..max_rounds {
                 let short: Vec<usize> = (0..rows).filter(|&p| sup.list.row(p).len() < reachable).collect();
@@ -831,13 +841,10 @@ impl<W: Window> DcPse<W> {
         // so every chunk writes its rows in place (no per-chunk buffers, no concatenation).
         let n_chunks = n.div_ceil(BUILD_CHUNK);
         let n_diag = if within_set { ops.len() } else { 0 };
-        // Touched once here, sequentially: first-touch page faults from several threads into
-        // one fresh allocation contend in the kernel (measured: 30 % slower on 2 threads).
-        let touched = |len: usize| {
-            let mut v = Vec::with_capacity(len);
-            v.resize(len, 0.0);
-            v
-        };
+        // Zeroed by the allocator (fresh pages, first touched by the threads that write them:
+        // measured 0.58 → 0.56 s for the 2-thread build of 10⁶ particles against touching them
+        // here sequentially).
+        let touched = |len: usize| vec![0.0; len];
         let mut weights: Vec<Vec<Real>> = (0..ops.len()).map(|_| touched(list.nnz())).collect();
         let mut diag: Vec<Vec<Real>> = (0..n_diag).map(|_| touched(n)).collect();
         let mut support = vec![0u32; n];
