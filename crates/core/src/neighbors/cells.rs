@@ -1,6 +1,8 @@
 //! A cell list (uniform binning): for quasi-uniform sets the fastest search, visiting only the
 //! cells that overlap a query's bounding box.
 
+use rayon::prelude::*;
+
 use super::NeighborSearch;
 use crate::error::{Error, Result};
 use crate::space::Real;
@@ -58,25 +60,47 @@ impl<const D: usize> CellList<D> {
             c
         };
         let mut start = vec![0u32; ncell + 1];
-        let cells: Vec<usize> = {
-            use rayon::prelude::*;
-            points.par_iter().with_min_len(4096).map(cell_of).collect()
-        };
+        let cells: Vec<usize> = points.par_iter().with_min_len(4096).map(cell_of).collect();
         for &c in &cells {
             start[c + 1] += 1;
         }
         for c in 0..ncell {
             start[c + 1] += start[c];
         }
-        let mut fill = start.clone();
         let mut idx = vec![0u32; points.len()];
         let mut pts = vec![[0.0; D]; points.len()];
-        for (i, &c) in cells.iter().enumerate() {
-            let slot = fill[c] as usize;
-            fill[c] += 1;
-            idx[slot] = i as u32;
-            pts[slot] = points[i];
+        // A stable counting sort, scattered in parallel: the cells are cut into blocks of about
+        // equal occupancy, and each block's points (found by one pass over all cells) go into
+        // its own contiguous part of the output (the serial scatter was two thirds of building
+        // the list of 10⁶ points). Stable within a cell, so the same whatever the blocks.
+        let blocks = if points.len() >= 1 << 15 { rayon::current_num_threads().clamp(1, 8) } else { 1 };
+        let mut bounds = vec![0usize; blocks + 1];
+        bounds[blocks] = ncell;
+        for (b, bound) in bounds.iter_mut().enumerate().take(blocks).skip(1) {
+            let want = (points.len() * b / blocks) as u32;
+            *bound = start[..ncell].partition_point(|&s| s < want);
         }
+        let mut parts = Vec::with_capacity(blocks);
+        let (mut idx_rest, mut pts_rest) = (idx.as_mut_slice(), pts.as_mut_slice());
+        for b in 0..blocks {
+            let len = (start[bounds[b + 1]] - start[bounds[b]]) as usize;
+            let (ih, it) = std::mem::take(&mut idx_rest).split_at_mut(len);
+            let (ph, pt) = std::mem::take(&mut pts_rest).split_at_mut(len);
+            parts.push((bounds[b], bounds[b + 1], ih, ph));
+            (idx_rest, pts_rest) = (it, pt);
+        }
+        parts.into_par_iter().for_each(|(c0, c1, idx, pts)| {
+            let base = start[c0];
+            let mut fill: Vec<u32> = start[c0..c1].iter().map(|&s| s - base).collect();
+            for (i, &c) in cells.iter().enumerate() {
+                if (c0..c1).contains(&c) {
+                    let slot = &mut fill[c - c0];
+                    idx[*slot as usize] = i as u32;
+                    pts[*slot as usize] = points[i];
+                    *slot += 1;
+                }
+            }
+        });
         Ok(CellList { lo, hi, inv, dims, start, idx, pts })
     }
 
@@ -256,5 +280,49 @@ impl<const D: usize> NeighborSearch<D> for CellList<D> {
 
     fn as_cells(&self) -> Option<&CellList<D>> {
         Some(self)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::CellList;
+    use crate::space::Real;
+
+    /// The parallel scatter is a stable counting sort, whatever the number of blocks: on 40 000
+    /// points (uniform, plus a dense cluster that fills a few cells), the cell-by-cell order equals
+    /// the indices sorted by (cell, index), on 1 and 3 threads.
+    #[test]
+    fn binning_is_a_stable_sort_by_cell() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as Real / (1u64 << 53) as Real
+        };
+        let points: Vec<[Real; 2]> = (0..40_000)
+            .map(|i| if i % 5 == 0 { [0.3 + 0.01 * next(), 0.7 + 0.01 * next()] } else { [next(), next()] })
+            .collect();
+        for threads in [1, 3] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let cl = pool.install(|| CellList::with_cell_size(&points, 0.01)).unwrap();
+            let cell_of = |p: &[Real; 2]| {
+                let i: [usize; 2] =
+                    std::array::from_fn(|k| (((p[k] - cl.lo[k]) * cl.inv) as usize).min(cl.dims[k] - 1));
+                i[1] * cl.dims[0] + i[0]
+            };
+            let mut expected: Vec<u32> = (0..points.len() as u32).collect();
+            expected.sort_by_key(|&i| (cell_of(&points[i as usize]), i));
+            let (idx, pts) = cl.sorted();
+            assert_eq!(idx, expected.as_slice(), "{threads} threads");
+            for (&i, p) in idx.iter().zip(pts) {
+                assert_eq!(*p, points[i as usize]);
+            }
+            for c in 0..cl.start.len() - 1 {
+                for s in cl.start[c]..cl.start[c + 1] {
+                    assert_eq!(cell_of(&pts[s as usize]), c, "slot {s}");
+                }
+            }
+        }
     }
 }
