@@ -216,7 +216,8 @@ where
 {
     // Targets are searched in an order along a space-filling curve, so that consecutive queries
     // visit the same cells (measured: the search of 10⁶ random points 3× faster than in their
-    // given order); the rows are the same whatever the order. An error is that of the lowest
+    // given order), unless their given order is local already ([`spatial_order`]); the rows are
+    // the same whatever the order. An error is that of the lowest
     // particle: where the curve's order meets one, the search runs again in the given order.
     if targets.len() >= SPATIAL_MIN
         && let Some(order) = spatial_order(targets)
@@ -254,10 +255,49 @@ fn spread<const D: usize>(q: u64) -> u64 {
     }
 }
 
-/// The indices of `points` along a Morton (Z-order) curve over their bounding box, 16 bits per
-/// axis; ties by index. `None` when the points are in that order already (nothing to reorder).
+/// The order in which searches and builds visit `points`: `None` (as given) when the given order
+/// is local already, else the indices along a Morton (Z-order) curve ([`morton_order`]).
+///
+/// Local means that at most one step in 20 between consecutive points (sampled) is longer than
+/// 8 mean spacings of the bounding box: rows of a lattice, a curve order, a set sorted by cells.
+/// Visiting those as given is as fast as along the curve (2D and 3D jittered lattices in row order,
+/// 10⁶ and 3·10⁵ points: the search by count 20–30 % faster without the reordering and the rows
+/// put back), and saves both.
 pub(crate) fn spatial_order<const D: usize>(points: &[[Real; D]]) -> Option<Vec<usize>> {
     let (lo, hi) = bounds(points);
+    if is_local(points, &lo, &hi) { None } else { morton_order(points, &lo, &hi) }
+}
+
+/// Whether consecutive points of `points` (within the box `lo`–`hi`) are mostly near each other:
+/// of up to 4096 sampled steps, at most one in 20 longer than 8 mean spacings (the spacing of
+/// the points' mean density over the box, in the axes along which it has an extent).
+fn is_local<const D: usize>(points: &[[Real; D]], lo: &[Real; D], hi: &[Real; D]) -> bool {
+    let n = points.len();
+    let (mut vol, mut dims) = (1.0, 0);
+    for j in 0..D {
+        if hi[j] > lo[j] {
+            vol *= hi[j] - lo[j];
+            dims += 1;
+        }
+    }
+    if n < 2 || dims == 0 {
+        return true;
+    }
+    let spacing = (vol / n as Real).powf(1.0 / dims as Real);
+    let long2 = (8.0 * spacing) * (8.0 * spacing);
+    let step = (n - 1).div_ceil(4096).max(1);
+    let (mut steps, mut long) = (0usize, 0usize);
+    for i in (0..n - 1).step_by(step) {
+        let d2: Real = (0..D).map(|j| (points[i + 1][j] - points[i][j]).powi(2)).sum();
+        steps += 1;
+        long += usize::from(!(d2 <= long2));
+    }
+    20 * long <= steps
+}
+
+/// The indices of `points` (within the box `lo`–`hi`) along a Morton (Z-order) curve over that
+/// box, 16 bits per axis; ties by index. `None` when the points are in that order already.
+fn morton_order<const D: usize>(points: &[[Real; D]], lo: &[Real; D], hi: &[Real; D]) -> Option<Vec<usize>> {
     let scale: [Real; D] = std::array::from_fn(|k| if hi[k] > lo[k] { 65535.0 / (hi[k] - lo[k]) } else { 0.0 });
     let key = |p: &[Real; D]| -> u64 {
         let mut code = 0u64;
@@ -282,7 +322,8 @@ pub(crate) fn spatial_order<const D: usize>(points: &[[Real; D]]) -> Option<Vec<
 /// memory (`aniso-particles derive`, which does so, on 10⁶ randomly ordered points, 2D ∂x order 2:
 /// search + build + apply 1.7× faster). The identity for points in that order already.
 pub fn curve_order<const D: usize>(points: &[[Real; D]]) -> Vec<usize> {
-    spatial_order(points).unwrap_or_else(|| (0..points.len()).collect())
+    let (lo, hi) = bounds(points);
+    morton_order(points, &lo, &hi).unwrap_or_else(|| (0..points.len()).collect())
 }
 
 /// [`build_counted`] with the targets searched in `order` (`None`: as given).
@@ -543,7 +584,7 @@ where
 
 #[cfg(test)]
 mod tests {
-    use super::{kth_distance, spread};
+    use super::{curve_order, kth_distance, spatial_order, spread};
 
     /// The masked interleave equals the bit-by-bit one, 2D and 3D, on every 16-bit value.
     #[test]
@@ -553,6 +594,58 @@ mod tests {
             assert_eq!(spread::<2>(q), slow(q, 2), "2D, {q:#x}");
             assert_eq!(spread::<3>(q), slow(q, 3), "3D, {q:#x}");
         }
+    }
+
+    /// The given order is kept where it is local (a lattice row by row, its curve order, a
+    /// lattice cut into a few blocks) and replaced by the curve's where it is not (shuffled, or
+    /// a local order with a tenth of the points shuffled), in 2D and 3D, with a degenerate axis.
+    #[test]
+    fn local_orders_are_kept() {
+        let mut state = 0x5851_f42d_4c95_7f2du64;
+        let mut shuffle = |v: &mut [usize]| {
+            for i in (1..v.len()).rev() {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                v.swap(i, (state % (i as u64 + 1)) as usize);
+            }
+        };
+        let rows2: Vec<[f64; 2]> = (0..100 * 80).map(|i| [(i % 100) as f64 * 0.01, (i / 100) as f64 * 0.01]).collect();
+        let rows3: Vec<[f64; 3]> =
+            (0..25 * 25 * 25).map(|i| [(i % 25) as f64, ((i / 25) % 25) as f64, (i / 625) as f64]).collect();
+        let line: Vec<[f64; 2]> = (0..5000).map(|i| [i as f64 * 1e-3, 0.5]).collect();
+        assert!(spatial_order(&rows2).is_none());
+        assert!(spatial_order(&rows3).is_none());
+        assert!(spatial_order(&line).is_none());
+        let curve: Vec<[f64; 2]> = curve_order(&rows2).iter().map(|&i| rows2[i]).collect();
+        assert!(spatial_order(&curve).is_none());
+        // Four row-ordered blocks one after the other: three long steps.
+        let blocks: Vec<[f64; 2]> =
+            (0..4).flat_map(|b| rows2.iter().filter(move |p| ((p[0] * 4.0) as usize).min(3) == b).cloned()).collect();
+        assert!(spatial_order(&blocks).is_none());
+        let mut perm: Vec<usize> = (0..rows2.len()).collect();
+        shuffle(&mut perm);
+        let shuffled: Vec<[f64; 2]> = perm.iter().map(|&i| rows2[i]).collect();
+        let order = spatial_order(&shuffled).expect("a shuffled set is reordered");
+        assert_eq!(order, curve_order(&shuffled));
+        let mut perm3: Vec<usize> = (0..rows3.len()).collect();
+        shuffle(&mut perm3);
+        let shuffled3: Vec<[f64; 3]> = perm3.iter().map(|&i| rows3[i]).collect();
+        assert!(spatial_order(&shuffled3).is_some());
+        let mut line_perm: Vec<usize> = (0..line.len()).collect();
+        shuffle(&mut line_perm);
+        let line_shuffled: Vec<[f64; 2]> = line_perm.iter().map(|&i| line[i]).collect();
+        assert!(spatial_order(&line_shuffled).is_some());
+        // A tenth of the points (the tail) shuffled among themselves: far steps on 10 %.
+        let mut tail: Vec<usize> = (0..rows2.len()).collect();
+        let cut = rows2.len() - rows2.len() / 10;
+        let mut rest: Vec<usize> = (0..rows2.len()).step_by(10).collect();
+        shuffle(&mut rest);
+        tail.retain(|i| i % 10 != 0);
+        tail.truncate(cut);
+        tail.extend(rest);
+        let mixed: Vec<[f64; 2]> = tail.iter().map(|&i| rows2[i]).collect();
+        assert!(spatial_order(&mixed).is_some());
     }
 
     /// Every path of the selection (networks of 4, 8 and 16 slots, the heap) against a sort, on

@@ -41,14 +41,15 @@ fn one_and_two_threads_agree_bitwise() {
 /// weight (to 1e-12 of the row's largest weight): the build relabels large sets along a
 /// space-filling curve and puts rows and columns back, which must not depend on the order given.
 /// Random points with random tensors (2D, 12 000: above the size where the curve is used) and
-/// uniform random points (isotropic).
+/// uniform random points (isotropic), shuffled, and put in the curve's order (which the build
+/// keeps as given: both paths meet).
 #[test]
 fn stencils_do_not_depend_on_the_order_of_the_particles() {
     let n = 12_000;
     let pts = sample::uniform_random::<2>(n, [0.0; 2], [1.0; 2], 41).unwrap();
     let h = 1.0 / (n as f64).sqrt();
-    let perm = sample::shuffled((0..n).collect::<Vec<usize>>(), 42);
-    let check = |a: &StencilSet, b: &StencilSet| {
+    let shuffled = sample::shuffled((0..n).collect::<Vec<usize>>(), 42);
+    let check = |perm: &[usize], a: &StencilSet, b: &StencilSet| {
         // Row p of `a` is row `at[p]` of `b` (b's particle i is a's particle perm[i]).
         let mut at = vec![0usize; n];
         for (i, &p) in perm.iter().enumerate() {
@@ -83,11 +84,14 @@ fn stencils_do_not_depend_on_the_order_of_the_particles() {
     let dcpse = DcPse::new(2).unwrap();
     let t = sample::random_tensors::<2>(n, 1.2 * h, 3.0, 43).unwrap();
     let a = dcpse.stencils(&ParticleSet::new(pts.clone(), t.clone()).unwrap(), &ops, None).unwrap();
-    let b = ParticleSet::new(perm.iter().map(|&p| pts[p]).collect(), perm.iter().map(|&p| t[p]).collect()).unwrap();
-    check(&a, &dcpse.stencils(&b, &ops, None).unwrap());
+    let curve = aniso_particles::neighbors::curve_order(&pts);
     let iso = |p: Vec<[f64; 2]>| ParticleSet::with_uniform_metric(p, Iso::new(h).unwrap()).unwrap();
-    let a = dcpse.stencils(&iso(pts.clone()), &ops, None).unwrap();
-    check(&a, &dcpse.stencils(&iso(perm.iter().map(|&p| pts[p]).collect()), &ops, None).unwrap());
+    let a_iso = dcpse.stencils(&iso(pts.clone()), &ops, None).unwrap();
+    for perm in [&shuffled, &curve] {
+        let b = ParticleSet::new(perm.iter().map(|&p| pts[p]).collect(), perm.iter().map(|&p| t[p]).collect()).unwrap();
+        check(perm, &a, &dcpse.stencils(&b, &ops, None).unwrap());
+        check(perm, &a_iso, &dcpse.stencils(&iso(perm.iter().map(|&p| pts[p]).collect()), &ops, None).unwrap());
+    }
 }
 
 /// The summary's median, maximum and worst particles are those of a full sort (largest first,
