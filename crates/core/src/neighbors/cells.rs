@@ -293,16 +293,9 @@ mod tests {
     /// the indices sorted by (cell, index), on 1 and 3 threads.
     #[test]
     fn binning_is_a_stable_sort_by_cell() {
-        let mut state = 0x2545_f491_4f6c_dd1du64;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 11) as Real / (1u64 << 53) as Real
-        };
-        let points: Vec<[Real; 2]> = (0..40_000)
-            .map(|i| if i % 5 == 0 { [0.3 + 0.01 * next(), 0.7 + 0.01 * next()] } else { [next(), next()] })
-            .collect();
+        let mut points = crate::sample::uniform_random::<2>(32_000, [0.0; 2], [1.0; 2], 61).unwrap();
+        points.extend(crate::sample::uniform_random::<2>(8_000, [0.3, 0.7], [0.31, 0.71], 62).unwrap());
+        let points = crate::sample::shuffled(points, 63);
         for threads in [1, 3] {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
             let cl = pool.install(|| CellList::with_cell_size(&points, 0.01)).unwrap();

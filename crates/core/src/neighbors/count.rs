@@ -601,14 +601,10 @@ mod tests {
     /// a local order with a tenth of the points shuffled), in 2D and 3D, with a degenerate axis.
     #[test]
     fn local_orders_are_kept() {
-        let mut state = 0x5851_f42d_4c95_7f2du64;
-        let mut shuffle = |v: &mut [usize]| {
-            for i in (1..v.len()).rev() {
-                state ^= state << 13;
-                state ^= state >> 7;
-                state ^= state << 17;
-                v.swap(i, (state % (i as u64 + 1)) as usize);
-            }
+        let mut seed = 70;
+        let mut shuffle = |v: &mut Vec<usize>| {
+            seed += 1;
+            *v = crate::sample::shuffled(std::mem::take(v), seed);
         };
         let rows2: Vec<[f64; 2]> = (0..100 * 80).map(|i| [(i % 100) as f64 * 0.01, (i / 100) as f64 * 0.01]).collect();
         let rows3: Vec<[f64; 3]> =
