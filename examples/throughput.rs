@@ -8,7 +8,8 @@
 //! ```text
 //! cargo run --release --example throughput [-- --quick] [--out DIR]
 //! ```
-//! Times are medians of 3 runs (apply: of 10). Writes `throughput.csv`.
+//! Times are medians of 3 runs (apply: of 10; the build on one thread and on all alternate, so
+//! that a slow spell of a shared machine falls on both).
 
 mod support;
 
@@ -114,8 +115,11 @@ fn operators(set: &ParticleSet<2, Iso>, csv: &mut String) {
         for order in 1..=3 {
             let dcpse = DcPse::new(order).expect("dcpse");
             let (t_nb, list) = support::time(3, || dcpse.supports(set, ops, None).expect("supports").list);
-            let (t_all, st) = support::time(3, || dcpse.stencils(set, ops, None).expect("stencils"));
-            let (t_one, _) = support::time(3, || one.install(|| dcpse.stencils(set, ops, None).expect("stencils")));
+            let ((t_all, st), (t_one, _)) = support::time_alternating(
+                3,
+                || dcpse.stencils(set, ops, None).expect("stencils"),
+                || one.install(|| dcpse.stencils(set, ops, None).expect("stencils")),
+            );
             let mut outs = vec![vec![0.0; set.len()]; ops.len()];
             let (t_ap, _) = support::time(5, || {
                 for (s, o) in st.stencils.iter().zip(outs.iter_mut()) {

@@ -37,6 +37,24 @@ pub fn time<T>(reps: usize, mut f: impl FnMut() -> T) -> (f64, T) {
     (paper::experiments::median(&mut ts).unwrap_or(0.0), last.expect("at least one run"))
 }
 
+/// Runs `f` and `g` alternately `reps` times each (at least once): the medians of their seconds
+/// and their last results. For ratios of two variants (one thread against two): a slow spell of
+/// a shared machine falls on both, not on one.
+pub fn time_alternating<T, U>(reps: usize, mut f: impl FnMut() -> T, mut g: impl FnMut() -> U) -> ((f64, T), (f64, U)) {
+    let (mut tf, mut tg) = (Vec::new(), Vec::new());
+    let (mut last_f, mut last_g) = (None, None);
+    for _ in 0..reps.max(1) {
+        let t0 = std::time::Instant::now();
+        last_f = Some(f());
+        tf.push(t0.elapsed().as_secs_f64());
+        let t0 = std::time::Instant::now();
+        last_g = Some(g());
+        tg.push(t0.elapsed().as_secs_f64());
+    }
+    let med = |v: &mut Vec<f64>| paper::experiments::median(v).unwrap_or(0.0);
+    ((med(&mut tf), last_f.expect("at least one run")), (med(&mut tg), last_g.expect("at least one run")))
+}
+
 /// Prints the table of a tolerance sweep (ε, N, true max error, its ratio to ε, the last
 /// estimate, rounds, time, and the particles the isotropic and gradient-aligned Dmax sweeps
 /// would need for the same error) and returns its CSV rows (`tolerance,…`).
