@@ -362,8 +362,8 @@ impl<W: Window> DcPse<W> {
         // Rows built in an order along a space-filling curve, so that consecutive systems read
         // nearby particles (measured: the build of 10⁶ random points 2× faster than in their
         // given order), unless the given order is local already; every row is the same whatever
-        // the order. An error is that of the
-        // lowest particle: where the curve's order meets one, the build runs in the given order.
+        // the order. An error is that of the lowest particle: where the curve's order meets one,
+        // the build runs in the given order.
         if n >= SPATIAL_MIN
             && supports.list.n_sources() == n
             && supports.radius.len() == n

@@ -217,8 +217,8 @@ where
     // Targets are searched in an order along a space-filling curve, so that consecutive queries
     // visit the same cells (measured: the search of 10⁶ random points 3× faster than in their
     // given order), unless their given order is local already ([`spatial_order`]); the rows are
-    // the same whatever the order. An error is that of the lowest
-    // particle: where the curve's order meets one, the search runs again in the given order.
+    // the same whatever the order. An error is that of the lowest particle: where the curve's
+    // order meets one, the search runs again in the given order.
     if targets.len() >= SPATIAL_MIN
         && let Some(order) = spatial_order(targets)
         && let Ok(c) = counted_in_order(search, targets, metrics, sources, rule, periodic, self_index, Some(&order))
@@ -597,8 +597,9 @@ mod tests {
     }
 
     /// The given order is kept where it is local (a lattice row by row, its curve order, a
-    /// lattice cut into a few blocks) and replaced by the curve's where it is not (shuffled, or
-    /// a local order with a tenth of the points shuffled), in 2D and 3D, with a degenerate axis.
+    /// lattice cut into a few blocks, points on a line) and replaced by the curve's where it is
+    /// not (shuffled, or a local order with a tenth of the points moved to its end and shuffled),
+    /// in 2D and 3D.
     #[test]
     fn local_orders_are_kept() {
         let mut seed = 70;
@@ -615,7 +616,8 @@ mod tests {
         assert!(spatial_order(&line).is_none());
         let curve: Vec<[f64; 2]> = curve_order(&rows2).iter().map(|&i| rows2[i]).collect();
         assert!(spatial_order(&curve).is_none());
-        // Four row-ordered blocks one after the other: three long steps.
+        // Four row-ordered blocks of 25 columns one after the other: a long step at the end of
+        // every row (4 %) and between the blocks.
         let blocks: Vec<[f64; 2]> =
             (0..4).flat_map(|b| rows2.iter().filter(move |p| ((p[0] * 4.0) as usize).min(3) == b).cloned()).collect();
         assert!(spatial_order(&blocks).is_none());
@@ -632,15 +634,12 @@ mod tests {
         shuffle(&mut line_perm);
         let line_shuffled: Vec<[f64; 2]> = line_perm.iter().map(|&i| line[i]).collect();
         assert!(spatial_order(&line_shuffled).is_some());
-        // A tenth of the points (the tail) shuffled among themselves: far steps on 10 %.
-        let mut tail: Vec<usize> = (0..rows2.len()).collect();
-        let cut = rows2.len() - rows2.len() / 10;
-        let mut rest: Vec<usize> = (0..rows2.len()).step_by(10).collect();
-        shuffle(&mut rest);
-        tail.retain(|i| i % 10 != 0);
-        tail.truncate(cut);
-        tail.extend(rest);
-        let mixed: Vec<[f64; 2]> = tail.iter().map(|&i| rows2[i]).collect();
+        // Every tenth point moved to the end, those shuffled: long steps on 10 %.
+        let mut moved: Vec<usize> = (0..rows2.len()).step_by(10).collect();
+        shuffle(&mut moved);
+        let mut mixed_order: Vec<usize> = (0..rows2.len()).filter(|i| i % 10 != 0).collect();
+        mixed_order.extend(moved);
+        let mixed: Vec<[f64; 2]> = mixed_order.iter().map(|&i| rows2[i]).collect();
         assert!(spatial_order(&mixed).is_some());
     }
 
