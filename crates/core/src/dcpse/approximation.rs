@@ -11,6 +11,10 @@
 //! (METHOD §4.4). The physical-space transform (METHOD Eq. 16) is folded into `b`, so one
 //! factorization per particle and basis serves every operator of the same degree.
 //!
+//! The systems of consecutive particles are factorized and solved four at a time, side by side
+//! (each padded with zero rows to the longest), which gives the same numbers as one at a time;
+//! the residual moments ([`Quality::Moments`]) are computed one particle at a time.
+//!
 //! An operator of order `r` reproduces the `β`-th derivative of every polynomial of degree
 //! `≤ |β| + r − 1` exactly (up to rounding) and converges as `O(h^r)` for kernels scaled with `h`.
 
@@ -30,9 +34,46 @@ use crate::kernel::{DEFAULT_CUTOFF, Gaussian, Profile, Window, default_count};
 use crate::metric::Kernel;
 use crate::neighbors::{AutoSearch, CountRule, CountedList, NeighborList, PeriodicBox, SPATIAL_MIN, spatial_order};
 use crate::particles::ParticleSet;
-use crate::space::{Real, SpaceDim, Vector};
+use crate::space::{Matrix, Real, SpaceDim, Vector};
 
 const BUILD_CHUNK: usize = 128;
+
+/// A particle prepared for its systems: its neighbours in reference coordinates `ẑ_q`, their row
+/// weights `w_q`, its scaled frame `Ĝ_p`, and (for the residual moments) `x_q − x_p`.
+struct Prep<const D: usize> {
+    p: usize,
+    zs: Vec<[Real; D]>,
+    wq: Vec<Real>,
+    dxs: Vec<[Real; D]>,
+    g_hat: Matrix<D>,
+}
+
+/// The reusable scratch of one particle's systems.
+struct Scratch {
+    bmat: Vec<Real>,
+    tau: Vec<Real>,
+    rdiag: Vec<Real>,
+    rhs: Vec<Real>,
+    cbuf: Vec<Real>,
+    work: Vec<Real>,
+    y: Vec<Real>,
+    res_mono: Vec<Real>,
+    one: Vec<Real>,
+    coef: Vec<Real>,
+    ident: Vec<Real>,
+}
+
+/// The reusable scratch of [`qr::LANES`] particles' systems side by side.
+struct LaneScratch {
+    b: Vec<qr::Lanes>,
+    tau: Vec<qr::Lanes>,
+    rdiag: Vec<qr::Lanes>,
+    work: Vec<qr::Lanes>,
+    rhs: Vec<qr::Lanes>,
+    c: Vec<qr::Lanes>,
+    y: Vec<qr::Lanes>,
+    ident: Vec<qr::Lanes>,
+}
 
 /// The DC-PSE method of order `r`: a kernel (window and cut-off), a support rule, a condition
 /// bound and a fallback policy.
@@ -909,192 +950,351 @@ impl<W: Window> DcPse<W> {
         // The lowest failing particle so far; the reported error is always the lowest one,
         // whatever the thread count.
         let first_fail = AtomicUsize::new(usize::MAX);
-        let fail = |p: usize, e: Error| {
+        let fail = |p: usize, e: Error| -> Error {
             first_fail.fetch_min(p, Ordering::Relaxed);
-            Err(e)
+            e
         };
+        let max_condition = self.max_condition;
+        // Step 1 of a particle: its neighbours in reference coordinates and their row weights.
+        let prepare = |p: usize, pr: &mut Prep<D>| -> Result<()> {
+            let row = &indices[offsets[p]..offsets[p + 1]];
+            // Reference coordinates scaled to the support: |ẑ| ≤ 1 on it, and the window reaches
+            // its cut-off r_c on the support's edge.
+            pr.p = p;
+            pr.g_hat = metrics[p].frame() / sup.radius[p];
+            let g_iso = pr.g_hat[(0, 0)];
+            let xp = targets[p];
+            pr.zs.clear();
+            pr.wq.clear();
+            pr.dxs.clear();
+            for &q in row {
+                let xq = &sources[q as usize];
+                let mut dx: [Real; D] = std::array::from_fn(|k| xp[k] - xq[k]);
+                if let Some(b) = periodic {
+                    dx = b.min_image(dx);
+                }
+                if within_set && dx.iter().all(|&v| v == 0.0) {
+                    let gp = global(p);
+                    let (a, b) = (gp.min(q as usize), gp.max(q as usize));
+                    return Err(Error::DuplicateParticles { first: a, second: b });
+                }
+                let z: [Real; D] = if M::ISOTROPIC {
+                    std::array::from_fn(|k| dx[k] * g_iso)
+                } else {
+                    (pr.g_hat * Vector::<D>::from(dx)).into()
+                };
+                let z2: Real = z.iter().map(|v| v * v).sum();
+                let w = window.sqrt_weight(rc2 * z2);
+                // A user's window that goes negative (or NaN) inside the cut-off cannot weight a
+                // least-squares row: say so, instead of a rank deficiency.
+                if !(w >= 0.0 && w.is_finite()) {
+                    return Err(Error::param(
+                        "window",
+                        format!(
+                            "particle {}: √φ = {w} at squared reference distance {:.6e} of neighbour {q}; a window must be finite and non-negative up to the cut-off",
+                            global(p),
+                            rc2 * z2
+                        ),
+                    ));
+                }
+                pr.wq.push(w);
+                pr.zs.push(z);
+                if check {
+                    pr.dxs.push(std::array::from_fn(|k| -dx[k]));
+                }
+            }
+            Ok(())
+        };
+        // Step 2 of one particle: its systems factorized and solved, its rows written.
+        let finish_one =
+            |pr: &Prep<D>, out: &mut Out<'_>, s: &mut Scratch, failed: &mut Vec<usize>, lo: usize| -> Result<()> {
+                let p = pr.p;
+                let nq = pr.wq.len();
+                let (r0, r1) = (offsets[p], offsets[p + 1]);
+                let base = offsets[lo];
+                let lp = p - lo;
+                let g_iso = pr.g_hat[(0, 0)];
+                let xp = targets[p];
+                let mut cond_p: Real = 0.0;
+                for (basis, members, compiled, res_basis, _, _) in &groups {
+                    let m = basis.len();
+                    s.bmat.resize(nq * m, 0.0);
+                    basis.weighted_columns(&pr.zs, &pr.wq, &mut s.bmat);
+                    qr::factorize(&mut s.bmat, nq, m, &mut s.tau, &mut s.rdiag);
+                    let cond = qr::condition(&s.bmat, nq, m, &s.rdiag, &mut s.work);
+                    if cond.is_nan() || cond > max_condition {
+                        if collect_failures {
+                            failed.push(p);
+                            out.support[lp] = nq as u32;
+                            out.condition[lp] = Real::INFINITY;
+                            return Ok(());
+                        }
+                        return Err(fail(
+                            p,
+                            Error::RankDeficient { particle: global(p), condition: cond, support: nq },
+                        ));
+                    }
+                    cond_p = cond_p.max(cond);
+                    // The residual monomials (x_q − x_p)^α at every neighbour, shared by the group's
+                    // operators.
+                    let mr = res_basis.len();
+                    if check {
+                        s.res_mono.resize(nq * mr, 0.0);
+                        for (i, d) in pr.dxs.iter().enumerate() {
+                            res_basis.eval_into(d, &mut s.one[..mr]);
+                            s.res_mono[i * mr..(i + 1) * mr].copy_from_slice(&s.one[..mr]);
+                        }
+                    }
+                    // Every operator of the group from one pass over the reflectors.
+                    let nr = members.len();
+                    s.rhs.resize(m * nr, 0.0);
+                    s.cbuf.resize(m * nr, 0.0);
+                    s.y.resize(nq * nr, 0.0);
+                    s.ident.resize(nr, 0.0);
+                    for (r, (&op_i, cop)) in members.iter().zip(compiled).enumerate() {
+                        let c: &[Real] = match &constant[op_i] {
+                            Some(c) => c,
+                            None => {
+                                let c = &mut s.coef[..cop.n_coef()];
+                                ops[op_i].coefficients(&xp, c);
+                                if let Some(v) = c.iter().find(|v| !v.is_finite()) {
+                                    return Err(fail(
+                                        p,
+                                        Error::param(
+                                            "operator",
+                                            format!(
+                                                "{}: coefficient {v} at particle {} is not finite",
+                                                ops[op_i].name(),
+                                                global(p)
+                                            ),
+                                        ),
+                                    ));
+                                }
+                                c
+                            }
+                        };
+                        s.ident[r] = cop.identity(c);
+                        if M::ISOTROPIC {
+                            cop.rhs_iso(g_iso, c, &mut s.rhs[r * m..(r + 1) * m]);
+                        } else {
+                            cop.rhs_tensor(&pr.g_hat, c, &mut s.rhs[r * m..(r + 1) * m]);
+                        }
+                    }
+                    qr::min_norm_solve_many(&s.bmat, nq, m, &s.tau, &s.rdiag, &s.rhs, nr, &mut s.cbuf, &mut s.y);
+                    for (r, &op_i) in members.iter().enumerate() {
+                        let yr = &s.y[r * nq..(r + 1) * nq];
+                        let wout = &mut out.weights[op_i][r0 - base..r1 - base];
+                        let mut sum = 0.0;
+                        for ((w, &wi), &yi) in wout.iter_mut().zip(&pr.wq).zip(yr) {
+                            *w = wi * yi;
+                            sum += *w;
+                        }
+                        if within_set {
+                            out.diag[op_i][lp] = s.ident[r] - sum;
+                        }
+                        if check {
+                            // M_α = Σ_q K_pq (x_q − x_p)^α for |α| = K (METHOD §9).
+                            let mo = &mut out.moments[op_i][lp * mr..(lp + 1) * mr];
+                            mo.fill(0.0);
+                            for (i, &w) in wout.iter().enumerate() {
+                                for (o, &v) in mo.iter_mut().zip(&s.res_mono[i * mr..(i + 1) * mr]) {
+                                    *o += w * v;
+                                }
+                            }
+                        }
+                    }
+                }
+                out.support[lp] = nq as u32;
+                out.condition[lp] = cond_p;
+                Ok(())
+            };
+        // Step 2 of up to LANES particles side by side (`qr::factorize_lanes`): the same numbers
+        // as `finish_one`, each system padded with zero rows to the longest. Returns false, having
+        // written nothing it would not write again, when a particle needs `finish_one`'s handling
+        // (a condition above the bound, a coefficient that is not finite).
+        let finish_lanes =
+            |preps: &[Prep<D>], out: &mut Out<'_>, s: &mut Scratch, sl: &mut LaneScratch, lo: usize| -> bool {
+                let k = preps.len();
+                let rows = preps.iter().map(|pr| pr.wq.len()).max().unwrap_or(0);
+                let base = offsets[lo];
+                let mut cond_p: qr::Lanes = [0.0; qr::LANES];
+                // Unused lanes repeat the first system (their results are dropped).
+                let pad = |v: &mut [qr::Lanes]| {
+                    for e in v.iter_mut() {
+                        for l in k..qr::LANES {
+                            e[l] = e[0];
+                        }
+                    }
+                };
+                for (basis, members, compiled, _, _, _) in &groups {
+                    let m = basis.len();
+                    sl.b.clear();
+                    sl.b.resize(rows * m, [0.0; qr::LANES]);
+                    for (l, pr) in preps.iter().enumerate() {
+                        let nq = pr.wq.len();
+                        s.bmat.resize(nq * m, 0.0);
+                        basis.weighted_columns(&pr.zs, &pr.wq, &mut s.bmat);
+                        for j in 0..m {
+                            for (e, &v) in sl.b[j * rows..j * rows + nq].iter_mut().zip(&s.bmat[j * nq..(j + 1) * nq]) {
+                                e[l] = v;
+                            }
+                        }
+                    }
+                    pad(&mut sl.b);
+                    qr::factorize_lanes(&mut sl.b, rows, m, &mut sl.tau, &mut sl.rdiag);
+                    let cond = qr::condition_lanes(&sl.b, rows, m, &sl.rdiag, &mut sl.work);
+                    for l in 0..k {
+                        if cond[l].is_nan() || cond[l] > max_condition {
+                            return false;
+                        }
+                        cond_p[l] = cond_p[l].max(cond[l]);
+                    }
+                    let nr = members.len();
+                    sl.rhs.clear();
+                    sl.rhs.resize(m * nr, [0.0; qr::LANES]);
+                    sl.c.resize(m * nr, [0.0; qr::LANES]);
+                    sl.y.resize(rows * nr, [0.0; qr::LANES]);
+                    sl.ident.resize(nr, [0.0; qr::LANES]);
+                    s.rhs.resize(m.max(s.rhs.len()), 0.0);
+                    for (l, pr) in preps.iter().enumerate() {
+                        let xp = targets[pr.p];
+                        for (r, (&op_i, cop)) in members.iter().zip(compiled).enumerate() {
+                            let c: &[Real] = match &constant[op_i] {
+                                Some(c) => c,
+                                None => {
+                                    let c = &mut s.coef[..cop.n_coef()];
+                                    ops[op_i].coefficients(&xp, c);
+                                    if c.iter().any(|v| !v.is_finite()) {
+                                        return false;
+                                    }
+                                    c
+                                }
+                            };
+                            sl.ident[r][l] = cop.identity(c);
+                            let b1 = &mut s.rhs[..m];
+                            if M::ISOTROPIC {
+                                cop.rhs_iso(pr.g_hat[(0, 0)], c, b1);
+                            } else {
+                                cop.rhs_tensor(&pr.g_hat, c, b1);
+                            }
+                            for (j, &v) in b1.iter().enumerate() {
+                                sl.rhs[r * m + j][l] = v;
+                            }
+                        }
+                    }
+                    pad(&mut sl.rhs);
+                    qr::min_norm_solve_many_lanes(
+                        &sl.b, rows, m, &sl.tau, &sl.rdiag, &sl.rhs, nr, &mut sl.c, &mut sl.y,
+                    );
+                    for (l, pr) in preps.iter().enumerate() {
+                        let p = pr.p;
+                        let (r0, r1) = (offsets[p], offsets[p + 1]);
+                        for (r, &op_i) in members.iter().enumerate() {
+                            let wout = &mut out.weights[op_i][r0 - base..r1 - base];
+                            let yr = &sl.y[r * rows..r * rows + wout.len()];
+                            let mut sum = 0.0;
+                            for ((w, &wi), yi) in wout.iter_mut().zip(&pr.wq).zip(yr) {
+                                *w = wi * yi[l];
+                                sum += *w;
+                            }
+                            if within_set {
+                                out.diag[op_i][p - lo] = sl.ident[r][l] - sum;
+                            }
+                        }
+                    }
+                }
+                for (l, pr) in preps.iter().enumerate() {
+                    out.support[pr.p - lo] = pr.wq.len() as u32;
+                    out.condition[pr.p - lo] = cond_p[l];
+                }
+                true
+            };
+        // The residual moments need every particle's own pass; the rest goes side by side.
+        let lanes = !check;
+        let m_first = groups[0].0.len();
         let results: Vec<Result<Vec<usize>>> = outs
             .into_par_iter()
             .enumerate()
             .map(|(c, mut out)| {
                 let range = c * BUILD_CHUNK..((c + 1) * BUILD_CHUNK).min(n);
-                let base = offsets[range.start];
-                let mut bmat: Vec<Real> = Vec::new();
-                let mut wq: Vec<Real> = Vec::new();
-                let mut zs: Vec<[Real; D]> = Vec::new();
-                let mut mono = vec![0.0; m_max];
-                let mut tau = vec![0.0; m_max];
-                let mut rdiag = vec![0.0; m_max];
-                let mut rhs: Vec<Real> = Vec::new();
-                let mut cbuf: Vec<Real> = Vec::new();
-                let mut work = vec![0.0; m_max];
-                let mut y: Vec<Real> = Vec::new();
-                let mut res_mono: Vec<Real> = Vec::new();
-                let mut dxs: Vec<[Real; D]> = Vec::new();
-                let mut one = vec![0.0; mr_max];
-                let mut coef = vec![0.0; coef_max];
-                let mut ident: Vec<Real> = Vec::new();
+                let lo = range.start;
+                let mut s = Scratch {
+                    bmat: Vec::new(),
+                    tau: vec![0.0; m_max],
+                    rdiag: vec![0.0; m_max],
+                    rhs: Vec::new(),
+                    cbuf: Vec::new(),
+                    work: vec![0.0; m_max],
+                    y: Vec::new(),
+                    res_mono: Vec::new(),
+                    one: vec![0.0; mr_max],
+                    coef: vec![0.0; coef_max],
+                    ident: Vec::new(),
+                };
+                let mut sl = LaneScratch {
+                    b: Vec::new(),
+                    tau: vec![[0.0; qr::LANES]; m_max],
+                    rdiag: vec![[0.0; qr::LANES]; m_max],
+                    work: vec![[0.0; qr::LANES]; m_max],
+                    rhs: Vec::new(),
+                    c: Vec::new(),
+                    y: Vec::new(),
+                    ident: Vec::new(),
+                };
+                let mut preps: Vec<Prep<D>> = (0..qr::LANES)
+                    .map(|_| Prep {
+                        p: 0,
+                        zs: Vec::new(),
+                        wq: Vec::new(),
+                        dxs: Vec::new(),
+                        g_hat: Matrix::<D>::zeros(),
+                    })
+                    .collect();
                 let mut failed: Vec<usize> = Vec::new();
-                'particles: for p in range.clone() {
+                let mut p = lo;
+                while p < range.end {
                     // A particle before this one failed: nothing here can be the first error.
                     if p > first_fail.load(Ordering::Relaxed) {
                         break;
                     }
-                    let (r0, r1) = (offsets[p], offsets[p + 1]);
-                    let row = &indices[r0..r1];
-                    let nq = row.len();
-                    // Reference coordinates scaled to the support: |ẑ| ≤ 1 on it, and the window
-                    // reaches its cut-off r_c on the support's edge.
-                    let radius = sup.radius[p];
-                    let g_hat = metrics[p].frame() / radius;
-                    let g_iso = g_hat[(0, 0)];
-                    let xp = targets[p];
-                    zs.clear();
-                    wq.clear();
-                    dxs.clear();
-                    for &q in row {
-                        let xq = &sources[q as usize];
-                        let mut dx: [Real; D] = std::array::from_fn(|k| xp[k] - xq[k]);
-                        if let Some(b) = periodic {
-                            dx = b.min_image(dx);
-                        }
-                        if within_set && dx.iter().all(|&v| v == 0.0) {
-                            let gp = global(p);
-                            let (a, b) = (gp.min(q as usize), gp.max(q as usize));
-                            return fail(p, Error::DuplicateParticles { first: a, second: b });
-                        }
-                        let z: [Real; D] = if M::ISOTROPIC {
-                            std::array::from_fn(|k| dx[k] * g_iso)
-                        } else {
-                            (g_hat * Vector::<D>::from(dx)).into()
-                        };
-                        let z2: Real = z.iter().map(|v| v * v).sum();
-                        let w = window.sqrt_weight(rc2 * z2);
-                        // A user's window that goes negative (or NaN) inside the cut-off cannot
-                        // weight a least-squares row: say so, instead of a rank deficiency.
-                        if !(w >= 0.0 && w.is_finite()) {
-                            return fail(
-                                p,
-                                Error::param(
-                                    "window",
-                                    format!(
-                                        "particle {}: √φ = {w} at squared reference distance {:.6e} of neighbour {q}; a window must be finite and non-negative up to the cut-off",
-                                        global(p),
-                                        rc2 * z2
-                                    ),
-                                ),
-                            );
-                        }
-                        wq.push(w);
-                        zs.push(z);
-                        if check {
-                            dxs.push(std::array::from_fn(|k| -dx[k]));
-                        }
-                    }
-                    let mut cond_p: Real = 0.0;
-                    for (basis, members, compiled, res_basis, _, _) in &groups {
-                        let m = basis.len();
-                        if nq < m {
-                            if collect_failures {
-                                failed.push(p);
-                                out.support[p - range.start] = nq as u32;
-                                out.condition[p - range.start] = Real::INFINITY;
-                                continue 'particles;
-                            }
-                            return fail(p, Error::TooFewNeighbors { particle: global(p), found: nq, needed: m });
-                        }
-                        bmat.resize(nq * m, 0.0);
-                        for (i, z) in zs.iter().enumerate() {
-                            basis.eval_into(z, &mut mono[..m]);
-                            for j in 0..m {
-                                bmat[j * nq + i] = wq[i] * mono[j];
-                            }
-                        }
-                        qr::factorize(&mut bmat, nq, m, &mut tau, &mut rdiag);
-                        let cond = qr::condition(&bmat, nq, m, &rdiag, &mut work);
-                        if cond.is_nan() || cond > self.max_condition {
-                            if collect_failures {
-                                failed.push(p);
-                                out.support[p - range.start] = nq as u32;
-                                out.condition[p - range.start] = Real::INFINITY;
-                                continue 'particles;
-                            }
-                            return fail(p, Error::RankDeficient { particle: global(p), condition: cond, support: nq });
-                        }
-                        cond_p = cond_p.max(cond);
-                        // The residual monomials (x_q − x_p)^α at every neighbour, shared by the group's
-                        // operators.
-                        let mr = res_basis.len();
-                        if check {
-                            res_mono.resize(nq * mr, 0.0);
-                            for (i, d) in dxs.iter().enumerate() {
-                                res_basis.eval_into(d, &mut one[..mr]);
-                                res_mono[i * mr..(i + 1) * mr].copy_from_slice(&one[..mr]);
-                            }
-                        }
-                        // Every operator of the group from one pass over the reflectors.
-                        let nr = members.len();
-                        rhs.resize(m * nr, 0.0);
-                        cbuf.resize(m * nr, 0.0);
-                        y.resize(nq * nr, 0.0);
-                        ident.resize(nr, 0.0);
-                        for (r, (&op_i, cop)) in members.iter().zip(compiled).enumerate() {
-                            let c: &[Real] = match &constant[op_i] {
-                                Some(c) => c,
-                                None => {
-                                    let c = &mut coef[..cop.n_coef()];
-                                    ops[op_i].coefficients(&xp, c);
-                                    if let Some(v) = c.iter().find(|v| !v.is_finite()) {
-                                        return fail(
-                                            p,
-                                            Error::param(
-                                                "operator",
-                                                format!(
-                                                    "{}: coefficient {v} at particle {} is not finite",
-                                                    ops[op_i].name(),
-                                                    global(p)
-                                                ),
-                                            ),
-                                        );
+                    // Up to LANES particles prepared; one that cannot be is the last of the batch.
+                    let mut k = 0;
+                    let mut stop: Option<(usize, Error)> = None;
+                    while k < qr::LANES && p < range.end && stop.is_none() {
+                        match prepare(p, &mut preps[k]) {
+                            Err(e) => stop = Some((p, e)),
+                            Ok(()) => {
+                                let nq = preps[k].wq.len();
+                                // The first group has the largest basis (degrees descending).
+                                if nq < m_first {
+                                    if collect_failures {
+                                        failed.push(p);
+                                        out.support[p - lo] = nq as u32;
+                                        out.condition[p - lo] = Real::INFINITY;
+                                    } else {
+                                        let e =
+                                            Error::TooFewNeighbors { particle: global(p), found: nq, needed: m_first };
+                                        stop = Some((p, e));
                                     }
-                                    c
-                                }
-                            };
-                            ident[r] = cop.identity(c);
-                            if M::ISOTROPIC {
-                                cop.rhs_iso(g_iso, c, &mut rhs[r * m..(r + 1) * m]);
-                            } else {
-                                cop.rhs_tensor(&g_hat, c, &mut rhs[r * m..(r + 1) * m]);
-                            }
-                        }
-                        qr::min_norm_solve_many(&bmat, nq, m, &tau, &rdiag, &rhs, nr, &mut cbuf, &mut y);
-                        for (r, &op_i) in members.iter().enumerate() {
-                            let yr = &y[r * nq..(r + 1) * nq];
-                            let wout = &mut out.weights[op_i][r0 - base..r1 - base];
-                            let mut sum = 0.0;
-                            for ((w, &wi), &yi) in wout.iter_mut().zip(&wq).zip(yr) {
-                                *w = wi * yi;
-                                sum += *w;
-                            }
-                            if within_set {
-                                out.diag[op_i][p - range.start] = ident[r] - sum;
-                            }
-                            if check {
-                                // M_α = Σ_q K_pq (x_q − x_p)^α for |α| = K (METHOD §9).
-                                let lp = p - range.start;
-                                let mo = &mut out.moments[op_i][lp * mr..(lp + 1) * mr];
-                                mo.fill(0.0);
-                                for (i, &w) in wout.iter().enumerate() {
-                                    for (o, &v) in mo.iter_mut().zip(&res_mono[i * mr..(i + 1) * mr]) {
-                                        *o += w * v;
-                                    }
+                                } else {
+                                    k += 1;
                                 }
                             }
                         }
+                        p += 1;
                     }
-                    out.support[p - range.start] = nq as u32;
-                    out.condition[p - range.start] = cond_p;
+                    // The batch's particles precede the one that stopped it: theirs are the
+                    // lower errors.
+                    if !(lanes && k > 1 && finish_lanes(&preps[..k], &mut out, &mut s, &mut sl, lo)) {
+                        for pr in &preps[..k] {
+                            finish_one(pr, &mut out, &mut s, &mut failed, lo)?;
+                        }
+                    }
+                    if let Some((pe, e)) = stop {
+                        return Err(fail(pe, e));
+                    }
                 }
+                failed.sort_unstable();
                 Ok(failed)
             })
             .collect();

@@ -161,6 +161,49 @@ impl<const D: usize> Basis<D> {
         let i = self.lookup[Self::encode(t, self.max_degree + 1)];
         (i != u32::MAX).then_some(i as usize)
     }
+    /// The weighted Vandermonde matrix `B_{iγ} = w_i z_i^γ` in column-major order (column `γ` at
+    /// `out[γ n .. (γ + 1) n]`, `n = zs.len()`): the numbers of [`Basis::eval_into`] times `w_i`,
+    /// computed a column at a time from the parent column (a loop over the points, which the
+    /// compiler vectorizes, in place of one call per point).
+    pub(crate) fn weighted_columns(&self, zs: &[[Real; D]], w: &[Real], out: &mut [Real]) {
+        let n = zs.len();
+        let m = self.len();
+        let out = &mut out[..n * m];
+        let Some(rec) = &self.recurrence else {
+            let mut mono = vec![0.0; m];
+            for (i, z) in zs.iter().enumerate() {
+                self.eval_into(z, &mut mono);
+                for j in 0..m {
+                    out[j * n + i] = w[i] * mono[j];
+                }
+            }
+            return;
+        };
+        for (j, &(parent, axis)) in rec.iter().enumerate() {
+            let (done, rest) = out.split_at_mut(j * n);
+            let col = &mut rest[..n];
+            let axis = axis as usize;
+            match parent {
+                CONSTANT => col.fill(1.0),
+                u32::MAX => {
+                    for (c, z) in col.iter_mut().zip(zs) {
+                        *c = z[axis];
+                    }
+                }
+                p => {
+                    let pc = &done[p as usize * n..(p as usize + 1) * n];
+                    for ((c, &v), z) in col.iter_mut().zip(pc).zip(zs) {
+                        *c = v * z[axis];
+                    }
+                }
+            }
+        }
+        for col in out.chunks_exact_mut(n) {
+            for (c, &wi) in col.iter_mut().zip(w) {
+                *c *= wi;
+            }
+        }
+    }
     /// Writes every monomial's value at `z` into `out` (length [`Basis::len`]).
     #[inline]
     pub fn eval_into(&self, z: &[Real; D], out: &mut [Real]) {

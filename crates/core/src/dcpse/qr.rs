@@ -104,6 +104,166 @@ pub(crate) fn condition(a: &[f64], n: usize, m: usize, rdiag: &[f64], work: &mut
     norm_r * norm_inv
 }
 
+/// Lanes: the systems of [`LANES`] particles side by side, entry `[l]` of every element belonging
+/// to particle `l`. The functions below perform, lane by lane, exactly the operations of their
+/// one-system counterparts in the same order (the results are the same numbers), but the lanes'
+/// independent chains fill the pipeline where one system's short dot products wait on each other
+/// (measured: 155 → 74 ns for the factorization of a 15 × 5 system, transposition included).
+pub(crate) const LANES: usize = 4;
+/// One entry of [`LANES`] systems.
+pub(crate) type Lanes = [f64; LANES];
+
+/// [`factorize`] of [`LANES`] systems of `n` rows at once. A system with fewer rows is padded with
+/// zero rows at the end, which leave its factorization unchanged (its norms and dot products gain
+/// exact zeros; its Householder vectors are zero there).
+pub(crate) fn factorize_lanes(a: &mut [Lanes], n: usize, m: usize, tau: &mut [Lanes], rdiag: &mut [Lanes]) {
+    debug_assert!(n >= m && a.len() >= n * m);
+    for j in 0..m {
+        let (left, right) = a.split_at_mut((j + 1) * n);
+        let col = &mut left[j * n + j..(j + 1) * n];
+        let mut nn = [-0.0; LANES];
+        for v in col.iter() {
+            for l in 0..LANES {
+                nn[l] += v[l] * v[l];
+            }
+        }
+        let (mut t, mut al) = ([0.0; LANES], [0.0; LANES]);
+        for l in 0..LANES {
+            let norm = nn[l].sqrt();
+            if norm == 0.0 {
+                // As `factorize`: no reflection (t = 0 leaves the other columns as they are).
+                continue;
+            }
+            let x0 = col[0][l];
+            let alpha = if x0 >= 0.0 { -norm } else { norm };
+            let v0 = x0 - alpha;
+            col[0][l] = v0;
+            let vtv = norm * norm - x0 * x0 + v0 * v0;
+            t[l] = 2.0 / vtv;
+            al[l] = alpha;
+        }
+        tau[j] = t;
+        rdiag[j] = al;
+        for k in 0..(m - j - 1) {
+            let other = &mut right[k * n + j..(k + 1) * n];
+            let mut s = [-0.0; LANES];
+            for (v, o) in col.iter().zip(other.iter()) {
+                for l in 0..LANES {
+                    s[l] += v[l] * o[l];
+                }
+            }
+            for l in 0..LANES {
+                s[l] *= t[l];
+            }
+            for (o, v) in other.iter_mut().zip(col.iter()) {
+                for l in 0..LANES {
+                    o[l] -= s[l] * v[l];
+                }
+            }
+        }
+    }
+}
+
+/// [`min_norm_solve_many`] of [`LANES`] systems factorized by [`factorize_lanes`]: `b` holds the
+/// `nr` right-hand sides (`m` entries each), `y` receives the `nr` solutions (`n` entries each).
+pub(crate) fn min_norm_solve_many_lanes(
+    a: &[Lanes],
+    n: usize,
+    m: usize,
+    tau: &[Lanes],
+    rdiag: &[Lanes],
+    b: &[Lanes],
+    nr: usize,
+    c: &mut [Lanes],
+    y: &mut [Lanes],
+) {
+    debug_assert!(b.len() >= m * nr && c.len() >= m * nr && y.len() >= n * nr);
+    for r in 0..nr {
+        let (br, cr) = (&b[r * m..(r + 1) * m], &mut c[r * m..(r + 1) * m]);
+        for k in 0..m {
+            let mut s = [-0.0; LANES];
+            for (ri, ci) in a[k * n..k * n + k].iter().zip(cr.iter()) {
+                for l in 0..LANES {
+                    s[l] += ri[l] * ci[l];
+                }
+            }
+            for l in 0..LANES {
+                cr[k][l] = (br[k][l] - s[l]) / rdiag[k][l];
+            }
+        }
+        let yr = &mut y[r * n..(r + 1) * n];
+        yr[..m].copy_from_slice(cr);
+        yr[m..].fill([0.0; LANES]);
+    }
+    for j in (0..m).rev() {
+        let v = &a[j * n + j..(j + 1) * n];
+        for r in 0..nr {
+            let yj = &mut y[r * n + j..(r + 1) * n];
+            let mut s = [-0.0; LANES];
+            for (vi, yi) in v.iter().zip(yj.iter()) {
+                for l in 0..LANES {
+                    s[l] += vi[l] * yi[l];
+                }
+            }
+            for l in 0..LANES {
+                s[l] *= tau[j][l];
+            }
+            for (yi, vi) in yj.iter_mut().zip(v.iter()) {
+                for l in 0..LANES {
+                    yi[l] -= s[l] * vi[l];
+                }
+            }
+        }
+    }
+}
+
+/// [`condition`] of [`LANES`] factorized systems.
+pub(crate) fn condition_lanes(a: &[Lanes], n: usize, m: usize, rdiag: &[Lanes], work: &mut [Lanes]) -> Lanes {
+    let mut norm_r = [0.0_f64; LANES];
+    for k in 0..m {
+        let mut s = [-0.0; LANES];
+        for v in &a[k * n..k * n + k] {
+            for l in 0..LANES {
+                s[l] += v[l].abs();
+            }
+        }
+        for l in 0..LANES {
+            norm_r[l] = norm_r[l].max(s[l] + rdiag[k][l].abs());
+        }
+    }
+    let mut norm_inv = [0.0_f64; LANES];
+    let x = &mut work[..m];
+    for col in 0..m {
+        for i in (0..=col).rev() {
+            let mut s = [if i == col { 1.0 } else { 0.0 }; LANES];
+            for k in (i + 1)..=col {
+                for l in 0..LANES {
+                    s[l] -= a[k * n + i][l] * x[k][l];
+                }
+            }
+            for l in 0..LANES {
+                x[i][l] = s[l] / rdiag[i][l];
+            }
+        }
+        let mut s = [-0.0; LANES];
+        for v in &x[..=col] {
+            for l in 0..LANES {
+                s[l] += v[l].abs();
+            }
+        }
+        for l in 0..LANES {
+            norm_inv[l] = norm_inv[l].max(s[l]);
+        }
+    }
+    std::array::from_fn(|l| {
+        if rdiag[..m].iter().any(|d| d[l] == 0.0 || !d[l].is_finite()) {
+            f64::INFINITY
+        } else {
+            norm_r[l] * norm_inv[l]
+        }
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -130,6 +290,77 @@ mod tests {
         let bty = b_mat.transpose() * nalgebra::DVector::from_column_slice(&y);
         for k in 0..m {
             assert!((bty[k] - rhs[k]).abs() < 1e-13, "row {k}: {} vs {}", bty[k], rhs[k]);
+        }
+    }
+
+    /// The lane functions give, lane by lane, the very numbers of the one-system functions, for
+    /// systems of different row counts padded with zero rows to the longest, with one right-hand
+    /// side and with three, and a rank-deficient lane (a zero column) flagged as the scalar is.
+    #[test]
+    fn lanes_equal_the_one_system_functions() {
+        let m = 6;
+        let rows = [9, 14, 11, 6];
+        let n = *rows.iter().max().unwrap();
+        let mut state = 0x9e37_79b9_7f4a_7c15_u64;
+        let mut rnd = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        for zero_column in [false, true] {
+            let mats: Vec<Vec<f64>> = rows
+                .iter()
+                .enumerate()
+                .map(|(l, &nl)| {
+                    (0..nl * m).map(|i| if zero_column && l == 2 && i / nl == 3 { 0.0 } else { rnd() }).collect()
+                })
+                .collect();
+            for nr in [1, 3] {
+                let rhs: Vec<Vec<f64>> = (0..LANES).map(|_| (0..m * nr).map(|_| rnd()).collect()).collect();
+                let mut a = vec![[0.0; LANES]; n * m];
+                let mut b = vec![[0.0; LANES]; m * nr];
+                for l in 0..LANES {
+                    for j in 0..m {
+                        for i in 0..rows[l] {
+                            a[j * n + i][l] = mats[l][j * rows[l] + i];
+                        }
+                    }
+                    for k in 0..m * nr {
+                        b[k][l] = rhs[l][k];
+                    }
+                }
+                let (mut tau, mut rdiag, mut work) =
+                    (vec![[0.0; LANES]; m], vec![[0.0; LANES]; m], vec![[0.0; LANES]; m]);
+                factorize_lanes(&mut a, n, m, &mut tau, &mut rdiag);
+                let cond = condition_lanes(&a, n, m, &rdiag, &mut work);
+                let (mut c, mut y) = (vec![[0.0; LANES]; m * nr], vec![[0.0; LANES]; n * nr]);
+                min_norm_solve_many_lanes(&a, n, m, &tau, &rdiag, &b, nr, &mut c, &mut y);
+                for l in 0..LANES {
+                    let nl = rows[l];
+                    let mut s = mats[l].clone();
+                    let (mut ts, mut rs, mut ws) = (vec![0.0; m], vec![0.0; m], vec![0.0; m]);
+                    factorize(&mut s, nl, m, &mut ts, &mut rs);
+                    let cs = condition(&s, nl, m, &rs, &mut ws);
+                    assert_eq!(cond[l], cs, "lane {l}: condition");
+                    assert_eq!(cs.is_infinite(), zero_column && l == 2, "lane {l}: rank deficiency");
+                    if cs.is_infinite() {
+                        continue;
+                    }
+                    for j in 0..m {
+                        assert_eq!(rdiag[j][l], rs[j], "lane {l}, column {j}: diagonal of R");
+                        assert_eq!(tau[j][l], ts[j], "lane {l}, column {j}: tau");
+                    }
+                    let (mut cc, mut yy) = (vec![0.0; m * nr], vec![0.0; nl * nr]);
+                    min_norm_solve_many(&s, nl, m, &ts, &rs, &rhs[l], nr, &mut cc, &mut yy);
+                    for r in 0..nr {
+                        for i in 0..n {
+                            let expect = if i < nl { yy[r * nl + i] } else { 0.0 };
+                            assert_eq!(y[r * n + i][l], expect, "lane {l}, rhs {r}, row {i}");
+                        }
+                    }
+                }
+            }
         }
     }
 }

@@ -115,3 +115,54 @@ fn diagnostics_summary_matches_a_sort() {
         assert_eq!(s.worst, want, "k = {k}");
     }
 }
+
+/// The build solves the systems of four particles side by side (each padded with zero rows to
+/// the longest); the residual moments ([`Quality::Moments`]) need one particle at a time. Both
+/// paths give the same numbers, bit for bit: weights, diagonals, condition estimates and
+/// supports, on uniform random points with a tight cluster (isotropic, supports by count, the
+/// gradient, the Laplacian and a mixed derivative: two degrees), and on random tensors with
+/// the radius rule so small that many supports are too small and are widened (the failures
+/// collected, then retried).
+#[test]
+fn side_by_side_and_one_at_a_time_agree_bitwise() {
+    use aniso_particles::dcpse::{Quality, SupportFallback};
+    fn bits(st: &StencilSet) -> (Vec<u64>, Vec<u64>, Vec<u32>) {
+        let w = st
+            .stencils
+            .iter()
+            .flat_map(|s| s.weights().iter().chain(s.diagonal().unwrap()))
+            .map(|v| v.to_bits())
+            .collect();
+        let c = st.diagnostics.condition.iter().map(|v| v.to_bits()).collect();
+        (w, c, st.diagnostics.support.clone())
+    }
+    fn both<const D: usize, M: Kernel<D>>(what: &str, dcpse: DcPse, set: &ParticleSet<D, M>, ops: &[Derivative<D>])
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let mut one = dcpse;
+        one.quality = Quality::Moments;
+        let mut lanes = dcpse;
+        lanes.quality = Quality::ConditionOnly;
+        let (a, b) = (bits(&one.stencils(set, ops, None).unwrap()), bits(&lanes.stencils(set, ops, None).unwrap()));
+        assert!(a.2 == b.2, "{what}: supports differ");
+        assert!(a.1 == b.1, "{what}: condition estimates differ");
+        assert!(a.0 == b.0, "{what}: weights differ");
+    }
+    let mut pts = sample::uniform_random::<2>(3000, [0.0; 2], [1.0; 2], 51).unwrap();
+    pts.extend(sample::uniform_random::<2>(500, [0.4; 2], [0.42; 2], 52).unwrap());
+    let set = ParticleSet::new(pts, vec![Iso::new(1.0).unwrap(); 3500]).unwrap();
+    let mut ops = Derivative::<2>::gradient();
+    ops.push(Derivative::laplacian());
+    ops.push(Derivative::second(0, 1).unwrap());
+    both("2D random points and a cluster", DcPse::new(2).unwrap(), &set, &ops);
+
+    let (pts, h) = sample::distorted_grid::<2>(50, 0.0, 1.0, 0.3, 53).unwrap();
+    let t = sample::random_tensors::<2>(pts.len(), 1.2 * h, 4.0, 54).unwrap();
+    let set = ParticleSet::new(pts, t).unwrap();
+    let mut dcpse = DcPse::with_profile(2, Profile::with_expected_support(2, 11.0).unwrap()).unwrap();
+    dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
+    let first = DcPse { fallback: SupportFallback::Fail, ..dcpse };
+    assert!(first.stencils(&set, &ops, None).is_err(), "the radius is meant to leave some supports too small");
+    both("2D random tensors, supports widened", dcpse, &set, &ops);
+}
