@@ -3,7 +3,9 @@
 //! anisotropic, with the error of the result and a STREAM-style triad measured in the same run;
 //! then ∂x, the gradient, the Laplacian and the Hessian at orders 1–3 on 250 000 shuffled
 //! jittered-grid particles (particles per second next to the error, and the build on one thread
-//! against all). Writes `throughput.csv` and `operators.csv`.
+//! against all); then a Laplacian rebuilt on a moving set, fresh and into the buffers of the
+//! build before (page faults and time per build). Writes `throughput.csv`, `operators.csv` and
+//! `rebuilds.csv`.
 //!
 //! ```text
 //! cargo run --release --example throughput [-- --quick] [--out DIR]
@@ -222,10 +224,75 @@ fn main() {
     operators(&set, &mut ops_csv);
     let path = dir.join("operators.csv");
     std::fs::write(&path, ops_csv).unwrap_or_else(|e| eprintln!("cannot write {}: {e}", path.display()));
+    let path = dir.join("rebuilds.csv");
+    let rb = rebuilds(if quick { 300 } else { 1000 }, if quick { 4 } else { 8 });
+    std::fs::write(&path, rb).unwrap_or_else(|e| eprintln!("cannot write {}: {e}", path.display()));
     let path = dir.join("throughput.csv");
     std::fs::write(&path, csv).unwrap_or_else(|e| eprintln!("cannot write {}: {e}", path.display()));
     println!("\nwrote {}", path.display());
     println!(
         "(Mp/s = million particles per second; GB/s of apply counts the bytes it streams, see experiments::apply_bytes)"
     );
+}
+
+/// Minor page faults of this process so far (`/proc/self/stat`, its 10th field); `None` where
+/// there is no such file.
+fn minor_faults() -> Option<u64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // The fields after the command name, which is in parentheses and may hold spaces.
+    let rest = &stat[stat.rfind(')')? + 2..];
+    rest.split(' ').nth(7)?.parse().ok()
+}
+
+/// Repeated builds on a moving set, as a time stepper does at every stage: the Laplacian of order
+/// 2 with the time stepper's method (`evolve::models::laplacian_method`) on an `n_axis²`
+/// distorted grid whose particles move a little before every build, built fresh
+/// (`DcPse::stencils`) and into the buffers of the build before (`DcPse::stencils_reusing`,
+/// `Spare::keep`), alternating. Prints the page faults per particle and the median time of the
+/// builds after the first two (the steady state); returns the CSV.
+fn rebuilds(n_axis: usize, rounds: usize) -> String {
+    use aniso_particles::evolve::models::laplacian_method;
+    use aniso_particles::spare::Spare;
+    let (pts, h) = sample::distorted_grid::<2>(n_axis, 0.0, 1.0, 0.3, 17).expect("grid");
+    let n = pts.len();
+    let dcpse = laplacian_method::<2>(2).expect("method");
+    let ops = [Derivative::<2>::laplacian()];
+    let mut spare = Spare::new();
+    let (mut fresh, mut reused) = (Vec::new(), Vec::new());
+    for r in 0..rounds {
+        let moved: Vec<[f64; 2]> = pts
+            .iter()
+            .enumerate()
+            .map(|(i, p)| [p[0] + 0.05 * h * ((i + r) as f64).sin(), p[1] + 0.05 * h * ((i * 3 + r) as f64).cos()])
+            .collect();
+        let set = ParticleSet::with_uniform_metric(moved, Iso::new(1.0).expect("h")).expect("set");
+        let f0 = minor_faults();
+        let t = std::time::Instant::now();
+        let st = dcpse.stencils(&set, &ops, None).expect("build");
+        let dt = t.elapsed().as_secs_f64();
+        drop(st);
+        fresh.push((dt, minor_faults().zip(f0).map(|(a, b)| a - b)));
+        let f0 = minor_faults();
+        let t = std::time::Instant::now();
+        let st = dcpse.stencils_reusing(&set, &ops, None, &mut spare).expect("build");
+        let dt = t.elapsed().as_secs_f64();
+        spare.keep(st);
+        reused.push((dt, minor_faults().zip(f0).map(|(a, b)| a - b)));
+    }
+    println!(
+        "\n2D, N = {n}, the Laplacian rebuilt on a moving set {rounds} times: fresh against into the kept buffers"
+    );
+    println!(" {:>18} | {:>26} | {:>16}", "build", "faults/particle, steady", "median build s");
+    let mut csv = String::from("build,n,rounds,faults_per_particle_steady,median_build_s\n");
+    for (name, runs) in [("fresh", &fresh), ("reusing a Spare", &reused)] {
+        let steady = &runs[2.min(runs.len() - 1)..];
+        let faults = steady.iter().map(|r| r.1).collect::<Option<Vec<u64>>>();
+        let per = faults.map(|f| f.iter().sum::<u64>() as f64 / (f.len() as f64 * n as f64));
+        let mut ts: Vec<f64> = steady.iter().map(|r| r.0).collect();
+        let med = paper::experiments::median(&mut ts).unwrap_or(0.0);
+        let shown = per.map_or("not measured".to_string(), |p| format!("{p:.4}"));
+        println!(" {name:>18} | {shown:>26} | {med:>16.4}");
+        csv += &format!("{name},{n},{rounds},{},{med}\n", per.map_or(f64::NAN, |p| p));
+    }
+    csv
 }

@@ -48,6 +48,7 @@ pub mod organize;
 pub mod particles;
 pub mod sample;
 pub mod space;
+pub mod spare;
 
 pub use error::{Error, Result};
 

@@ -35,6 +35,7 @@ use crate::metric::Kernel;
 use crate::neighbors::{AutoSearch, CountRule, CountedList, NeighborList, PeriodicBox, SPATIAL_MIN, spatial_order};
 use crate::particles::ParticleSet;
 use crate::space::{Matrix, Real, SpaceDim, Vector};
+use crate::spare::Spare;
 
 const BUILD_CHUNK: usize = 128;
 
@@ -360,14 +361,30 @@ impl<W: Window> DcPse<W> {
     where
         Const<D>: SpaceDim<D>,
     {
+        self.supports_in(set, ops, periodic, &mut Spare::default())
+    }
+
+    /// [`DcPse::supports`] with the large arrays of the list drawn from `spare`.
+    fn supports_in<const D: usize, M: Kernel<D>, O: Operator<D>>(
+        &self,
+        set: &ParticleSet<D, M>,
+        ops: &[O],
+        periodic: Option<&PeriodicBox<D>>,
+        spare: &mut Spare,
+    ) -> Result<CountedList>
+    where
+        Const<D>: SpaceDim<D>,
+    {
         let m = self.largest_basis(ops, Form::WithinSet)?;
         match self.count_rule::<D>(m, set.len().saturating_sub(1), set.len())? {
             None => {
                 let rc = self.profile.cutoff();
                 let list = NeighborList::gather(set, rc, periodic)?;
-                Ok(CountedList { radius: vec![rc; list.len()], list })
+                let mut radius = spare.real_room(list.len());
+                radius.resize(list.len(), rc);
+                Ok(CountedList { radius, list })
             }
-            Some(rule) => NeighborList::by_count(set, rule, periodic),
+            Some(rule) => NeighborList::by_count_in(set, rule, periodic, spare),
         }
     }
 
@@ -382,8 +399,25 @@ impl<W: Window> DcPse<W> {
     where
         Const<D>: SpaceDim<D>,
     {
-        let supports = self.supports(set, ops, periodic)?;
-        self.stencils_from(set, supports, ops, periodic)
+        self.stencils_reusing(set, ops, periodic, &mut Spare::default())
+    }
+
+    /// [`DcPse::stencils`] filling the buffers `spare` holds (from stencil sets given back with
+    /// [`Spare::keep`]) instead of fresh memory: the same stencils, without the page faults of a
+    /// fresh build's large arrays. For a time stepper or an organizer that rebuilds at every stage
+    /// ([`crate::spare`]).
+    pub fn stencils_reusing<const D: usize, M: Kernel<D>, O: Operator<D>>(
+        &self,
+        set: &ParticleSet<D, M>,
+        ops: &[O],
+        periodic: Option<&PeriodicBox<D>>,
+        spare: &mut Spare,
+    ) -> Result<StencilSet>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let supports = self.supports_in(set, ops, periodic, spare)?;
+        self.stencils_from_in(set, supports, ops, periodic, spare)
     }
 
     /// The stencils of `ops` on given supports (from [`DcPse::supports`], or any list with the
@@ -394,6 +428,21 @@ impl<W: Window> DcPse<W> {
         supports: CountedList,
         ops: &[O],
         periodic: Option<&PeriodicBox<D>>,
+    ) -> Result<StencilSet>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        self.stencils_from_in(set, supports, ops, periodic, &mut Spare::default())
+    }
+
+    /// [`DcPse::stencils_from`] with the large arrays drawn from `spare`.
+    fn stencils_from_in<const D: usize, M: Kernel<D>, O: Operator<D>>(
+        &self,
+        set: &ParticleSet<D, M>,
+        supports: CountedList,
+        ops: &[O],
+        periodic: Option<&PeriodicBox<D>>,
+        spare: &mut Spare,
     ) -> Result<StencilSet>
     where
         Const<D>: SpaceDim<D>,
@@ -411,14 +460,15 @@ impl<W: Window> DcPse<W> {
             && let Some(order) = spatial_order(set.positions())
         {
             let permuted = CountedList {
-                list: supports.list.rows_in(&order),
+                list: supports.list.rows_in(&order, spare),
                 radius: order.iter().map(|&p| supports.radius[p]).collect(),
             };
-            if let Ok(st) = self.rows_from(set, Some(&order), permuted, ops, periodic) {
-                return Ok(st.rows_permuted(&order));
+            if let Ok(st) = self.rows_from(set, Some(&order), permuted, ops, periodic, spare) {
+                spare.keep_list(Arc::new(supports.list));
+                return Ok(st.rows_permuted(&order, spare));
             }
         }
-        self.rows_from(set, None, supports, ops, periodic)
+        self.rows_from(set, None, supports, ops, periodic, spare)
     }
 
     /// The stencils of the particles `targets` of `set` (row `i` is particle `targets[i]`; `None`:
@@ -431,6 +481,7 @@ impl<W: Window> DcPse<W> {
         supports: CountedList,
         ops: &[O],
         periodic: Option<&PeriodicBox<D>>,
+        spare: &mut Spare,
     ) -> Result<StencilSet>
     where
         Const<D>: SpaceDim<D>,
@@ -464,8 +515,9 @@ impl<W: Window> DcPse<W> {
             st
         };
         let Some((factor, max_rounds, min_order)) = fallback else {
-            let mut st = self.assemble(&all, &sup, set.positions(), ops, Form::WithinSet, periodic, OnFailure::Stop)?.0;
-            st.diagnostics.radius = sup.radius;
+            let mut st =
+                self.assemble(&all, &sup, set.positions(), ops, Form::WithinSet, periodic, OnFailure::Stop, spare)?.0;
+            spare.keep_reals(std::mem::replace(&mut st.diagnostics.radius, sup.radius));
             return Ok(finish(st));
         };
         // The search structure for re-queries, built once, when the first particle needs one
@@ -491,7 +543,7 @@ impl<W: Window> DcPse<W> {
         };
         // Grows the supports of `ids` (sorted) by `factor`: the radius, or the neighbour count.
         let mut scale = vec![1.0; rows];
-        let grow = |sup: &mut Supports, ids: &[usize], scale: &mut [Real]| -> Result<()> {
+        let grow = |sup: &mut Supports, ids: &[usize], scale: &mut [Real], spare: &mut Spare| -> Result<()> {
             let mut rows = vec![Vec::new(); ids.len()];
             let mut radii = vec![0.0; ids.len()];
             match search_structure()? {
@@ -527,7 +579,7 @@ impl<W: Window> DcPse<W> {
                     }
                 }
             }
-            sup.list = Arc::new(sup.list.with_rows_replaced(ids, &rows)?);
+            sup.list = Arc::new(sup.list.with_rows_replaced_in(ids, &rows, spare)?);
             for (i, &p) in ids.iter().enumerate() {
                 sup.radius[p] = radii[i];
                 scale[p] *= factor;
@@ -542,19 +594,19 @@ impl<W: Window> DcPse<W> {
                 if short.is_empty() {
                     break;
                 }
-                grow(&mut sup, &short, &mut scale)?;
+                grow(&mut sup, &short, &mut scale, spare)?;
             }
         }
         // Build; grow what failed and build those rows again, round by round; then lower their
         // order one step at a time on the grown supports.
         let (mut out, mut left) =
-            self.assemble(&all, &sup, set.positions(), ops, Form::WithinSet, periodic, OnFailure::Collect)?;
+            self.assemble(&all, &sup, set.positions(), ops, Form::WithinSet, periodic, OnFailure::Collect, spare)?;
         let mut order = self.order;
         let mut round = 0;
         while !left.is_empty() {
             if round < max_rounds {
                 round += 1;
-                grow(&mut sup, &left, &mut scale)?;
+                grow(&mut sup, &left, &mut scale, spare)?;
             } else if order > min_order {
                 order -= 1;
             } else {
@@ -577,6 +629,7 @@ impl<W: Window> DcPse<W> {
                     Form::WithinSet,
                     periodic,
                     OnFailure::Stop,
+                    &mut Spare::default(),
                 )?;
                 return Err(Error::param("fallback", format!("particle {}: no stencil after widening", ids[0])));
             }
@@ -597,8 +650,9 @@ impl<W: Window> DcPse<W> {
                 Form::WithinSet,
                 periodic,
                 OnFailure::Collect,
+                &mut Spare::default(),
             )?;
-            out = out.merged(Arc::clone(&sup.list), &left, &st, &failed);
+            out = out.merged(Arc::clone(&sup.list), &left, &st, &failed, spare);
             if order < self.order {
                 out.diagnostics.lowered.extend(
                     left.iter().enumerate().filter(|(i, _)| failed.binary_search(i).is_err()).map(|(_, &p)| (p, order)),
@@ -608,7 +662,7 @@ impl<W: Window> DcPse<W> {
         }
         out.diagnostics.lowered.sort_unstable();
         out.diagnostics.widened = scale.iter().enumerate().filter(|(_, s)| **s > 1.0).map(|(p, s)| (p, *s)).collect();
-        out.diagnostics.radius = sup.radius;
+        spare.keep_reals(std::mem::replace(&mut out.diagnostics.radius, sup.radius));
         Ok(finish(out))
     }
 
@@ -630,7 +684,18 @@ impl<W: Window> DcPse<W> {
         let radius = self.row_radii(set.positions(), set.metrics(), set.positions(), &list, periodic);
         let sup = Supports { list, radius };
         let t = Targets { positions: set.positions(), metrics: set.metrics(), ids: None };
-        let mut st = self.assemble(&t, &sup, set.positions(), ops, Form::WithinSet, periodic, OnFailure::Stop)?.0;
+        let mut st = self
+            .assemble(
+                &t,
+                &sup,
+                set.positions(),
+                ops,
+                Form::WithinSet,
+                periodic,
+                OnFailure::Stop,
+                &mut Spare::default(),
+            )?
+            .0;
         st.diagnostics.radius = sup.radius;
         Ok(st)
     }
@@ -674,7 +739,7 @@ impl<W: Window> DcPse<W> {
         {
             let ordered: Vec<usize> = seq.iter().map(|&i| targets[i]).collect();
             if let Ok(st) = self.rows_of_targets(set, &ordered, m, ops, periodic) {
-                return Ok(st.rows_permuted(&seq));
+                return Ok(st.rows_permuted(&seq, &mut Spare::default()));
             }
         }
         self.rows_of_targets(set, targets, m, ops, periodic)
@@ -705,7 +770,7 @@ impl<W: Window> DcPse<W> {
                 NeighborList::by_count_subset(&search, set, targets, &metrics, rule, periodic)?
             }
         };
-        self.rows_from(set, Some(targets), supports, ops, periodic)
+        self.rows_from(set, Some(targets), supports, ops, periodic, &mut Spare::default())
     }
 
     /// The kernel radius of every row of a given list: `r_c` in the radius rule, the row's
@@ -771,7 +836,8 @@ impl<W: Window> DcPse<W> {
             }
         };
         let t = Targets { positions: targets, metrics: target_metrics, ids: None };
-        let mut st = self.assemble(&t, &sup, sources, ops, Form::Cross, periodic, OnFailure::Stop)?.0;
+        let mut st =
+            self.assemble(&t, &sup, sources, ops, Form::Cross, periodic, OnFailure::Stop, &mut Spare::default())?.0;
         st.diagnostics.radius = sup.radius;
         Ok(st)
     }
@@ -795,7 +861,8 @@ impl<W: Window> DcPse<W> {
         let radius = self.row_radii(targets, target_metrics, sources, &list, periodic);
         let sup = Supports { list, radius };
         let t = Targets { positions: targets, metrics: target_metrics, ids: None };
-        let mut st = self.assemble(&t, &sup, sources, ops, Form::Cross, periodic, OnFailure::Stop)?.0;
+        let mut st =
+            self.assemble(&t, &sup, sources, ops, Form::Cross, periodic, OnFailure::Stop, &mut Spare::default())?.0;
         st.diagnostics.radius = sup.radius;
         Ok(st)
     }
@@ -813,6 +880,7 @@ impl<W: Window> DcPse<W> {
         form: Form,
         periodic: Option<&PeriodicBox<D>>,
         on_failure: OnFailure,
+        spare: &mut Spare,
     ) -> Result<(StencilSet, Vec<usize>)>
     where
         Const<D>: SpaceDim<D>,
@@ -883,14 +951,13 @@ impl<W: Window> DcPse<W> {
         // so every chunk writes its rows in place (no per-chunk buffers, no concatenation).
         let n_chunks = n.div_ceil(BUILD_CHUNK);
         let n_diag = if within_set { ops.len() } else { 0 };
-        // Zeroed by the allocator (fresh pages, first touched by the threads that write them:
-        // measured 0.58 → 0.56 s for the 2-thread build of 10⁶ particles against touching them
-        // here sequentially).
-        let touched = |len: usize| vec![0.0; len];
-        let mut weights: Vec<Vec<Real>> = (0..ops.len()).map(|_| touched(list.nnz())).collect();
-        let mut diag: Vec<Vec<Real>> = (0..n_diag).map(|_| touched(n)).collect();
-        let mut support = vec![0u32; n];
-        let mut condition = vec![0.0; n];
+        // From the spare when it holds buffers (zeroed in parallel), else zeroed by the allocator
+        // (fresh pages, first touched by the threads that write them: measured 0.58 → 0.56 s for
+        // the 2-thread build of 10⁶ particles against touching them here sequentially).
+        let mut weights: Vec<Vec<Real>> = (0..ops.len()).map(|_| spare.reals(list.nnz())).collect();
+        let mut diag: Vec<Vec<Real>> = (0..n_diag).map(|_| spare.reals(n)).collect();
+        let mut support = spare.u32s(n);
+        let mut condition = spare.reals(n);
         // Per operator: n × (number of degree-K monomials) moments, row by row.
         let mr_of: Vec<usize> = {
             let mut v = vec![0; ops.len()];
@@ -1327,7 +1394,11 @@ impl<W: Window> DcPse<W> {
                         }
                         v
                     },
-                    radius: sup.radius.clone(),
+                    radius: {
+                        let mut r = spare.real_room(sup.radius.len());
+                        r.extend_from_slice(&sup.radius);
+                        r
+                    },
                     basis_sizes,
                     widened: Vec::new(),
                     lowered: Vec::new(),

@@ -10,6 +10,7 @@ use rayon::prelude::*;
 use crate::error::{Error, Result, check_len};
 use crate::neighbors::{NeighborList, SupportStats};
 use crate::space::Real;
+use crate::spare::Spare;
 
 const APPLY_CHUNK: usize = 1024;
 
@@ -32,6 +33,10 @@ impl Stencil {
     pub(crate) fn new(name: String, list: Arc<NeighborList>, weights: Vec<Real>, diag: Option<Vec<Real>>) -> Self {
         debug_assert_eq!(weights.len(), list.nnz());
         Stencil { name, list, weights, diag, rows_of: None }
+    }
+    /// The list, the weights and the diagonal, for [`Spare::keep`](crate::spare::Spare::keep).
+    pub(crate) fn into_parts(self) -> (Arc<NeighborList>, Vec<Real>, Option<Vec<Real>>) {
+        (self.list, self.weights, self.diag)
     }
     pub(crate) fn set_rows_of(&mut self, rows_of: Arc<[u32]>) {
         debug_assert_eq!(rows_of.len(), self.rows());
@@ -338,47 +343,48 @@ impl StencilSet {
     /// The same stencils on `list`, a list equal to this set's except in the rows `rows` (sorted):
     /// row `rows[i]` takes row `i` of `sub` (built on those rows of `list`), or zeros with an
     /// infinite condition when `i` is in the sorted `failed`.
-    pub(crate) fn merged(&self, list: Arc<NeighborList>, rows: &[usize], sub: &StencilSet, failed: &[usize]) -> Self {
+    pub(crate) fn merged(
+        self,
+        list: Arc<NeighborList>,
+        rows: &[usize],
+        sub: &StencilSet,
+        failed: &[usize],
+        spare: &mut Spare,
+    ) -> Self {
         let n = list.len();
         let mut pos: Vec<Option<usize>> = vec![None; n];
         for (i, &p) in rows.iter().enumerate() {
             pos[p] = Some(i);
         }
-        let stencils = self
-            .stencils
-            .iter()
-            .zip(&sub.stencils)
-            .map(|(s, t)| {
-                let (old, new, sub_off) = (s.list.offsets(), list.offsets(), t.list.offsets());
-                let mut w = vec![0.0; list.nnz()];
-                let mut d = s.diag.clone();
-                for p in 0..n {
-                    let dst = &mut w[new[p]..new[p + 1]];
-                    match pos[p] {
-                        None => dst.copy_from_slice(&s.weights[old[p]..old[p + 1]]),
-                        Some(i) if failed.binary_search(&i).is_err() => {
-                            dst.copy_from_slice(&t.weights[sub_off[i]..sub_off[i + 1]]);
-                            if let (Some(d), Some(e)) = (d.as_mut(), t.diag.as_ref()) {
-                                d[p] = e[i];
-                            }
+        let StencilSet { stencils: old_stencils, mut diagnostics } = self;
+        let mut stencils = Vec::with_capacity(old_stencils.len());
+        for (s, t) in old_stencils.into_iter().zip(&sub.stencils) {
+            let Stencil { name, list: old_list, weights: old_weights, diag: mut d, rows_of } = s;
+            let (old, new, sub_off) = (old_list.offsets(), list.offsets(), t.list.offsets());
+            let mut w = spare.reals(list.nnz());
+            for p in 0..n {
+                let dst = &mut w[new[p]..new[p + 1]];
+                match pos[p] {
+                    None => dst.copy_from_slice(&old_weights[old[p]..old[p + 1]]),
+                    Some(i) if failed.binary_search(&i).is_err() => {
+                        dst.copy_from_slice(&t.weights[sub_off[i]..sub_off[i + 1]]);
+                        if let (Some(d), Some(e)) = (d.as_mut(), t.diag.as_ref()) {
+                            d[p] = e[i];
                         }
-                        Some(_) => {
-                            if let Some(d) = d.as_mut() {
-                                d[p] = 0.0;
-                            }
+                    }
+                    Some(_) => {
+                        if let Some(d) = d.as_mut() {
+                            d[p] = 0.0;
                         }
                     }
                 }
-                Stencil {
-                    name: s.name.clone(),
-                    list: Arc::clone(&list),
-                    weights: w,
-                    diag: d,
-                    rows_of: s.rows_of.clone(),
-                }
-            })
-            .collect();
-        let mut diagnostics = self.diagnostics.clone();
+            }
+            // The replaced weights and list go back to the spare (the list once its last
+            // stencil lets go of it).
+            spare.keep_reals(old_weights);
+            spare.keep_list(old_list);
+            stencils.push(Stencil { name, list: Arc::clone(&list), weights: w, diag: d, rows_of });
+        }
         for (i, &p) in rows.iter().enumerate() {
             diagnostics.support[p] = sub.diagnostics.support[i];
             diagnostics.condition[p] = sub.diagnostics.condition[i];
@@ -402,12 +408,11 @@ impl StencilSet {
     /// The same stencils with row `s` moved to row `to[s]` (a permutation), diagnostics
     /// included; a row-to-particle map that becomes the identity is dropped. In parallel over
     /// fixed chunks of rows.
-    pub(crate) fn rows_permuted(&self, to: &[usize]) -> Self {
+    pub(crate) fn rows_permuted(self, to: &[usize], spare: &mut Spare) -> Self {
         let mut src = vec![0u32; to.len()];
         for (s, &t) in to.iter().enumerate() {
             src[t] = s as u32;
         }
-        let by_row = |v: &[Real]| -> Vec<Real> { src.par_iter().map(|&s| v[s as usize]).collect() };
         // The stencils sharing a list are moved together, their weights with its rows.
         let mut stencils: Vec<Option<Stencil>> = vec![None; self.stencils.len()];
         for (i, st) in self.stencils.iter().enumerate() {
@@ -417,7 +422,7 @@ impl StencilSet {
             let members: Vec<usize> =
                 (i..self.stencils.len()).filter(|&j| Arc::ptr_eq(&self.stencils[j].list, &st.list)).collect();
             let values: Vec<&[Real]> = members.iter().map(|&j| self.stencils[j].weights.as_slice()).collect();
-            let (list, weights) = st.list.rows_from(&src, &values);
+            let (list, weights) = st.list.rows_from(&src, &values, spare);
             let list = Arc::new(list);
             for (&j, w) in members.iter().zip(weights) {
                 let old = &self.stencils[j];
@@ -425,29 +430,38 @@ impl StencilSet {
                     let moved: Vec<u32> = src.iter().map(|&s| r[s as usize]).collect();
                     (!moved.iter().enumerate().all(|(i, &p)| p as usize == i)).then(|| moved.into())
                 });
-                stencils[j] = Some(Stencil {
-                    name: old.name.clone(),
-                    list: Arc::clone(&list),
-                    weights: w,
-                    diag: old.diag.as_deref().map(by_row),
-                    rows_of,
+                let diag = old.diag.as_deref().map(|d| {
+                    let mut out = spare.reals(src.len());
+                    out.par_iter_mut().zip(src.par_iter()).for_each(|(o, &s)| *o = d[s as usize]);
+                    out
                 });
+                stencils[j] =
+                    Some(Stencil { name: old.name.clone(), list: Arc::clone(&list), weights: w, diag, rows_of });
             }
         }
         let diagnostics = self.diagnostics.rows_moved(&src, to);
+        // The rows in their old places go back to the spare.
+        for s in self.stencils {
+            let (list, weights, diag) = s.into_parts();
+            spare.keep_reals(weights);
+            if let Some(d) = diag {
+                spare.keep_reals(d);
+            }
+            spare.keep_list(list);
+        }
         StencilSet { stencils: stencils.into_iter().map(|s| s.expect("every stencil moved")).collect(), diagnostics }
     }
 
     /// The same stencils with the rows `rows` (sorted) replaced by the rows of `sub` (built for
     /// those rows, on the same columns), diagnostics included.
-    pub(crate) fn with_rows(&self, rows: &[usize], sub: &StencilSet) -> Result<Self> {
-        let Some(first) = self.stencils.first() else { return Ok(self.clone()) };
+    pub(crate) fn with_rows(self, rows: &[usize], sub: &StencilSet) -> Result<Self> {
+        let Some(first) = self.stencils.first() else { return Ok(self) };
         let sub_rows: Vec<Vec<u32>> = match sub.stencils.first() {
             Some(t) => (0..rows.len()).map(|i| t.list.row(i).to_vec()).collect(),
-            None => return Ok(self.clone()),
+            None => return Ok(self),
         };
         let list = Arc::new(first.list.with_rows_replaced(rows, &sub_rows)?);
-        let mut out = self.merged(list, rows, sub, &[]);
+        let mut out = self.merged(list, rows, sub, &[], &mut Spare::default());
         let replaced = |p: &usize| rows.binary_search(p).is_ok();
         let d = &mut out.diagnostics;
         d.widened.retain(|(p, _)| !replaced(p));

@@ -7,7 +7,7 @@
 //!   along the paths `dx/dt = Re (u, …, u)`, `du/dt = Δu`.
 //!
 //! Both discretize `Δ` by a DC-PSE Laplacian (METHOD §4) rebuilt at every stage on the particles'
-//! own metrics, with the opt-in widening fallback for particles the flow has left short of
+//! own metrics (into the buffers of the stage before: [`crate::spare`]), with the opt-in widening fallback for particles the flow has left short of
 //! neighbours (their count is reported as a distortion measure), and report the Gershgorin bound
 //! of the Laplacian's spectral radius that sets the diffusion limit of the time step.
 
@@ -20,6 +20,7 @@ use crate::metric::Kernel;
 use crate::neighbors::PeriodicBox;
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim};
+use crate::spare::Spare;
 
 /// The DC-PSE Laplacian of order `order` with the library's default support and the widening
 /// fallback.
@@ -43,6 +44,7 @@ pub fn gershgorin(stencil: &Stencil) -> Real {
 }
 
 /// `κ Δu` at the particles of `set` into `out`.
+/// The stencils are built into the buffers of the previous stage's (`spare`), and given back.
 fn diffusion<const D: usize, M: Kernel<D>>(
     dcpse: &DcPse,
     set: &ParticleSet<D, M>,
@@ -50,25 +52,28 @@ fn diffusion<const D: usize, M: Kernel<D>>(
     kappa: Real,
     periodic: Option<&PeriodicBox<D>>,
     out: &mut [Real],
+    spare: &mut Spare,
 ) -> Result<RateInfo>
 where
     Const<D>: SpaceDim<D>,
 {
-    let st = dcpse.stencils(set, &[Derivative::laplacian()], periodic)?;
+    let st = dcpse.stencils_reusing(set, &[Derivative::laplacian()], periodic, spare)?;
     st.stencils[0].apply(u, out)?;
     for v in out.iter_mut() {
         *v *= kappa;
     }
     let s = st.diagnostics.summary(0);
-    Ok(RateInfo {
+    let info = RateInfo {
         min_support: s.support.min,
         widened: st.diagnostics.widened.len(),
         stiffness: kappa * gershgorin(&st.stencils[0]),
-    })
+    };
+    spare.keep(st);
+    Ok(info)
 }
 
 /// `∂u/∂t + c·∇u = κ Δu` (field `u`).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct AdvectionDiffusion<const D: usize> {
     /// The constant velocity `c`.
     pub velocity: [Real; D],
@@ -76,6 +81,8 @@ pub struct AdvectionDiffusion<const D: usize> {
     pub kappa: Real,
     /// The DC-PSE method of the Laplacian.
     pub dcpse: DcPse,
+    /// The buffers of the last stage's stencils, which the next stage's fill.
+    pub spare: Spare,
 }
 
 impl<const D: usize> AdvectionDiffusion<D>
@@ -87,7 +94,7 @@ where
         if !(kappa >= 0.0 && kappa.is_finite()) || velocity.iter().any(|v| !v.is_finite()) {
             return Err(Error::param("advection-diffusion", "need a finite velocity and κ ≥ 0"));
         }
-        Ok(AdvectionDiffusion { velocity, kappa, dcpse: laplacian_method::<D>(2)? })
+        Ok(AdvectionDiffusion { velocity, kappa, dcpse: laplacian_method::<D>(2)?, spare: Spare::new() })
     }
 }
 
@@ -114,17 +121,19 @@ where
             rates.fill(0.0);
             return Ok(RateInfo::default());
         }
-        diffusion(&self.dcpse, set, fields[0], self.kappa, periodic, rates)
+        diffusion(&self.dcpse, set, fields[0], self.kappa, periodic, rates, &mut self.spare)
     }
 }
 
 /// The Burgers equation `∂u/∂t + Re v·∇u = Δu`, `v = (u, …, u)` (field `u`).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct Burgers {
     /// The Reynolds number.
     pub re: Real,
     /// The DC-PSE method of the Laplacian.
     pub dcpse: DcPse,
+    /// The buffers of the last stage's stencils, which the next stage's fill.
+    pub spare: Spare,
 }
 
 impl Burgers {
@@ -136,7 +145,7 @@ impl Burgers {
         if !(re >= 0.0 && re.is_finite()) {
             return Err(Error::param("re", format!("must be finite and non-negative, got {re}")));
         }
-        Ok(Burgers { re, dcpse: laplacian_method::<D>(2)? })
+        Ok(Burgers { re, dcpse: laplacian_method::<D>(2)?, spare: Spare::new() })
     }
 }
 
@@ -160,6 +169,6 @@ where
         for (v, &up) in velocity.chunks_mut(D).zip(u) {
             v.fill(self.re * up);
         }
-        diffusion(&self.dcpse, set, u, 1.0, periodic, rates)
+        diffusion(&self.dcpse, set, u, 1.0, periodic, rates, &mut self.spare)
     }
 }

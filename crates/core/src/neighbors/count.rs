@@ -21,6 +21,7 @@ use super::{NeighborList, NeighborSearch, PeriodicBox, SelfIndex, for_each_image
 use crate::error::{Error, Result};
 use crate::metric::Kernel;
 use crate::space::{Matrix, Real, SpaceDim, Vector};
+use crate::spare::Spare;
 
 /// Targets per parallel chunk (fixed, so the lists do not depend on the thread count).
 const CHUNK: usize = 256;
@@ -210,6 +211,7 @@ pub(crate) fn build_counted<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
     rule: CountRule,
     periodic: Option<&PeriodicBox<D>>,
     self_index: SelfIndex<'_>,
+    spare: &mut Spare,
 ) -> Result<CountedList>
 where
     Const<D>: SpaceDim<D>,
@@ -221,11 +223,12 @@ where
     // order meets one, the search runs again in the given order.
     if targets.len() >= SPATIAL_MIN
         && let Some(order) = spatial_order(targets)
-        && let Ok(c) = counted_in_order(search, targets, metrics, sources, rule, periodic, self_index, Some(&order))
+        && let Ok(c) =
+            counted_in_order(search, targets, metrics, sources, rule, periodic, self_index, Some(&order), spare)
     {
         return Ok(c);
     }
-    counted_in_order(search, targets, metrics, sources, rule, periodic, self_index, None)
+    counted_in_order(search, targets, metrics, sources, rule, periodic, self_index, None, spare)
 }
 
 /// Targets below which searches and builds run in their given order.
@@ -337,6 +340,7 @@ fn counted_in_order<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
     periodic: Option<&PeriodicBox<D>>,
     self_index: SelfIndex<'_>,
     order: Option<&[usize]>,
+    spare: &mut Spare,
 ) -> Result<CountedList>
 where
     Const<D>: SpaceDim<D>,
@@ -534,19 +538,20 @@ where
         })
         .collect();
     let chunks: Vec<Chunk> = chunks.into_iter().collect::<Result<_>>()?;
-    let mut offsets = Vec::with_capacity(n + 1);
+    // The large arrays of the list from the spare (a rebuild touches no new memory).
+    let mut offsets = spare.usize_room(n + 1);
     offsets.push(0);
     let Some(order) = order else {
         // The chunks' rows one after another: offsets and radii in one pass, the indices copied
         // in parallel into their places (a serial copy was 15 % of the search of 10⁶ particles).
-        let mut radius = Vec::with_capacity(n);
+        let mut radius = spare.real_room(n);
         for (counts, _, radii) in &chunks {
             for &c in counts {
                 offsets.push(offsets.last().unwrap() + c);
             }
             radius.extend_from_slice(radii);
         }
-        let mut indices = vec![0u32; offsets[n]];
+        let mut indices = spare.u32s(offsets[n]);
         let mut rest = indices.as_mut_slice();
         let mut parts = Vec::with_capacity(chunks.len());
         for (_, idx, _) in &chunks {
@@ -559,7 +564,7 @@ where
     };
     // Rows back in the targets' order: lengths and radii first, then every row to its place.
     let mut len = vec![0usize; n];
-    let mut radius = vec![0.0; n];
+    let mut radius = spare.reals(n);
     for (c, (counts, _, radii)) in chunks.iter().enumerate() {
         for (i, (&l, &r)) in counts.iter().zip(radii).enumerate() {
             let p = order[c * CHUNK + i];
@@ -570,7 +575,7 @@ where
     for &l in &len {
         offsets.push(offsets.last().unwrap() + l);
     }
-    let mut indices = vec![0u32; offsets[n]];
+    let mut indices = spare.u32s(offsets[n]);
     for (c, (counts, idx, _)) in chunks.iter().enumerate() {
         let mut at = 0;
         for (i, &l) in counts.iter().enumerate() {

@@ -35,6 +35,7 @@ use crate::error::{Error, Result, check_len};
 use crate::metric::Kernel;
 use crate::particles::ParticleSet;
 use crate::space::{Real, SpaceDim, Vector};
+use crate::spare::Spare;
 
 /// A spatial search structure over a fixed point set. Callbacks receive a candidate's index and
 /// its position (the structure's own copy, stored in its traversal order, so that a query reads
@@ -326,6 +327,13 @@ pub struct SupportStats {
 const CHUNK: usize = 256;
 
 impl NeighborList {
+    /// The offsets and the indices, for [`Spare::keep`](crate::spare::Spare::keep).
+    pub(crate) fn into_parts(self) -> (Vec<usize>, Vec<u32>) {
+        (self.offsets, self.indices)
+    }
+}
+
+impl NeighborList {
     /// Gather lists within one set, with each particle's own metric ([`AutoSearch`]).
     pub fn gather<const D: usize, M: Kernel<D>>(
         set: &ParticleSet<D, M>,
@@ -449,8 +457,30 @@ impl NeighborList {
     where
         Const<D>: SpaceDim<D>,
     {
+        Self::by_count_in(set, rule, periodic, &mut Spare::default())
+    }
+
+    /// [`NeighborList::by_count`] with its large arrays drawn from `spare`.
+    pub(crate) fn by_count_in<const D: usize, M: Kernel<D>>(
+        set: &ParticleSet<D, M>,
+        rule: CountRule,
+        periodic: Option<&PeriodicBox<D>>,
+        spare: &mut Spare,
+    ) -> Result<CountedList>
+    where
+        Const<D>: SpaceDim<D>,
+    {
         let search = AutoSearch::for_count(set.positions(), set.metrics(), |i| set.positions()[i], rule.k)?;
-        Self::by_count_with(&search, set, rule, periodic)
+        count::build_counted(
+            &search,
+            set.positions(),
+            set.metrics(),
+            set.positions(),
+            rule,
+            periodic,
+            SelfIndex::Identity,
+            spare,
+        )
     }
 
     /// Supports by count within one set with a given search structure over its positions.
@@ -471,6 +501,7 @@ impl NeighborList {
             rule,
             periodic,
             SelfIndex::Identity,
+            &mut Spare::default(),
         )
     }
 
@@ -492,8 +523,17 @@ impl NeighborList {
             return Err(Error::param("ids", format!("particle {p} of {}", set.len())));
         }
         let targets: Vec<[Real; D]> = ids.iter().map(|&p| set.positions()[p]).collect();
-        count::build_counted(search, &targets, metrics, set.positions(), rule, periodic, SelfIndex::Ids(ids))
-            .map_err(|e| e.renumber(ids))
+        count::build_counted(
+            search,
+            &targets,
+            metrics,
+            set.positions(),
+            rule,
+            periodic,
+            SelfIndex::Ids(ids),
+            &mut Spare::default(),
+        )
+        .map_err(|e| e.renumber(ids))
     }
 
     /// Cross-set supports by count: for every target (with its own metric) the `rule.k` nearest
@@ -517,11 +557,25 @@ impl NeighborList {
             }
         }
         let search = AutoSearch::for_count(sources, target_metrics, |i| targets[i], rule.k)?;
-        count::build_counted(&search, targets, target_metrics, sources, rule, periodic, SelfIndex::None)
+        count::build_counted(
+            &search,
+            targets,
+            target_metrics,
+            sources,
+            rule,
+            periodic,
+            SelfIndex::None,
+            &mut Spare::default(),
+        )
     }
 
     /// The same list with the rows `ids[i]` replaced by `rows[i]` (each sorted here).
     pub fn with_rows_replaced(&self, ids: &[usize], rows: &[Vec<u32>]) -> Result<Self> {
+        self.with_rows_replaced_in(ids, rows, &mut Spare::default())
+    }
+
+    /// [`NeighborList::with_rows_replaced`] with its arrays drawn from `spare`.
+    pub(crate) fn with_rows_replaced_in(&self, ids: &[usize], rows: &[Vec<u32>], spare: &mut Spare) -> Result<Self> {
         check_len("replacement rows", ids.len(), rows.len())?;
         let mut replace: Vec<Option<usize>> = vec![None; self.len()];
         for (i, &p) in ids.iter().enumerate() {
@@ -534,8 +588,8 @@ impl NeighborList {
             replace[p] = Some(i);
         }
         let extra: usize = rows.iter().map(|r| r.len()).sum();
-        let mut offsets = Vec::with_capacity(self.offsets.len());
-        let mut indices = Vec::with_capacity(self.indices.len() + extra);
+        let mut offsets = spare.usize_room(self.offsets.len());
+        let mut indices = spare.u32_room(self.indices.len() + extra);
         offsets.push(0);
         for p in 0..self.len() {
             match replace[p] {
@@ -571,18 +625,18 @@ impl NeighborList {
     /// The list whose row `r` is row `src[r]` of this one; every array of `values` (one entry
     /// per entry of this list, e.g. stencil weights) follows its rows. In parallel over fixed
     /// chunks of rows, so the result does not depend on the thread count.
-    pub(crate) fn rows_from(&self, src: &[u32], values: &[&[Real]]) -> (Self, Vec<Vec<Real>>) {
+    pub(crate) fn rows_from(&self, src: &[u32], values: &[&[Real]], spare: &mut Spare) -> (Self, Vec<Vec<Real>>) {
         const ROWS: usize = 2048;
         let n = src.len();
-        let mut offsets = Vec::with_capacity(n + 1);
+        let mut offsets = spare.usize_room(n + 1);
         offsets.push(0);
         let mut at = 0;
         for &s in src {
             at += self.offsets[s as usize + 1] - self.offsets[s as usize];
             offsets.push(at);
         }
-        let mut indices = vec![0u32; at];
-        let mut vals: Vec<Vec<Real>> = values.iter().map(|_| vec![0.0; at]).collect();
+        let mut indices = spare.u32s(at);
+        let mut vals: Vec<Vec<Real>> = values.iter().map(|_| spare.reals(at)).collect();
         // One disjoint slice of every output per chunk of rows.
         type Part<'a> = (usize, &'a mut [u32], Vec<&'a mut [Real]>);
         let mut parts: Vec<Part<'_>> = Vec::with_capacity(n.div_ceil(ROWS));
@@ -618,9 +672,9 @@ impl NeighborList {
     }
 
     /// The list whose row `i` is row `order[i]` of this one (in parallel, [`Self::rows_from`]).
-    pub(crate) fn rows_in(&self, order: &[usize]) -> Self {
+    pub(crate) fn rows_in(&self, order: &[usize], spare: &mut Spare) -> Self {
         let src: Vec<u32> = order.iter().map(|&p| p as u32).collect();
-        self.rows_from(&src, &[]).0
+        self.rows_from(&src, &[], spare).0
     }
 
     /// Number of rows (targets).

@@ -166,3 +166,77 @@ fn side_by_side_and_one_at_a_time_agree_bitwise() {
     assert!(first.stencils(&set, &ops, None).is_err(), "the radius is meant to leave some supports too small");
     both("2D random tensors, supports widened", dcpse, &set, &ops);
 }
+
+/// A build into the buffers of earlier stencil sets ([`DcPse::stencils_reusing`] after
+/// [`Spare::keep`]) gives the stencils of a fresh build, bit for bit, and fills those buffers:
+/// on uniform random points with a cluster (supports by count), on the same points moved (a time
+/// step's rebuild), and with supports so small that the widening fallback rebuilds rows.
+#[test]
+fn a_build_into_kept_buffers_equals_a_fresh_one() {
+    use aniso_particles::dcpse::SupportFallback;
+    use aniso_particles::spare::Spare;
+    fn bits(st: &StencilSet) -> (Vec<u64>, Vec<u32>, Vec<u64>, Vec<u32>) {
+        let w = st
+            .stencils
+            .iter()
+            .flat_map(|s| s.weights().iter().chain(s.diagonal().unwrap()))
+            .map(|v| v.to_bits())
+            .collect();
+        let c = st.diagnostics.condition.iter().chain(&st.diagnostics.radius).map(|v| v.to_bits()).collect();
+        (w, st.stencils[0].neighbors().indices().to_vec(), c, st.diagnostics.support.clone())
+    }
+    let mut pts = sample::uniform_random::<2>(6000, [0.0; 2], [1.0; 2], 61).unwrap();
+    pts.extend(sample::uniform_random::<2>(800, [0.6; 2], [0.62; 2], 62).unwrap());
+    let n = pts.len();
+    let set = ParticleSet::new(pts.clone(), vec![Iso::new(1.0).unwrap(); n]).unwrap();
+    let moved: Vec<[f64; 2]> =
+        pts.iter().enumerate().map(|(i, p)| [p[0] + 1e-3 * (i as f64).sin(), p[1] + 1e-3 * (i as f64).cos()]).collect();
+    let moved = ParticleSet::new(moved, vec![Iso::new(1.0).unwrap(); n]).unwrap();
+    let mut ops = Derivative::<2>::gradient();
+    ops.push(Derivative::laplacian());
+    let dcpse = DcPse::new(2).unwrap();
+
+    let mut spare = Spare::new();
+    let first = dcpse.stencils_reusing(&set, &ops, None, &mut spare).unwrap();
+    assert!(bits(&first) == bits(&dcpse.stencils(&set, &ops, None).unwrap()), "an empty spare: a fresh build");
+    spare.keep(first);
+    let held = spare.bytes();
+    assert!(held > 0);
+    // The same set again, twice: every array the build needs comes from the spare and goes back
+    // to it, so the spare holds the same bytes (a fresh array would add to them).
+    for round in 0..2 {
+        let again = dcpse.stencils_reusing(&set, &ops, None, &mut spare).unwrap();
+        assert!(bits(&again) == bits(&dcpse.stencils(&set, &ops, None).unwrap()), "round {round}: weights differ");
+        spare.keep(again);
+        assert_eq!(spare.bytes(), held, "round {round}: the spare grew or shrank");
+    }
+    // The set moved: whatever buffers fit, the same stencils as a fresh build.
+    let next = dcpse.stencils_reusing(&moved, &ops, None, &mut spare).unwrap();
+    assert!(bits(&next) == bits(&dcpse.stencils(&moved, &ops, None).unwrap()), "the moved set: weights differ");
+    spare.keep(next);
+
+    // Supports too small for many particles: rows widened and merged into kept buffers.
+    let (g, h) = sample::distorted_grid::<2>(50, 0.0, 1.0, 0.3, 63).unwrap();
+    let t = sample::random_tensors::<2>(g.len(), 1.2 * h, 4.0, 64).unwrap();
+    let tight = ParticleSet::new(g, t).unwrap();
+    let mut widen = DcPse::with_profile(2, Profile::with_expected_support(2, 11.0).unwrap()).unwrap();
+    widen.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
+    // The first rounds exchange the first set's larger buffers for ones of this size; from then
+    // on every round takes what the round before gave back.
+    let mut held = 0;
+    for round in 0..7 {
+        let st = widen.stencils_reusing(&tight, &ops, None, &mut spare).unwrap();
+        assert!(!st.diagnostics.widened.is_empty(), "the radius is meant to widen some supports");
+        assert!(
+            bits(&st) == bits(&widen.stencils(&tight, &ops, None).unwrap()),
+            "widened, round {round}: weights differ"
+        );
+        spare.keep(st);
+        if round >= 5 {
+            assert_eq!(spare.bytes(), held, "widened, round {round}: the spare grew or shrank");
+        }
+        held = spare.bytes();
+    }
+    spare.clear();
+    assert_eq!(spare.bytes(), 0);
+}

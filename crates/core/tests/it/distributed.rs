@@ -382,11 +382,11 @@ fn burgers_on_ranks_steps_as_one_process() {
                 Lbfgs::new(Backtracking::default()),
                 OrganizeOptions::new(domain),
             );
-            let mut sim = Lagrangian::new(set, model, org, o).unwrap();
+            let mut sim = Lagrangian::new(set, model.clone(), org, o).unwrap();
             sim.run(t_end, &mut (), |_, _| Ok(())).unwrap();
             (sim.set().clone(), sim.steps())
         } else {
-            let mut sim = Lagrangian::new(set, model, NoReorganization, o).unwrap();
+            let mut sim = Lagrangian::new(set, model.clone(), NoReorganization, o).unwrap();
             sim.run(t_end, &mut (), |_, _| Ok(())).unwrap();
             (sim.set().clone(), sim.steps())
         }
