@@ -471,16 +471,7 @@ impl NeighborList {
         Const<D>: SpaceDim<D>,
     {
         let search = AutoSearch::for_count(set.positions(), set.metrics(), |i| set.positions()[i], rule.k)?;
-        count::build_counted(
-            &search,
-            set.positions(),
-            set.metrics(),
-            set.positions(),
-            rule,
-            periodic,
-            SelfIndex::Identity,
-            spare,
-        )
+        Self::within(&search, set, rule, periodic, spare)
     }
 
     /// Supports by count within one set with a given search structure over its positions.
@@ -493,16 +484,22 @@ impl NeighborList {
     where
         Const<D>: SpaceDim<D>,
     {
-        count::build_counted(
-            search,
-            set.positions(),
-            set.metrics(),
-            set.positions(),
-            rule,
-            periodic,
-            SelfIndex::Identity,
-            &mut Spare::default(),
-        )
+        Self::within(search, set, rule, periodic, &mut Spare::default())
+    }
+
+    /// Supports by count of every particle of `set` among the others, through `search`.
+    fn within<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
+        search: &S,
+        set: &ParticleSet<D, M>,
+        rule: CountRule,
+        periodic: Option<&PeriodicBox<D>>,
+        spare: &mut Spare,
+    ) -> Result<CountedList>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let p = set.positions();
+        count::build_counted(search, p, set.metrics(), p, rule, periodic, SelfIndex::Identity, spare)
     }
 
     /// Supports by count for the particles `ids` of `set` only, each with the metric given in

@@ -116,6 +116,15 @@ fn diagnostics_summary_matches_a_sort() {
     }
 }
 
+/// The bits of a stencil set: weights and diagonals, the neighbour indices, condition estimates
+/// and support radii, support sizes.
+fn bits(st: &StencilSet) -> (Vec<u64>, Vec<u32>, Vec<u64>, Vec<u32>) {
+    let w =
+        st.stencils.iter().flat_map(|s| s.weights().iter().chain(s.diagonal().unwrap())).map(|v| v.to_bits()).collect();
+    let c = st.diagnostics.condition.iter().chain(&st.diagnostics.radius).map(|v| v.to_bits()).collect();
+    (w, st.stencils[0].neighbors().indices().to_vec(), c, st.diagnostics.support.clone())
+}
+
 /// The build solves the systems of four particles side by side (each padded with zero rows to
 /// the longest); the residual moments ([`Quality::Moments`]) need one particle at a time. Both
 /// paths give the same numbers, bit for bit: weights, diagonals, condition estimates and
@@ -126,16 +135,6 @@ fn diagnostics_summary_matches_a_sort() {
 #[test]
 fn side_by_side_and_one_at_a_time_agree_bitwise() {
     use aniso_particles::dcpse::{Quality, SupportFallback};
-    fn bits(st: &StencilSet) -> (Vec<u64>, Vec<u64>, Vec<u32>) {
-        let w = st
-            .stencils
-            .iter()
-            .flat_map(|s| s.weights().iter().chain(s.diagonal().unwrap()))
-            .map(|v| v.to_bits())
-            .collect();
-        let c = st.diagnostics.condition.iter().map(|v| v.to_bits()).collect();
-        (w, c, st.diagnostics.support.clone())
-    }
     fn both<const D: usize, M: Kernel<D>>(what: &str, dcpse: DcPse, set: &ParticleSet<D, M>, ops: &[Derivative<D>])
     where
         Const<D>: SpaceDim<D>,
@@ -145,8 +144,8 @@ fn side_by_side_and_one_at_a_time_agree_bitwise() {
         let mut lanes = dcpse;
         lanes.quality = Quality::ConditionOnly;
         let (a, b) = (bits(&one.stencils(set, ops, None).unwrap()), bits(&lanes.stencils(set, ops, None).unwrap()));
-        assert!(a.2 == b.2, "{what}: supports differ");
-        assert!(a.1 == b.1, "{what}: condition estimates differ");
+        assert!(a.1 == b.1 && a.3 == b.3, "{what}: supports differ");
+        assert!(a.2 == b.2, "{what}: condition estimates or radii differ");
         assert!(a.0 == b.0, "{what}: weights differ");
     }
     let mut pts = sample::uniform_random::<2>(3000, [0.0; 2], [1.0; 2], 51).unwrap();
@@ -175,16 +174,6 @@ fn side_by_side_and_one_at_a_time_agree_bitwise() {
 fn a_build_into_kept_buffers_equals_a_fresh_one() {
     use aniso_particles::dcpse::SupportFallback;
     use aniso_particles::spare::Spare;
-    fn bits(st: &StencilSet) -> (Vec<u64>, Vec<u32>, Vec<u64>, Vec<u32>) {
-        let w = st
-            .stencils
-            .iter()
-            .flat_map(|s| s.weights().iter().chain(s.diagonal().unwrap()))
-            .map(|v| v.to_bits())
-            .collect();
-        let c = st.diagnostics.condition.iter().chain(&st.diagnostics.radius).map(|v| v.to_bits()).collect();
-        (w, st.stencils[0].neighbors().indices().to_vec(), c, st.diagnostics.support.clone())
-    }
     let mut pts = sample::uniform_random::<2>(6000, [0.0; 2], [1.0; 2], 61).unwrap();
     pts.extend(sample::uniform_random::<2>(800, [0.6; 2], [0.62; 2], 62).unwrap());
     let n = pts.len();
