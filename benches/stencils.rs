@@ -1,6 +1,7 @@
 //! Criterion benchmarks of the foundation: neighbour lists (supports by count against the radius
 //! search at the same mean support), stencil construction (gradient, Laplacian and Hessian at
-//! orders 1–3; the support search included, as a user pays it) and stencil application, over
+//! orders 1–3; the support search included, as a user pays it; the gradient also rebuilt into the
+//! buffers of the build before, `neighbors+stencil/reusing`) and stencil application, over
 //! D ∈ {2, 3}, N from 10⁴ to 10⁶ (3D to 3·10⁵), isotropic and anisotropic, reported as particles
 //! per second.
 //!
@@ -70,6 +71,14 @@ where
     });
     g.bench_with_input(BenchmarkId::new("neighbors+stencil", n), set, |b, s| {
         b.iter(|| black_box(d.stencils(s, &ops, None).expect("stencils")))
+    });
+    // The same into the buffers of the build before, as a time stepper rebuilds.
+    let mut spare = aniso_particles::spare::Spare::new();
+    g.bench_with_input(BenchmarkId::new("neighbors+stencil/reusing", n), set, |b, s| {
+        b.iter(|| {
+            let st = d.stencils_reusing(s, &ops, None, &mut spare).expect("stencils");
+            spare.keep(black_box(st));
+        })
     });
     for order in 1..=3 {
         for (name, family) in [
