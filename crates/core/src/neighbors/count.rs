@@ -94,6 +94,50 @@ fn sift_down(h: &mut [u64], mut i: usize) {
     }
 }
 
+/// The candidates found for one target: `(squared distance as its bit pattern, index)`. Its
+/// storage only grows (a scan writes into room sized once, instead of zero-filling a `Vec` for
+/// every candidate before overwriting it: 6 % of a 2D search's samples; the search of 10⁶
+/// curve-ordered 2D points 1.08–1.16× faster without it).
+#[derive(Default)]
+struct Found {
+    all: Vec<(u64, u32)>,
+    len: usize,
+}
+
+impl Found {
+    fn clear(&mut self) {
+        self.len = 0;
+    }
+    /// Room for `n` more entries after the found ones.
+    #[inline(always)]
+    fn room(&mut self, n: usize) -> &mut [(u64, u32)] {
+        if self.all.len() < self.len + n {
+            self.all.resize(self.len + n, (0, 0));
+        }
+        &mut self.all[self.len..self.len + n]
+    }
+    fn push(&mut self, e: (u64, u32)) {
+        self.room(1)[0] = e;
+        self.len += 1;
+    }
+    fn as_slice(&self) -> &[(u64, u32)] {
+        &self.all[..self.len]
+    }
+    fn len(&self) -> usize {
+        self.len
+    }
+    /// Keeps the entries `keep` accepts, in their order.
+    fn retain(&mut self, keep: impl Fn(&(u64, u32)) -> bool) {
+        let mut n = 0;
+        for i in 0..self.len {
+            let e = self.all[i];
+            self.all[n] = e;
+            n += usize::from(keep(&e));
+        }
+        self.len = n;
+    }
+}
+
 /// Appends `(d², base + offset)` of every point of the run `pts` within `s2` of `center` in the
 /// isotropic metric `|dx|² · inv_h2` (parameters by value, so that they stay in registers).
 #[inline(always)]
@@ -104,13 +148,11 @@ fn scan_iso<const D: usize>(
     inv_h2: Real,
     s2: Real,
     me: u32,
-    buf: &mut Vec<(u64, u32)>,
+    found: &mut Found,
 ) {
     // Branch-free filter: every candidate is written, the length advances only for the kept
     // ones (a kept/dropped branch per candidate mispredicts about half the time).
-    let len0 = buf.len();
-    buf.resize(len0 + pts.len(), (0, 0));
-    let out = &mut buf[len0..];
+    let out = found.room(pts.len());
     let mut n = 0;
     for (off, xq) in pts.iter().enumerate() {
         let pos = base + off as u32;
@@ -123,7 +165,7 @@ fn scan_iso<const D: usize>(
         out[n] = (d2.to_bits(), pos);
         n += usize::from(d2 <= s2 && pos != me);
     }
-    buf.truncate(len0 + n);
+    found.len += n;
 }
 
 /// As [`scan_iso`] with the metric `|G dx|²`.
@@ -135,11 +177,9 @@ fn scan_tensor<const D: usize>(
     g: Matrix<D>,
     s2: Real,
     me: u32,
-    buf: &mut Vec<(u64, u32)>,
+    found: &mut Found,
 ) {
-    let len0 = buf.len();
-    buf.resize(len0 + pts.len(), (0, 0));
-    let out = &mut buf[len0..];
+    let out = found.room(pts.len());
     let mut n = 0;
     for (off, xq) in pts.iter().enumerate() {
         let pos = base + off as u32;
@@ -148,7 +188,7 @@ fn scan_tensor<const D: usize>(
         out[n] = (d2.to_bits(), pos);
         n += usize::from(d2 <= s2 && pos != me);
     }
-    buf.truncate(len0 + n);
+    found.len += n;
 }
 
 /// A count-based support rule: at least `k` neighbours, near-ties within a relative `tie`.
@@ -391,7 +431,7 @@ where
             let mut idx: Vec<u32> = Vec::with_capacity(range.len() * (k + k / 2));
             // (squared distance as its bit pattern, index): non-negative floats order as their
             // bits, and integer comparisons select faster.
-            let mut buf: Vec<(u64, u32)> = Vec::with_capacity(4 * k);
+            let mut buf = Found::default();
             let mut runs: Vec<(u32, u32)> = Vec::with_capacity(64);
             let mut heap: Vec<u64> = Vec::with_capacity(k);
             let mut last: Option<Real> = None;
@@ -492,7 +532,7 @@ where
                         buf.retain(|e| e.1 != me);
                     }
                     if buf.len() >= k {
-                        let rho = kth_distance(&buf, k, &mut heap);
+                        let rho = kth_distance(buf.as_slice(), k, &mut heap);
                         let radius = grow * rho;
                         if radius <= s {
                             break radius;
@@ -516,13 +556,13 @@ where
                 let mut kept = 0;
                 match &cells {
                     Some((_, ids, _, _)) => {
-                        for e in &buf {
+                        for e in buf.as_slice() {
                             row[kept] = ids[e.1 as usize];
                             kept += usize::from(e.0 <= r2);
                         }
                     }
                     None => {
-                        for e in &buf {
+                        for e in buf.as_slice() {
                             row[kept] = e.1;
                             kept += usize::from(e.0 <= r2);
                         }
