@@ -18,7 +18,7 @@ use nalgebra::Const;
 use rayon::prelude::*;
 
 use super::{NeighborList, NeighborSearch, PeriodicBox, SelfIndex, for_each_image};
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, check_len};
 use crate::metric::Kernel;
 use crate::space::{Matrix, Real, SpaceDim, Vector};
 use crate::spare::Spare;
@@ -263,12 +263,54 @@ where
     // order meets one, the search runs again in the given order.
     if targets.len() >= SPATIAL_MIN
         && let Some(order) = spatial_order(targets)
-        && let Ok(c) =
-            counted_in_order(search, targets, metrics, sources, rule, periodic, self_index, Some(&order), spare)
+        && let Ok(c) = counted_in_order(
+            search,
+            targets,
+            metrics,
+            sources,
+            rule,
+            periodic,
+            self_index,
+            Some(&order),
+            Rows::ByTarget,
+            spare,
+        )
     {
         return Ok(c);
     }
-    counted_in_order(search, targets, metrics, sources, rule, periodic, self_index, None, spare)
+    counted_in_order(search, targets, metrics, sources, rule, periodic, self_index, None, Rows::ByTarget, spare)
+}
+
+/// Supports by count with the rows in the order `order` visits the targets (row `i` is target
+/// `order[i]`): what a build along the same curve reads, without the rows put back in the
+/// targets' order and gathered again. An error may be that of any particle the curve reached
+/// first: a caller reports errors from [`build_counted`].
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn build_counted_along<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
+    search: &S,
+    targets: &[[Real; D]],
+    metrics: &[M],
+    sources: &[[Real; D]],
+    rule: CountRule,
+    periodic: Option<&PeriodicBox<D>>,
+    self_index: SelfIndex<'_>,
+    order: &[usize],
+    spare: &mut Spare,
+) -> Result<CountedList>
+where
+    Const<D>: SpaceDim<D>,
+{
+    check_len("order (one per target)", targets.len(), order.len())?;
+    counted_in_order(search, targets, metrics, sources, rule, periodic, self_index, Some(order), Rows::AsVisited, spare)
+}
+
+/// Where [`counted_in_order`] puts the rows of a list searched in an order.
+#[derive(Clone, Copy, PartialEq)]
+enum Rows {
+    /// Row `p` is target `p`.
+    ByTarget,
+    /// Row `i` is the `i`-th target visited.
+    AsVisited,
 }
 
 /// Targets below which searches and builds run in their given order.
@@ -369,7 +411,8 @@ pub fn curve_order<const D: usize>(points: &[[Real; D]]) -> Vec<usize> {
     morton_order(points, &lo, &hi).unwrap_or_else(|| (0..points.len()).collect())
 }
 
-/// [`build_counted`] with the targets searched in `order` (`None`: as given).
+/// [`build_counted`] with the targets searched in `order` (`None`: as given), the rows by target
+/// or as visited.
 #[allow(clippy::too_many_arguments)]
 fn counted_in_order<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
     search: &S,
@@ -380,6 +423,7 @@ fn counted_in_order<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
     periodic: Option<&PeriodicBox<D>>,
     self_index: SelfIndex<'_>,
     order: Option<&[usize]>,
+    rows: Rows,
     spare: &mut Spare,
 ) -> Result<CountedList>
 where
@@ -581,7 +625,7 @@ where
     // The large arrays of the list from the spare (a rebuild touches no new memory).
     let mut offsets = spare.usize_room(n + 1);
     offsets.push(0);
-    let Some(order) = order else {
+    let Some(order) = order.filter(|_| rows == Rows::ByTarget) else {
         // The chunks' rows one after another: offsets and radii in one pass, the indices copied
         // in parallel into their places (a serial copy was 15 % of the search of 10⁶ particles).
         let mut radius = spare.real_room(n);

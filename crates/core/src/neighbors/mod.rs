@@ -474,6 +474,24 @@ impl NeighborList {
         Self::within(&search, set, rule, periodic, spare)
     }
 
+    /// [`NeighborList::by_count_in`] with the rows in the order `order` visits the particles (row
+    /// `i` is particle `order[i]`), for a build along the same order. Its errors may name another
+    /// particle than [`NeighborList::by_count`]'s (the first the order reached): report those.
+    pub(crate) fn by_count_along<const D: usize, M: Kernel<D>>(
+        set: &ParticleSet<D, M>,
+        rule: CountRule,
+        periodic: Option<&PeriodicBox<D>>,
+        order: &[usize],
+        spare: &mut Spare,
+    ) -> Result<CountedList>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let search = AutoSearch::for_count(set.positions(), set.metrics(), |i| set.positions()[i], rule.k)?;
+        let p = set.positions();
+        count::build_counted_along(&search, p, set.metrics(), p, rule, periodic, SelfIndex::Identity, order, spare)
+    }
+
     /// Supports by count within one set with a given search structure over its positions.
     pub fn by_count_with<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
         search: &S,

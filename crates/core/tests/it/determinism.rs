@@ -229,3 +229,98 @@ fn a_build_into_kept_buffers_equals_a_fresh_one() {
     spare.clear();
     assert_eq!(spare.bytes(), 0);
 }
+
+/// [`DcPse::stencils`] searches the supports and builds the stencils along one curve in one call
+/// (the rows kept in the curve's order between the two); the stages apart
+/// ([`DcPse::supports`], then [`DcPse::stencils_from`]) put the rows back in the particles'
+/// order in between. Both give the same stencils bit for bit, and the same error: on shuffled
+/// random points with a cluster, random tensors, 3D points, a periodic box, a line of points
+/// whose supports are rank-deficient (widened by the default fallback), and a duplicated
+/// particle.
+#[test]
+fn one_call_and_the_two_stages_agree_bitwise() {
+    use aniso_particles::neighbors::PeriodicBox;
+    fn both<const D: usize, M: Kernel<D>>(
+        what: &str,
+        dcpse: &DcPse,
+        set: &ParticleSet<D, M>,
+        ops: &[Derivative<D>],
+        periodic: Option<&PeriodicBox<D>>,
+    ) -> Result<StencilSet, String>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let one = dcpse.stencils(set, ops, periodic);
+        let two = dcpse.supports(set, ops, periodic).and_then(|s| dcpse.stencils_from(set, s, ops, periodic));
+        match (one, two) {
+            (Ok(a), Ok(b)) => {
+                let (x, y) = (bits(&a), bits(&b));
+                assert!(x.1 == y.1 && x.3 == y.3, "{what}: supports differ");
+                assert!(x.2 == y.2, "{what}: condition estimates or radii differ");
+                assert!(x.0 == y.0, "{what}: weights differ");
+                assert_eq!(a.diagnostics.widened, b.diagnostics.widened, "{what}: widened particles differ");
+                Ok(a)
+            }
+            (Err(a), Err(b)) => {
+                assert_eq!(a.to_string(), b.to_string(), "{what}: errors differ");
+                Err(a.to_string())
+            }
+            (a, b) => panic!("{what}: one call {:?}, two stages {:?}", a.err(), b.err()),
+        }
+    }
+    let dcpse = DcPse::new(2).unwrap();
+    let mut ops = Derivative::<2>::gradient();
+    ops.push(Derivative::laplacian());
+    ops.push(Derivative::second(0, 1).unwrap());
+
+    let mut pts = sample::uniform_random::<2>(8000, [0.0; 2], [1.0; 2], 71).unwrap();
+    pts.extend(sample::uniform_random::<2>(1000, [0.3; 2], [0.31; 2], 72).unwrap());
+    let pts = sample::shuffled(pts, 73);
+    let n = pts.len();
+    both(
+        "random points and a cluster",
+        &dcpse,
+        &ParticleSet::new(pts.clone(), vec![Iso::new(1.0).unwrap(); n]).unwrap(),
+        &ops,
+        None,
+    )
+    .unwrap();
+
+    let (g, h) = sample::distorted_grid::<2>(100, 0.0, 1.0, 0.3, 74).unwrap();
+    let g = sample::shuffled(g, 75);
+    let t = sample::random_tensors::<2>(g.len(), 1.5 * h, 5.0, 76).unwrap();
+    both("random tensors", &dcpse, &ParticleSet::new(g, t).unwrap(), &ops, None).unwrap();
+
+    let p3 = sample::uniform_random::<3>(6000, [0.0; 3], [1.0; 3], 77).unwrap();
+    let ops3 = Derivative::<3>::gradient();
+    both("3D random points", &dcpse, &ParticleSet::new(p3, vec![Iso::new(1.0).unwrap(); 6000]).unwrap(), &ops3, None)
+        .unwrap();
+
+    let b = PeriodicBox::fully_periodic([0.0; 2], [1.0; 2]).unwrap();
+    let p = sample::uniform_random::<2>(7000, [0.0; 2], [1.0; 2], 78).unwrap();
+    both("a periodic box", &dcpse, &ParticleSet::new(p, vec![Iso::new(1.0).unwrap(); 7000]).unwrap(), &ops, Some(&b))
+        .unwrap();
+
+    // 600 points on one line among 6000: the nearest of those on the line lie on it too.
+    let mut line = sample::uniform_random::<2>(6000, [0.0; 2], [1.0; 2], 79).unwrap();
+    line.extend((0..600).map(|i| [0.2 + 0.6 * (i as f64 + 0.5) / 600.0, 0.5]));
+    let line = sample::shuffled(line, 80);
+    let n = line.len();
+    let st =
+        both("a line of points", &dcpse, &ParticleSet::new(line, vec![Iso::new(1.0).unwrap(); n]).unwrap(), &ops, None)
+            .unwrap();
+    assert!(!st.diagnostics.widened.is_empty(), "the line's supports are meant to be widened");
+
+    let mut dup = pts;
+    dup[4321] = dup[17];
+    let n = dup.len();
+    let e = both(
+        "a duplicated particle",
+        &dcpse,
+        &ParticleSet::new(dup, vec![Iso::new(1.0).unwrap(); n]).unwrap(),
+        &ops,
+        None,
+    );
+    let e = e.expect_err("a duplicated particle is an error");
+    assert!(e.contains("17") && e.contains("4321"), "{e}");
+}
