@@ -39,7 +39,9 @@ where
     let ops = Derivative::<D>::gradient();
     let mut dcpse = DcPse::new(2).expect("dcpse");
     dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
-    // Search alone (supports by count), then search + build; the build time is the difference.
+    // Search alone (supports by count), then search + build; the build time is the difference
+    // (on a set in no local order `stencils` keeps the rows in the curve's order from the search
+    // to the build, which `supports` alone puts back: the difference is the build less that).
     let (t_nb, list) = support::time(3, || dcpse.supports(set, &ops, None).expect("supports").list);
     let (t_all, st) = support::time(3, || dcpse.stencils(set, &ops, None).expect("stencils"));
     let t_st = (t_all - t_nb).max(0.0);
