@@ -105,8 +105,9 @@ impl<const D: usize> AutoSearch<D> {
     /// The search for supports of `k` neighbours by count (METHOD §8) over `sources`, for
     /// queries with these metrics: the local density of a sample of the metrics' particles
     /// (from a coarse binning) gives each one's expected support box; a [`CellList`] with cells of
-    /// half the median box half-width when the 10th and 90th percentiles of the densities are
-    /// within a factor of 4 (quasi-uniform sets, corners and gaps included), else a [`KdTree`].
+    /// half the median box half-width in 2D, the whole of it in 3D ([`count_cell_fraction`]), when
+    /// the 10th and 90th percentiles of the densities are within a factor of 4 (quasi-uniform
+    /// sets, corners and gaps included), else a [`KdTree`].
     /// `at` gives the position of the `i`-th metric's particle.
     pub fn for_count<M: Kernel<D>>(
         sources: &[[Real; D]],
@@ -121,7 +122,7 @@ impl<const D: usize> AutoSearch<D> {
             return Ok(AutoSearch::Tree(KdTree::build(sources)?));
         }
         // The expected support from the mean density over the bounding box; a cell list with
-        // cells of half its width; its own occupancy then tells whether the set is quasi-uniform
+        // cells of a fraction of its width; its own occupancy then tells whether the set is quasi-uniform
         // (the 10th and 90th percentiles of the local densities within a factor of 4) and whether
         // the local widths agree with the expected one (else it is rebuilt once).
         let (mut lo, mut hi) = ([Real::INFINITY; D], [Real::NEG_INFINITY; D]);
@@ -147,15 +148,16 @@ impl<const D: usize> AutoSearch<D> {
             return Ok(AutoSearch::Tree(KdTree::build(sources)?));
         }
         w.sort_by(|a, b| a.total_cmp(b));
-        let mut cell = 0.5 * w[w.len() / 2];
+        let fraction = count_cell_fraction(D);
+        let mut cell = fraction * w[w.len() / 2];
         for _ in 0..2 {
             let cl = CellList::with_cell_size(sources, cell)?;
             let c = cl.cell_size();
             let mut density = Vec::with_capacity(sample.len());
             let mut widths = Vec::with_capacity(sample.len());
             for &i in &sample {
-                // The density of the cells within two cell sizes (about one support width).
-                let (count, v) = cl.count_in_cells(&at(i), &[2.0 * c; D]);
+                // The density of the cells within about one support width.
+                let (count, v) = cl.count_in_cells(&at(i), &[c / fraction; D]);
                 let rho = count as Real / v;
                 let wi = width(&metrics[i], rho);
                 if rho > 0.0 && wi.is_finite() && wi > 0.0 {
@@ -172,7 +174,7 @@ impl<const D: usize> AutoSearch<D> {
             if p90 > 4.0 * p10 {
                 break;
             }
-            let want = 0.5 * widths[widths.len() / 2];
+            let want = fraction * widths[widths.len() / 2];
             if (want / c - 1.0).abs() <= 0.3 {
                 return Ok(AutoSearch::Cells(cl));
             }
@@ -180,6 +182,18 @@ impl<const D: usize> AutoSearch<D> {
         }
         Ok(AutoSearch::Tree(KdTree::build(sources)?))
     }
+}
+
+/// The cell width of the count search's cell list as a fraction of the expected support box's
+/// half-width. A query visits every line of cells its box meets, `(2/f + 1)^(D−1)` lines of about
+/// `(2/f + 1)·f` box half-widths each: halving the cells shrinks the candidates scanned, but in
+/// 3D multiplies the lines (25 against 9), each with the overhead of a run. Measured on the search
+/// by count alone (order-2 supports, 2 threads, 4 alternations of the two fractions): 3D jittered
+/// grid of 3·10⁵ points 1.03–1.31× faster with whole-width cells, 3D uniform random 1.07–1.18×;
+/// in 2D (10⁶ points: grid, random tensors, uniform random) 0.92–1.17×, no gain, so 2D keeps half.
+/// Which cells there are does not change a support (the search is exact whatever the cells).
+fn count_cell_fraction(dim: usize) -> Real {
+    if dim >= 3 { 1.0 } else { 0.5 }
 }
 
 impl<const D: usize> NeighborSearch<D> for AutoSearch<D> {
