@@ -281,27 +281,25 @@ where
     counted_in_order(search, targets, metrics, sources, rule, periodic, self_index, None, Rows::ByTarget, spare)
 }
 
-/// Supports by count with the rows in the order `order` visits the targets (row `i` is target
-/// `order[i]`): what a build along the same curve reads, without the rows put back in the
-/// targets' order and gathered again. An error may be that of any particle the curve reached
-/// first: a caller reports errors from [`build_counted`].
-#[allow(clippy::too_many_arguments)]
+/// Supports by count of every point of `points` among the others, with the rows in the order
+/// `order` visits them (row `i` is point `order[i]`): what a build along the same curve reads,
+/// without the rows put back in the points' order and gathered again. An error may be that of
+/// any particle the curve reached first: a caller reports errors from [`build_counted`].
 pub(crate) fn build_counted_along<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
     search: &S,
-    targets: &[[Real; D]],
+    points: &[[Real; D]],
     metrics: &[M],
-    sources: &[[Real; D]],
     rule: CountRule,
     periodic: Option<&PeriodicBox<D>>,
-    self_index: SelfIndex<'_>,
     order: &[usize],
     spare: &mut Spare,
 ) -> Result<CountedList>
 where
     Const<D>: SpaceDim<D>,
 {
-    check_len("order (one per target)", targets.len(), order.len())?;
-    counted_in_order(search, targets, metrics, sources, rule, periodic, self_index, Some(order), Rows::AsVisited, spare)
+    check_len("order (one per point)", points.len(), order.len())?;
+    let me = SelfIndex::Identity;
+    counted_in_order(search, points, metrics, points, rule, periodic, me, Some(order), Rows::AsVisited, spare)
 }
 
 /// Where [`counted_in_order`] puts the rows of a list searched in an order.

@@ -489,8 +489,9 @@ impl NeighborList {
     }
 
     /// [`NeighborList::by_count_in`] with the rows in the order `order` visits the particles (row
-    /// `i` is particle `order[i]`), for a build along the same order. Its errors may name another
-    /// particle than [`NeighborList::by_count`]'s (the first the order reached): report those.
+    /// `i` is particle `order[i]`), for a build along the same order. An error may name another
+    /// particle than [`NeighborList::by_count`]'s (the first the order reached): a caller reports
+    /// the error of `by_count` instead.
     pub(crate) fn by_count_along<const D: usize, M: Kernel<D>>(
         set: &ParticleSet<D, M>,
         rule: CountRule,
@@ -502,8 +503,7 @@ impl NeighborList {
         Const<D>: SpaceDim<D>,
     {
         let search = AutoSearch::for_count(set.positions(), set.metrics(), |i| set.positions()[i], rule.k)?;
-        let p = set.positions();
-        count::build_counted_along(&search, p, set.metrics(), p, rule, periodic, SelfIndex::Identity, order, spare)
+        count::build_counted_along(&search, set.positions(), set.metrics(), rule, periodic, order, spare)
     }
 
     /// Supports by count within one set with a given search structure over its positions.
