@@ -70,8 +70,9 @@ pub trait NeighborSearch<const D: usize>: Sized + Sync {
 /// The search a list builder picks for a query set: a [`CellList`] when the query boxes are of
 /// similar size (the 10th and 90th percentiles of their half-widths within a factor of 3, the
 /// quasi-uniform case), with cells of half the median half-width (measured fastest among 0.35,
-/// 0.5, 0.7 and 1: 2D gathers 2–3× faster than the kd-tree), else a [`KdTree`], which adapts to
-/// resolutions that vary by orders of magnitude. Both give the same lists.
+/// 0.5, 0.7 and 1: 2D gathers 2–3× faster than the kd-tree; the search by count chooses its own,
+/// [`AutoSearch::for_count`]), else a [`KdTree`], which adapts to resolutions that vary by orders
+/// of magnitude. Both give the same lists.
 pub enum AutoSearch<const D: usize> {
     /// Uniform binning.
     Cells(CellList<D>),
