@@ -106,9 +106,9 @@ impl<const D: usize> AutoSearch<D> {
     /// The search for supports of `k` neighbours by count (METHOD §8) over `sources`, for
     /// queries with these metrics: the local density of a sample of the metrics' particles
     /// (from a coarse binning) gives each one's expected support box; a [`CellList`] with cells of
-    /// half the median box half-width in 2D, the whole of it in 3D ([`count_cell_fraction`]), when
-    /// the 10th and 90th percentiles of the densities are within a factor of 4 (quasi-uniform
-    /// sets, corners and gaps included), else a [`KdTree`].
+    /// half the median box half-width in 2D, the whole of it in 3D (fewer lines of cells per
+    /// query, measured faster), when the 10th and 90th percentiles of the densities are within a
+    /// factor of 4 (quasi-uniform sets, corners and gaps included), else a [`KdTree`].
     /// `at` gives the position of the `i`-th metric's particle.
     pub fn for_count<M: Kernel<D>>(
         sources: &[[Real; D]],
