@@ -384,7 +384,7 @@ impl<W: Window> DcPse<W> {
                 radius.resize(list.len(), rc);
                 Ok(CountedList { radius, list })
             }
-            Some(rule) => NeighborList::by_count_in(set, rule, periodic, spare),
+            Some(rule) => NeighborList::by_count_in(set, rule, periodic, None, spare),
         }
     }
 
@@ -449,7 +449,7 @@ impl<W: Window> DcPse<W> {
         let m = self.largest_basis(ops, Form::WithinSet).ok()?;
         let rule = self.count_rule::<D>(m, n - 1, n).ok()??;
         let order = spatial_order(set.positions())?;
-        let along = NeighborList::by_count_along(set, rule, periodic, &order, spare).ok()?;
+        let along = NeighborList::by_count_in(set, rule, periodic, Some(&order), spare).ok()?;
         let st = self.rows_from(set, Some(&order), along, ops, periodic, spare).ok()?;
         Some(st.rows_permuted(&order, spare))
     }

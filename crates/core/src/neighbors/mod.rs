@@ -472,39 +472,30 @@ impl NeighborList {
     where
         Const<D>: SpaceDim<D>,
     {
-        Self::by_count_in(set, rule, periodic, &mut Spare::default())
+        Self::by_count_in(set, rule, periodic, None, &mut Spare::default())
     }
 
-    /// [`NeighborList::by_count`] with its large arrays drawn from `spare`.
+    /// [`NeighborList::by_count`] with its large arrays drawn from `spare`. With `along`, the rows
+    /// come in the order it visits the particles (row `i` is particle `along[i]`), for a build
+    /// along the same order; an error may then name another particle than `by_count`'s (the
+    /// first the order reached): a caller reports the error of `by_count` instead.
     pub(crate) fn by_count_in<const D: usize, M: Kernel<D>>(
         set: &ParticleSet<D, M>,
         rule: CountRule,
         periodic: Option<&PeriodicBox<D>>,
+        along: Option<&[usize]>,
         spare: &mut Spare,
     ) -> Result<CountedList>
     where
         Const<D>: SpaceDim<D>,
     {
         let search = AutoSearch::for_count(set.positions(), set.metrics(), |i| set.positions()[i], rule.k)?;
-        Self::within(&search, set, rule, periodic, spare)
-    }
-
-    /// [`NeighborList::by_count_in`] with the rows in the order `order` visits the particles (row
-    /// `i` is particle `order[i]`), for a build along the same order. An error may name another
-    /// particle than [`NeighborList::by_count`]'s (the first the order reached): a caller reports
-    /// the error of `by_count` instead.
-    pub(crate) fn by_count_along<const D: usize, M: Kernel<D>>(
-        set: &ParticleSet<D, M>,
-        rule: CountRule,
-        periodic: Option<&PeriodicBox<D>>,
-        order: &[usize],
-        spare: &mut Spare,
-    ) -> Result<CountedList>
-    where
-        Const<D>: SpaceDim<D>,
-    {
-        let search = AutoSearch::for_count(set.positions(), set.metrics(), |i| set.positions()[i], rule.k)?;
-        count::build_counted_along(&search, set.positions(), set.metrics(), rule, periodic, order, spare)
+        match along {
+            None => Self::within(&search, set, rule, periodic, spare),
+            Some(order) => {
+                count::build_counted_along(&search, set.positions(), set.metrics(), rule, periodic, order, spare)
+            }
+        }
     }
 
     /// Supports by count within one set with a given search structure over its positions.
