@@ -1,7 +1,8 @@
 //! Numeric CSV tables with a header line, through the `csv` crate (RFC 4180: quoted fields,
-//! CRLF line ends, a byte-order mark) and `ryu` (the shortest decimal that reads back to the same
-//! `f64`, in exponent form where that is shorter: `1e300`, not 301 digits). Errors name the file,
-//! the 1-based line and column.
+//! CRLF line ends, a byte-order mark) and `zmij` (the shortest decimal that reads back to the same
+//! `f64`, in whichever of the plain and the exponent form is shorter: `1e300`, not 301 digits;
+//! `84161976421887300`, not `8.41619764218873e16`). Errors name the file, the 1-based line and
+//! the column.
 
 use std::io::Write;
 use std::path::Path;
@@ -186,29 +187,11 @@ pub fn read(path: &Path) -> Result<Table> {
     parse_bytes(&data, &path.display().to_string())
 }
 
-/// Appends the shortest decimal that reads back to `v`, in exponent form where that is shorter.
-fn push_number(out: &mut Vec<u8>, buf: &mut ryu::Buffer, exp: &mut String, v: Real) {
+/// Appends the shortest decimal that reads back to `v`, in the shorter of the plain and the
+/// exponent form (plain where that takes at most six characters: `1000`, not `1e3`).
+fn push_number(out: &mut Vec<u8>, buf: &mut zmij::Buffer, exp: &mut String, v: Real) {
     use std::fmt::Write as _;
-    if v.is_finite() {
-        let s = buf.format_finite(v);
-        // ryu writes integers as `1.0`; drop the `.0` (a shorter, equally exact form).
-        let s = s.strip_suffix(".0").unwrap_or(s);
-        // Only zero padding (`0.0000123`, `12300000`) can be shorter with an exponent.
-        // (Byte windows: a `str` pattern search built its searcher for every number, 7 % of a
-        // write of 10⁶ rows.)
-        if s.len() > 6
-            && (s.as_bytes().windows(4).any(|w| w == b"0000") || s.starts_with("0.00") || s.starts_with("-0.00"))
-        {
-            // `{:e}` is the shortest round-trip mantissa with an exponent: `1e10`, `1.5e-7`.
-            exp.clear();
-            let _ = write!(exp, "{v:e}");
-            if exp.len() < s.len() {
-                out.extend_from_slice(exp.as_bytes());
-                return;
-            }
-        }
-        out.extend_from_slice(s.as_bytes());
-    } else {
+    if !v.is_finite() {
         out.extend_from_slice(if v.is_nan() {
             b"NaN"
         } else if v > 0.0 {
@@ -216,7 +199,38 @@ fn push_number(out: &mut Vec<u8>, buf: &mut ryu::Buffer, exp: &mut String, v: Re
         } else {
             b"-inf"
         });
+        return;
     }
+    let (s, exponent) = super::shortest(buf, v);
+    if !exponent.is_empty() {
+        // The exponent form, with the fewest digits; a large number of few digits is shorter in
+        // full (`84161976421887300`, not `8.41619764218873e16`).
+        if v.abs() >= 1.0 {
+            exp.clear();
+            let _ = write!(exp, "{v}");
+            if exp.len() < s.len() + exponent.len() {
+                out.extend_from_slice(exp.as_bytes());
+                return;
+            }
+        }
+        out.extend_from_slice(s.as_bytes());
+        out.extend_from_slice(exponent.as_bytes());
+        return;
+    }
+    // zmij writes integers as `1.0`; drop the `.0` (a shorter, equally exact form).
+    let s = s.strip_suffix(".0").unwrap_or(s);
+    // Only zero padding, leading (`0.0000123`) or trailing (`12300000`), can be shorter with an
+    // exponent: zeros between digits are digits of the exponent form too.
+    if s.len() > 6 && (s.ends_with("000") || s.starts_with("0.00") || s.starts_with("-0.00")) {
+        // `{:e}` is the shortest round-trip mantissa with an exponent: `1e10`, `1.5e-7`.
+        exp.clear();
+        let _ = write!(exp, "{v:e}");
+        if exp.len() < s.len() {
+            out.extend_from_slice(exp.as_bytes());
+            return;
+        }
+    }
+    out.extend_from_slice(s.as_bytes());
 }
 
 /// Writes named columns as CSV to `w`. Column names must be unique, not empty and free of
@@ -250,7 +264,7 @@ pub fn write_to<W: Write + ?Sized>(w: &mut W, header: &[String], columns: &[Vec<
             .par_iter()
             .map(|&c| {
                 let mut out = Vec::with_capacity(ROWS * columns.len() * 20);
-                let mut buf = ryu::Buffer::new();
+                let mut buf = zmij::Buffer::new();
                 let mut exp = String::new();
                 for i in c * ROWS..((c + 1) * ROWS).min(n) {
                     for (j, col) in columns.iter().enumerate() {
@@ -302,15 +316,72 @@ mod tests {
         assert!(matches!(parse(blank_name, "b").unwrap_err(), Error::Parse { line: 1, column: 2, .. }));
     }
 
-    /// Numbers that ryu writes with zero padding take the exponent where that is shorter, and
+    /// Numbers that zmij writes with zero padding take the exponent where that is shorter, and
     /// every number reads back exactly.
     #[test]
     fn writes_the_shortest_exact_form() {
-        let v = vec![1e10, 1.5e-7, 0.000123, 12300000.0, 0.1, -2.0, 1e300, 123456789.0];
+        let v = vec![
+            1e10,
+            1.5e-7,
+            0.000123,
+            12300000.0,
+            0.1,
+            -2.0,
+            1e300,
+            123456789.0,
+            1e22,
+            -2.5e-300,
+            5e-324,
+            f64::MAX,
+            -0.0,
+            84161976421887300.0,
+        ];
         let mut out = Vec::new();
         write_to(&mut out, &["v".to_string()], std::slice::from_ref(&v)).unwrap();
         let text = String::from_utf8(out).unwrap();
-        assert_eq!(text, "v\n1e10\n1.5e-7\n1.23e-4\n1.23e7\n0.1\n-2\n1e300\n123456789\n");
-        assert_eq!(parse(&text, "v").unwrap().columns[0], v);
+        assert_eq!(
+            text,
+            "v\n1e10\n1.5e-7\n1.23e-4\n1.23e7\n0.1\n-2\n1e300\n123456789\n1e22\n-2.5e-300\n5e-324\n1.7976931348623157e308\n-0\n84161976421887300\n"
+        );
+        let back = &parse(&text, "v").unwrap().columns[0];
+        assert!(back.iter().zip(&v).all(|(a, b)| a.to_bits() == b.to_bits()));
+    }
+
+    /// Every finite `f64` (seeded random bit patterns over all exponents, values of a unit
+    /// square's coordinates, numbers of few digits at every scale) reads back to the same bits, with no exponent sign `+` and no
+    /// `.0` tail, as long as the shorter of the standard library's shortest plain and exponent
+    /// forms, and plain where that takes at most six characters (`1000`, not `1e3`).
+    #[test]
+    fn every_number_reads_back_exactly() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut v: Vec<Real> = Vec::new();
+        while v.len() < 100_000 {
+            let x = Real::from_bits(rng.random::<u64>());
+            if x.is_finite() {
+                v.push(x);
+            }
+        }
+        v.extend((0..100_000).map(|_| rng.random::<Real>()));
+        // Few digits at every scale: leading and trailing zero padding, zeros between digits.
+        v.extend((0..100_000).map(|_| {
+            let digits = rng.random_range(1..100_000) as Real * [1.0, -1.0][rng.random_range(0..2)];
+            digits * (10.0 as Real).powi(rng.random_range(-14..22))
+        }));
+        let mut out = Vec::new();
+        write_to(&mut out, &["v".to_string()], std::slice::from_ref(&v)).unwrap();
+        let text = String::from_utf8(out).unwrap();
+        for (line, x) in text.lines().skip(1).zip(&v) {
+            assert!(!line.contains('+') && !line.ends_with(".0"), "{line}");
+            let (fixed, exp) = (format!("{x}"), format!("{x:e}"));
+            if fixed.len() <= 6 {
+                assert_eq!(line, fixed, "six characters or fewer stay plain");
+            } else {
+                assert_eq!(line.len(), fixed.len().min(exp.len()), "{line} against {fixed} and {exp}");
+            }
+        }
+        let back = &parse(&text, "v").unwrap().columns[0];
+        assert_eq!(back.len(), v.len());
+        assert!(back.iter().zip(&v).all(|(a, b)| a.to_bits() == b.to_bits()));
     }
 }

@@ -205,10 +205,12 @@ where
 /// A `.mesh` file of vertices only (reference 0), coordinates in the shortest round-trip form.
 pub fn mesh_vertices_string<const D: usize>(points: &[[Real; D]]) -> String {
     let mut s = format!("MeshVersionFormatted 2\n\nDimension {D}\n\nVertices\n{}\n", points.len());
-    let mut b = ryu::Buffer::new();
+    let mut b = zmij::Buffer::new();
     for p in points {
         for x in p {
-            s.push_str(b.format(*x));
+            let (head, exponent) = super::shortest(&mut b, *x);
+            s.push_str(head);
+            s.push_str(exponent);
             s.push(' ');
         }
         s.push_str("0\n");
@@ -221,7 +223,7 @@ pub fn mesh_vertices_string<const D: usize>(points: &[[Real; D]]) -> String {
 /// the shortest round-trip form (so a read gives back the same bits).
 pub fn sol_string<const D: usize>(metrics: &[Matrix<D>]) -> String {
     let mut s = format!("MeshVersionFormatted 2\n\nDimension {D}\n\nSolAtVertices\n{}\n1 3\n", metrics.len());
-    let mut b = ryu::Buffer::new();
+    let mut b = zmij::Buffer::new();
     let order = lower_order::<D>();
     for m in metrics {
         for (e, &(i, j)) in order.iter().enumerate() {
@@ -229,7 +231,9 @@ pub fn sol_string<const D: usize>(metrics: &[Matrix<D>]) -> String {
                 s.push(' ');
             }
             // The symmetric part (a metric built from a tensor is symmetric to rounding).
-            s.push_str(b.format(0.5 * (m[(i, j)] + m[(j, i)])));
+            let (head, exponent) = super::shortest(&mut b, 0.5 * (m[(i, j)] + m[(j, i)]));
+            s.push_str(head);
+            s.push_str(exponent);
         }
         s.push('\n');
     }
