@@ -84,19 +84,38 @@ pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
         .into_par_iter()
         .map(|(w, &fl)| parse_sequential(&body[w[0]..w[1]], file, fl, Some(&head.header)))
         .collect();
-    let mut out = Table {
-        header: head.header.clone(),
-        columns: vec![Vec::with_capacity(body.len() / 32); head.header.len()],
-        lines: Vec::new(),
-    };
-    for t in tables {
-        let t = t?;
-        for (c, v) in out.columns.iter_mut().zip(t.columns) {
-            c.extend(v);
+    let tables: Vec<Table> = tables.into_iter().collect::<Result<_>>()?;
+    // The parts' rows one after another, every part copied into its place in parallel (serial
+    // appends were 20–30 ms of reading 10⁶ rows, most of it the first touch of the columns).
+    let rows = tables.iter().map(Table::rows).sum();
+    let mut columns = vec![vec![0.0; rows]; head.header.len()];
+    let mut lines = vec![0; rows];
+    let mut places = Vec::with_capacity(tables.len());
+    {
+        let mut col_rest: Vec<&mut [Real]> = columns.iter_mut().map(Vec::as_mut_slice).collect();
+        let mut line_rest = lines.as_mut_slice();
+        for t in &tables {
+            let r = t.rows();
+            let cols: Vec<&mut [Real]> = col_rest
+                .iter_mut()
+                .map(|c| {
+                    let (head, tail) = std::mem::take(c).split_at_mut(r);
+                    *c = tail;
+                    head
+                })
+                .collect();
+            let (head, tail) = std::mem::take(&mut line_rest).split_at_mut(r);
+            line_rest = tail;
+            places.push((cols, head));
         }
-        out.lines.extend(t.lines);
+        places.into_par_iter().zip(tables.par_iter()).for_each(|((cols, ls), t)| {
+            for (dst, src) in cols.into_iter().zip(&t.columns) {
+                dst.copy_from_slice(src);
+            }
+            ls.copy_from_slice(&t.lines);
+        });
     }
-    Ok(out)
+    Ok(Table { header: head.header, columns, lines })
 }
 
 /// Parses `data` (lines after `line_offset` lines of the file); with `header`, every line is a
@@ -183,8 +202,38 @@ pub fn parse(text: &str, file: &str) -> Result<Table> {
 
 /// Reads and parses a CSV file.
 pub fn read(path: &Path) -> Result<Table> {
-    let data = std::fs::read(path).map_err(|e| Error::Io(format!("cannot read {}: {e}", path.display())))?;
+    let data = read_bytes(path).map_err(|e| Error::Io(format!("cannot read {}: {e}", path.display())))?;
     parse_bytes(&data, &path.display().to_string())
+}
+
+/// A file's bytes; a large regular file is read in parts by the pool's threads at once (the
+/// copy out of the page cache and the first touch of the buffer are most of a read: 42 ms for
+/// a 58 MB file in one thread here). A file that is not as long as it was said to be when the
+/// parts are read (it changed meanwhile) is read again in one go.
+fn read_bytes(path: &Path) -> std::io::Result<Vec<u8>> {
+    #[cfg(unix)]
+    {
+        use rayon::prelude::*;
+        use std::os::unix::fs::FileExt;
+        let file = std::fs::File::open(path)?;
+        let meta = file.metadata()?;
+        let len = meta.len() as usize;
+        let threads = rayon::current_num_threads();
+        if meta.is_file() && len >= (1 << 24) && threads > 1 {
+            let mut data = vec![0u8; len];
+            let part = len.div_ceil(threads * 4);
+            let whole = data
+                .par_chunks_mut(part)
+                .enumerate()
+                .try_for_each(|(i, chunk)| file.read_exact_at(chunk, (i * part) as u64));
+            // Nothing past the length the parts were cut for.
+            let mut probe = [0u8; 1];
+            if whole.is_ok() && file.read_at(&mut probe, len as u64)? == 0 {
+                return Ok(data);
+            }
+        }
+    }
+    std::fs::read(path)
 }
 
 /// Appends the shortest decimal that reads back to `v`, in the shorter of the plain and the

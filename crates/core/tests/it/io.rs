@@ -80,6 +80,32 @@ fn large_csv_parses_in_parts_with_the_right_lines() {
     assert!(e.contains(&format!("line {bad_line}, column 3")), "{e}");
 }
 
+/// A file large enough to be read in parts by several threads reads as its text parses, in a
+/// pool of one thread and of two.
+#[test]
+fn large_csv_file_reads_as_its_text_parses() {
+    use aniso_particles::io::csv;
+    let mut text = String::from("x,y,u\n");
+    let mut i = 0u64;
+    while text.len() <= 1 << 24 {
+        text += &format!("{},{},{}\n", i as f64 * 1e-3, (i as f64).sqrt(), (i as f64 * 0.1).sin());
+        if i % 777 == 5 {
+            text += "\r\n";
+        }
+        i += 1;
+    }
+    let path = std::env::temp_dir().join(format!("aniso-large-{}.csv", std::process::id()));
+    std::fs::write(&path, &text).unwrap();
+    let want = csv::parse(&text, "t").unwrap();
+    for threads in [1, 2] {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        let got = pool.install(|| csv::read(&path)).unwrap();
+        assert_eq!(got.rows(), i as usize, "{threads} threads");
+        assert_eq!((&got.header, &got.columns, &got.lines), (&want.header, &want.columns, &want.lines));
+    }
+    std::fs::remove_file(&path).unwrap();
+}
+
 mod gmf {
     use aniso_particles::io::gmf::{mesh_vertices_string, metric_at, parse_mesh_vertices, parse_sol, sol_string};
     use aniso_particles::prelude::*;
