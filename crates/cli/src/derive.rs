@@ -11,6 +11,7 @@ use aniso_particles::kernel::{Profile, default_support};
 use aniso_particles::neighbors::local_spacing;
 use aniso_particles::prelude::*;
 use nalgebra::Const;
+use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::args::DeriveArgs;
@@ -564,13 +565,12 @@ where
         return build_in(ranks, dcpse, set, ops, pts, u, estimate, a, names);
     };
     let t = Instant::now();
-    let back = |v: &[f64]| {
-        let mut out = vec![0.0; v.len()];
-        for (i, &p) in order.iter().enumerate() {
-            out[p] = v[i];
-        }
-        out
-    };
+    // Where every particle went: row `rank[p]` of the results is particle `p`'s.
+    let mut rank = vec![0usize; order.len()];
+    for (i, &p) in order.iter().enumerate() {
+        rank[p] = i;
+    }
+    let back = |v: &[f64]| -> Vec<f64> { rank.par_iter().with_min_len(4096).map(|&i| v[i]).collect() };
     // The median of the estimates over every particle's support, from the stencils here (what
     // the suspects need; the ranks of a distributed run computed it already).
     let near = match (&built.stencils, &built.near_median) {
@@ -596,10 +596,6 @@ where
         (_, Some(m)) => Some(m.iter().map(|v| back(v)).collect()),
         _ => None,
     };
-    let mut rank = vec![0usize; order.len()];
-    for (i, &p) in order.iter().enumerate() {
-        rank[p] = i;
-    }
     let diagnostics = match &built.diagnostics {
         Some(d) => Some(d.reordered(&rank).map_err(|e| e.to_string())?),
         None => None,

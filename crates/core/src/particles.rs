@@ -23,6 +23,20 @@ fn check_positions<const D: usize>(positions: &[[Real; D]]) -> Result<()> {
     Ok(())
 }
 
+/// The first place of `order` whose entry is `n` or more (`(place, true)`) or repeats an
+/// earlier one (`(place, false)`); `None` for a permutation of `0..n`.
+pub(crate) fn first_misplaced(order: &[usize], n: usize) -> Option<(usize, bool)> {
+    let mut seen = vec![false; n];
+    for (i, &p) in order.iter().enumerate() {
+        match seen.get_mut(p) {
+            Some(s) if !*s => *s = true,
+            Some(_) => return Some((i, false)),
+            None => return Some((i, true)),
+        }
+    }
+    None
+}
+
 /// A set of particles in `D` dimensions with metric type `M`.
 #[derive(Clone, Debug)]
 pub struct ParticleSet<const D: usize, M> {
@@ -125,21 +139,25 @@ where
     /// order searches and builds use internally: on a set so ordered they skip their own
     /// reordering and read neighbours from nearby memory.
     pub fn reordered(&self, order: &[usize]) -> Result<Self> {
+        use rayon::prelude::*;
         check_len("order (one index per particle)", self.len(), order.len())?;
-        let mut seen = vec![false; self.len()];
-        for (i, &p) in order.iter().enumerate() {
-            match seen.get_mut(p) {
-                Some(s) if !*s => *s = true,
-                Some(_) => return Err(Error::param("order", format!("place {i}: particle {p} appears twice"))),
-                None => {
-                    return Err(Error::param("order", format!("place {i}: particle {p} of a set of {}", self.len())));
-                }
+        match first_misplaced(order, self.len()) {
+            Some((i, false)) => {
+                return Err(Error::param("order", format!("place {i}: particle {} appears twice", order[i])));
             }
+            Some((i, true)) => {
+                return Err(Error::param(
+                    "order",
+                    format!("place {i}: particle {} of a set of {}", order[i], self.len()),
+                ));
+            }
+            None => {}
         }
-        let pick = |v: &[Real]| order.iter().map(|&p| v[p]).collect::<Vec<Real>>();
+        // The gathers in parallel.
+        let pick = |v: &[Real]| order.par_iter().with_min_len(4096).map(|&p| v[p]).collect::<Vec<Real>>();
         Ok(ParticleSet {
-            positions: order.iter().map(|&p| self.positions[p]).collect(),
-            metrics: order.iter().map(|&p| self.metrics[p]).collect(),
+            positions: order.par_iter().with_min_len(4096).map(|&p| self.positions[p]).collect(),
+            metrics: order.par_iter().with_min_len(4096).map(|&p| self.metrics[p]).collect(),
             fields: self.fields.iter().map(|(n, v)| (n.clone(), pick(v))).collect(),
         })
     }

@@ -249,19 +249,23 @@ impl Diagnostics {
     pub fn reordered(&self, order: &[usize]) -> Result<Self> {
         let n = self.support.len();
         check_len("order (one index per row)", n, order.len())?;
-        let mut to = vec![usize::MAX; n];
-        for (i, &p) in order.iter().enumerate() {
-            match to.get_mut(p) {
-                Some(t) if *t == usize::MAX => *t = i,
-                _ => return Err(Error::param("order", format!("place {i}: row {p} is out of range or repeated"))),
+        if let Some((i, _)) = crate::particles::first_misplaced(order, n) {
+            return Err(Error::param("order", format!("place {i}: row {} is out of range or repeated", order[i])));
+        }
+        let src: Vec<u32> = order.par_iter().with_min_len(4096).map(|&p| p as u32).collect();
+        // The new place of an old row, only for the few rows widened or lowered.
+        let mut to = Vec::new();
+        if !(self.widened.is_empty() && self.lowered.is_empty()) {
+            to = vec![0; n];
+            for (i, &p) in order.iter().enumerate() {
+                to[p] = i;
             }
         }
-        let src: Vec<u32> = order.iter().map(|&p| p as u32).collect();
-        Ok(self.rows_moved(&src, &to))
+        Ok(self.rows_moved(&src, |s| to[s]))
     }
 
-    /// Row `r` from row `src[r]`, row `s` named `to[s]` (inverse permutations).
-    fn rows_moved(&self, src: &[u32], to: &[usize]) -> Self {
+    /// Row `r` from row `src[r]`, row `s` named `to(s)` (inverse permutations).
+    fn rows_moved(&self, src: &[u32], to: impl Fn(usize) -> usize) -> Self {
         let n = src.len();
         let by_row = |v: &[Real]| -> Vec<Real> { src.par_iter().map(|&s| v[s as usize]).collect() };
         let per_row = |v: &[Real]| -> Vec<Real> {
@@ -276,9 +280,9 @@ impl Diagnostics {
                 _ => v.to_vec(),
             }
         };
-        let mut widened: Vec<(usize, Real)> = self.widened.iter().map(|&(s, f)| (to[s], f)).collect();
+        let mut widened: Vec<(usize, Real)> = self.widened.iter().map(|&(s, f)| (to(s), f)).collect();
         widened.sort_by_key(|w| w.0);
-        let mut lowered: Vec<(usize, usize)> = self.lowered.iter().map(|&(s, o)| (to[s], o)).collect();
+        let mut lowered: Vec<(usize, usize)> = self.lowered.iter().map(|&(s, o)| (to(s), o)).collect();
         lowered.sort_by_key(|l| l.0);
         Diagnostics {
             support: src.par_iter().map(|&s| self.support[s as usize]).collect(),
@@ -439,7 +443,7 @@ impl StencilSet {
                     Some(Stencil { name: old.name.clone(), list: Arc::clone(&list), weights: w, diag, rows_of });
             }
         }
-        let diagnostics = self.diagnostics.rows_moved(&src, to);
+        let diagnostics = self.diagnostics.rows_moved(&src, |s| to[s]);
         // The rows in their old places go back to the spare.
         for s in self.stencils {
             let (list, weights, diag) = s.into_parts();

@@ -153,3 +153,81 @@ fn a_negative_window_is_named() {
         other => panic!("expected a window error, got {other:?}"),
     }
 }
+
+/// A set reordered by a permutation moves positions, metrics and fields together; an order
+/// that is no permutation is refused at its first bad place (a repeat or an index past the
+/// end), and a set with bad coordinates at its lowest bad particle — the same with 1 and 2
+/// threads, on a small set and a large one.
+#[test]
+fn reorders_check_their_permutation_and_name_the_first_bad_place() {
+    for side in [20, 200] {
+        let (pts, h) = sample::distorted_grid::<2>(side, 0.0, 1.0, 0.3, 41).unwrap();
+        let n = pts.len();
+        let t = sample::random_tensors::<2>(n, h, 4.0, 42).unwrap();
+        let mut set = ParticleSet::new(pts.clone(), t).unwrap();
+        set.add_field("u", (0..n).map(|i| i as f64 * 0.5).collect()).unwrap();
+        let order = sample::shuffled((0..n).collect::<Vec<usize>>(), 43);
+        let (a, b, c) = (n / 4, n / 2, 3 * n / 4);
+        for threads in [1, 2] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                let r = set.reordered(&order).unwrap();
+                for i in [0, a, b, n - 1] {
+                    assert_eq!(r.positions()[i], set.positions()[order[i]]);
+                    assert_eq!(r.metrics()[i].frame(), set.metrics()[order[i]].frame());
+                    assert_eq!(r.field("u").unwrap()[i], order[i] as f64 * 0.5);
+                }
+                // A repeat at place c after an index past the end at place b: b is named.
+                let mut bad = order.clone();
+                bad[c] = bad[a];
+                let e = set.reordered(&bad).unwrap_err().to_string();
+                assert!(e.contains(&format!("place {c}: particle {} appears twice", bad[a])), "{e}");
+                bad[b] = n + 7;
+                let e = set.reordered(&bad).unwrap_err().to_string();
+                assert!(e.contains(&format!("place {b}: particle {} of a set of {n}", n + 7)), "{e}");
+                // Coordinates: an infinite one at c, a NaN at b: b is named.
+                let mut p = pts.clone();
+                p[c][1] = f64::INFINITY;
+                p[b][0] = f64::NAN;
+                let e = ParticleSet::with_uniform_metric(p.clone(), Iso::new(h).unwrap()).unwrap_err();
+                assert!(matches!(e, Error::NonFinite { index, .. } if index == b), "{e}");
+                p[a][1] = 1e200;
+                let e = ParticleSet::with_uniform_metric(p, Iso::new(h).unwrap()).unwrap_err();
+                assert!(matches!(e, Error::OutOfRange { index, .. } if index == a), "{e}");
+            });
+        }
+    }
+}
+
+/// Diagnostics put in another order: row `i` is old row `order[i]`, the widened particles
+/// renamed; an order that is no permutation is refused at its first bad place.
+#[test]
+fn diagnostics_reorder_with_their_rows() {
+    let (pts, _) = sample::distorted_grid::<2>(30, 0.0, 1.0, 0.3, 44).unwrap();
+    let n = pts.len();
+    let h = aniso_particles::neighbors::local_spacing(&pts).unwrap();
+    let set = ParticleSet::new(pts, h.into_iter().map(|h| Iso::new(h).unwrap()).collect()).unwrap();
+    // The radius rule with a support too small for some particles: the fallback widens them.
+    let mut dcpse = DcPse::with_profile(2, Profile::with_expected_support(2, 9.0).unwrap()).unwrap();
+    dcpse.fallback = aniso_particles::dcpse::SupportFallback::Widen { factor: 1.25, max_rounds: 30 };
+    let st = dcpse.stencils(&set, &Derivative::<2>::gradient(), None).unwrap();
+    let d = &st.diagnostics;
+    assert!(!d.widened.is_empty(), "the test needs widened particles");
+    let order = sample::shuffled((0..n).collect::<Vec<usize>>(), 45);
+    let r = d.reordered(&order).unwrap();
+    for i in 0..n {
+        assert_eq!(r.support[i], d.support[order[i]]);
+        assert_eq!(r.condition[i].to_bits(), d.condition[order[i]].to_bits());
+    }
+    let mut rank = vec![0; n];
+    for (i, &p) in order.iter().enumerate() {
+        rank[p] = i;
+    }
+    let mut want: Vec<(usize, f64)> = d.widened.iter().map(|&(p, f)| (rank[p], f)).collect();
+    want.sort_by_key(|w| w.0);
+    assert_eq!(r.widened, want);
+    let mut bad = order.clone();
+    bad[n - 1] = bad[3];
+    let e = d.reordered(&bad).unwrap_err().to_string();
+    assert!(e.contains(&format!("place {}: row {}", n - 1, bad[3])), "{e}");
+}
