@@ -220,7 +220,7 @@ where
 {
     let pts = Points::<D>::new(&a.points, table)?;
     let n = pts.positions.len();
-    let u = pts.field(&a.field)?.to_vec();
+    let u = pts.field(&a.field)?;
     if AXES[..D].contains(&a.field.as_str()) {
         return Err(format!("--field {} is a coordinate column", a.field));
     }
@@ -321,7 +321,7 @@ where
                 widths(&t.iter().map(|m| m.extent()).collect::<Vec<_>>(), "the tensors' longest axis", &mut warnings)?;
             }
             let set = ParticleSet::new(pts.positions.clone(), t).map_err(|e| input::describe(&e, &pts))?;
-            build(ranks, &dcpse, &set, &ops, &pts, &u, estimate, a, &names)?
+            build(ranks, &dcpse, &set, &ops, &pts, u, estimate, a, &names)?
         }
         None => {
             let metrics: Vec<Iso> = match (radius_rule, a.spacing) {
@@ -338,7 +338,7 @@ where
                     .map_err(|e| e.to_string())?,
             };
             let set = ParticleSet::new(pts.positions.clone(), metrics).map_err(|e| input::describe(&e, &pts))?;
-            build(ranks, &dcpse, &set, &ops, &pts, &u, estimate, a, &names)?
+            build(ranks, &dcpse, &set, &ops, &pts, u, estimate, a, &names)?
         }
     };
     let Built {

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use aniso_particles::io::csv::{self, Table};
 use aniso_particles::prelude::*;
 use nalgebra::Const;
+use rayon::prelude::*;
 
 use crate::budget::Budget;
 
@@ -67,7 +68,8 @@ where
     /// The positions of a table of dimension `D`.
     pub fn new(path: &Path, table: Table) -> Result<Self, String> {
         let cols: Vec<&[f64]> = (0..D).map(|k| table.column(AXES[k]).expect("checked by dimension()")).collect();
-        let positions: Vec<[f64; D]> = (0..table.rows()).map(|i| std::array::from_fn(|k| cols[k][i])).collect();
+        let positions: Vec<[f64; D]> =
+            (0..table.rows()).into_par_iter().with_min_len(4096).map(|i| std::array::from_fn(|k| cols[k][i])).collect();
         Ok(Points { path: path.to_path_buf(), table, positions })
     }
 
