@@ -253,8 +253,9 @@ fn push_number(out: &mut Vec<u8>, buf: &mut zmij::Buffer, exp: &mut String, v: R
     let (s, exponent) = super::shortest(buf, v);
     if !exponent.is_empty() {
         // The exponent form, with the fewest digits; a large number of few digits is shorter in
-        // full (`84161976421887300`, not `8.41619764218873e16`).
-        if v.abs() >= 1.0 {
+        // full (`84161976421887300`, not `8.41619764218873e16`). From 10²¹ on the plain form has
+        // 22 digits or more, the exponent form at most 22 characters.
+        if (1.0..1e21).contains(&v.abs()) {
             exp.clear();
             let _ = write!(exp, "{v}");
             if exp.len() < s.len() + exponent.len() {
@@ -397,9 +398,10 @@ mod tests {
     }
 
     /// Every finite `f64` (seeded random bit patterns over all exponents, values of a unit
-    /// square's coordinates, numbers of few digits at every scale) reads back to the same bits, with no exponent sign `+` and no
-    /// `.0` tail, as long as the shorter of the standard library's shortest plain and exponent
-    /// forms, and plain where that takes at most six characters (`1000`, not `1e3`).
+    /// square's coordinates, numbers of few digits at every scale) reads back to the same bits,
+    /// with no exponent sign `+` and no `.0` tail, as long as the shorter of the standard
+    /// library's shortest plain and exponent forms, and plain where that takes at most six
+    /// characters (`1000`, not `1e3`).
     #[test]
     fn every_number_reads_back_exactly() {
         use rand::{Rng, SeedableRng};
