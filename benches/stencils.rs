@@ -5,6 +5,9 @@
 //! D ∈ {2, 3}, N from 10⁴ to 10⁶ (3D to 3·10⁵), isotropic and anisotropic, reported as particles
 //! per second.
 //!
+//! `supports/count/search-order` is the search by count on the set put in the search's own order
+//! ([`search_order`](aniso_particles::neighbors::search_order)).
+//!
 //! `cargo bench --bench stencils` (all), or e.g. `cargo bench --bench stencils -- "2D/iso"`,
 //! `cargo bench --bench stencils -- "laplacian/r3"`, `cargo bench --bench stencils -- supports`.
 
@@ -64,6 +67,14 @@ where
         rule.k
     );
     g.bench_with_input(BenchmarkId::new("supports/count", n), set, |b, s| {
+        b.iter(|| black_box(NeighborList::by_count(s, rule, None).expect("count")))
+    });
+    // The same set put in the search's own order once (`search_order`, what `derive` does): rows
+    // found ascending, no sort.
+    let ordered = set
+        .reordered(&aniso_particles::neighbors::search_order(set.positions(), set.metrics(), rule.k).expect("order"))
+        .expect("reordered");
+    g.bench_with_input(BenchmarkId::new("supports/count/search-order", n), &ordered, |b, s| {
         b.iter(|| black_box(NeighborList::by_count(s, rule, None).expect("count")))
     });
     g.bench_with_input(BenchmarkId::new("supports/radius", n), set, |b, s| {

@@ -530,12 +530,12 @@ struct Built {
     distributed: Option<Distributed>,
 }
 
-/// [`build_in`] on the particles in the library's curve order
-/// ([`curve_order`](aniso_particles::neighbors::curve_order)), the results put back in the
-/// input's order. On that order neighbours sit in nearby memory and the library skips its own
-/// reordering of every search and build (measured on 10⁶ randomly ordered points, 2D gradient:
-/// search + build + apply 1.7× faster); only per-particle results move back, never the
-/// stencils. One process and `K` ranks compute on the same order, so their outputs stay the
+/// [`build_in`] on the particles in the order the library's search visits them
+/// ([`DcPse::search_order`]: cell by cell for a quasi-uniform set, else along the curve), the
+/// results put back in the input's order. On that order neighbours sit in nearby memory, the
+/// library skips its own reordering of every search and build (measured on 10⁶ randomly ordered
+/// points, 2D gradient: search + build + apply 1.7× faster), and the search finds every row in
+/// ascending order (no sort); only per-particle results move back, never the stencils. One process and `K` ranks compute on the same order, so their outputs stay the
 /// same bitwise. Where an error arises, the run repeats in the input's order, so that the error
 /// names the lowest particle of the input, as the library reports it.
 #[allow(clippy::too_many_arguments)]
@@ -554,10 +554,11 @@ where
     Const<D>: SpaceDim<D>,
 {
     let t = Instant::now();
-    let order = aniso_particles::neighbors::curve_order(set.positions());
-    if order.iter().enumerate().all(|(i, &p)| i == p) {
-        return build_in(ranks, dcpse, set, ops, pts, u, estimate, a, names);
-    }
+    // An error (a basis larger than the set) is reported by the build in the input's order.
+    let order = match dcpse.search_order(set, ops) {
+        Ok(order) if !order.iter().enumerate().all(|(i, &p)| i == p) => order,
+        _ => return build_in(ranks, dcpse, set, ops, pts, u, estimate, a, names),
+    };
     let sorted = set.reordered(&order).map_err(|e| input::describe(&e, pts))?;
     let us: Vec<f64> = order.iter().map(|&p| u[p]).collect();
     let t_order = t.elapsed().as_secs_f64();

@@ -348,6 +348,30 @@ impl<W: Window> DcPse<W> {
         Ok(Some((factor, max_rounds, min_order)))
     }
 
+    /// The order of the particles in which the search of [`DcPse::supports`] for `ops` visits
+    /// them ([`search_order`](crate::neighbors::search_order) with this approximation's
+    /// neighbour count; the curve's order, [`curve_order`](crate::neighbors::curve_order), in
+    /// the radius rule): `order[i]` is the particle to put at place `i`. A caller that
+    /// reorders its set so once
+    /// ([`ParticleSet::reordered`](crate::particles::ParticleSet::reordered)) and computes on
+    /// it gets the same stencils (to rounding), faster; `aniso-particles derive` does so and
+    /// puts its per-particle results back. Fails as [`DcPse::supports`] does on a basis larger
+    /// than the set, and on a non-finite position.
+    pub fn search_order<const D: usize, M: Kernel<D>, O: Operator<D>>(
+        &self,
+        set: &ParticleSet<D, M>,
+        ops: &[O],
+    ) -> Result<Vec<usize>>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let m = self.largest_basis(ops, Form::WithinSet)?;
+        match self.count_rule::<D>(m, set.len().saturating_sub(1), set.len())? {
+            Some(rule) => crate::neighbors::search_order(set.positions(), set.metrics(), rule.k),
+            None => Ok(crate::neighbors::curve_order(set.positions())),
+        }
+    }
+
     /// The supports [`DcPse::stencils`] builds `ops` on (before any fallback grows some): every
     /// particle's neighbour list and the radius `R_p` (in its reference units) on which its
     /// kernel's cut-off sits. A stage of its own: for users who need only the neighbourhoods, and

@@ -32,6 +32,8 @@ pub struct CellList<const D: usize> {
     start: Vec<u32>,
     idx: Vec<u32>,
     pts: Vec<[Real; D]>,
+    /// Whether the points were given cell by cell already (`idx` is the identity).
+    in_order: bool,
 }
 
 impl<const D: usize> CellList<D> {
@@ -67,6 +69,12 @@ impl<const D: usize> CellList<D> {
         for c in 0..ncell {
             start[c + 1] += start[c];
         }
+        // Points given cell by cell already (a set put in this list's order, [`super::search_order`])
+        // keep their order: no scatter, and searches know a position for the index it is.
+        if cells.par_windows(2).all(|w| w[0] <= w[1]) {
+            let idx = (0..points.len() as u32).collect();
+            return Ok(CellList { lo, hi, inv, dims, start, idx, pts: points.to_vec(), in_order: true });
+        }
         let mut idx = vec![0u32; points.len()];
         let mut pts = vec![[0.0; D]; points.len()];
         // A stable counting sort, scattered in parallel: the cells are cut into blocks of about
@@ -101,12 +109,25 @@ impl<const D: usize> CellList<D> {
                 }
             }
         });
-        Ok(CellList { lo, hi, inv, dims, start, idx, pts })
+        Ok(CellList { lo, hi, inv, dims, start, idx, pts, in_order: false })
     }
 
     /// The points' indices and positions, cell by cell (the order the runs refer to).
     pub(crate) fn sorted(&self) -> (&[u32], &[[Real; D]]) {
         (&self.idx, &self.pts)
+    }
+
+    /// Where every cell's points begin in the cell-by-cell order (one entry per cell, and the
+    /// end).
+    pub(crate) fn starts(&self) -> &[u32] {
+        &self.start
+    }
+
+    /// Whether the points were given cell by cell (the `i`-th of the cell-by-cell order is point
+    /// `i`): then the search by count finds its rows in ascending order without sorting them
+    /// ([`search_order`](super::search_order) puts a set so).
+    pub fn in_order(&self) -> bool {
+        self.in_order
     }
 
     /// Appends to `out` the `(start, end)` ranges of sorted positions of every line of cells
@@ -290,7 +311,8 @@ mod tests {
 
     /// The parallel scatter is a stable counting sort, whatever the number of blocks: on 40 000
     /// points (uniform, plus a dense cluster that fills a few cells), the cell-by-cell order equals
-    /// the indices sorted by (cell, index), on 1 and 3 threads.
+    /// the indices sorted by (cell, index), on 1 and 3 threads; the points put in that order are
+    /// kept in it.
     #[test]
     fn binning_is_a_stable_sort_by_cell() {
         let mut points = crate::sample::uniform_random::<2>(32_000, [0.0; 2], [1.0; 2], 61).unwrap();
@@ -316,6 +338,13 @@ mod tests {
                     assert_eq!(cell_of(&pts[s as usize]), c, "slot {s}");
                 }
             }
+            // The points given cell by cell are taken as given, in the same cells.
+            assert!(!cl.in_order());
+            let again = pool.install(|| CellList::with_cell_size(pts, 0.01)).unwrap();
+            assert!(again.in_order());
+            assert_eq!(again.sorted().0, (0..points.len() as u32).collect::<Vec<_>>().as_slice());
+            assert_eq!(again.sorted().1, pts);
+            assert_eq!((again.start.as_slice(), again.dims, again.inv), (cl.start.as_slice(), cl.dims, cl.inv));
         }
     }
 }

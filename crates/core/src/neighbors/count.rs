@@ -379,7 +379,8 @@ fn is_local<const D: usize>(points: &[[Real; D]], lo: &[Real; D], hi: &[Real; D]
 }
 
 /// The indices of `points` (within the box `lo`–`hi`) along a Morton (Z-order) curve over that
-/// box, 16 bits per axis; ties by index. `None` when the points are in that order already.
+/// box, 16 bits per axis; points of one key by position, equal positions by index. `None` when
+/// the points are in that order already.
 fn morton_order<const D: usize>(points: &[[Real; D]], lo: &[Real; D], hi: &[Real; D]) -> Option<Vec<usize>> {
     let scale: [Real; D] = std::array::from_fn(|k| if hi[k] > lo[k] { 65535.0 / (hi[k] - lo[k]) } else { 0.0 });
     let key = |p: &[Real; D]| -> u64 {
@@ -391,10 +392,25 @@ fn morton_order<const D: usize>(points: &[[Real; D]], lo: &[Real; D], hi: &[Real
         code
     };
     let mut keyed: Vec<(u64, usize)> = points.par_iter().enumerate().map(|(i, p)| (key(p), i)).collect();
-    if keyed.par_windows(2).all(|w| w[0].0 <= w[1].0) {
+    // Points of one key by position (coordinate by coordinate), equal positions by index: the
+    // order is that of the points, whatever their indices.
+    let by_position = |a: &(u64, usize), b: &(u64, usize)| {
+        let (pa, pb) = (&points[a.1], &points[b.1]);
+        (0..D).map(|j| pa[j].total_cmp(&pb[j])).find(|o| o.is_ne()).unwrap_or(a.1.cmp(&b.1))
+    };
+    if keyed.par_windows(2).all(|w| w[0].0 < w[1].0 || (w[0].0 == w[1].0 && by_position(&w[0], &w[1]).is_lt())) {
         return None;
     }
     keyed.par_sort_unstable();
+    // Runs of one key (rare: 16 bits per axis) put by position.
+    let mut at = 0;
+    while at < keyed.len() {
+        let end = at + keyed[at..].iter().take_while(|e| e.0 == keyed[at].0).count();
+        if end - at > 1 {
+            keyed[at..end].sort_unstable_by(by_position);
+        }
+        at = end;
+    }
     Some(keyed.into_iter().map(|(_, i)| i).collect())
 }
 
@@ -402,8 +418,10 @@ fn morton_order<const D: usize>(points: &[[Real; D]], lo: &[Real; D], hi: &[Real
 /// and builds use internally: `order[i]` is the particle to put at place `i`. A caller that
 /// reorders its data so once ([`ParticleSet::reordered`](crate::particles::ParticleSet::reordered))
 /// saves the library the reordering of every search and build and reads neighbours from nearby
-/// memory (`aniso-particles derive`, which does so, on 10⁶ randomly ordered points, 2D ∂x order 2:
-/// search + build + apply 1.7× faster). The identity for points in that order already.
+/// memory (measured with `aniso-particles derive`, which did so, on 10⁶ randomly ordered points,
+/// 2D ∂x order 2: search + build + apply 1.7× faster). The identity for points in that order
+/// already. For supports by count, [`search_order`](super::search_order) is faster still on a
+/// quasi-uniform set (and this order on the others); it is what `derive` uses now.
 pub fn curve_order<const D: usize>(points: &[[Real; D]]) -> Vec<usize> {
     let (lo, hi) = bounds(points);
     morton_order(points, &lo, &hi).unwrap_or_else(|| (0..points.len()).collect())
@@ -453,12 +471,16 @@ where
     let n = targets.len();
     let grow = 1.0 + tie;
     // A cell list gets a dedicated kernel over its runs of points, with the inverse of its order
-    // (to recognize the target among the sources).
+    // (to recognize the target among the sources), unless its order is the sources' own (then a
+    // position is the source's index, and a row comes out of the runs in ascending order).
     let cells = search.as_cells().map(|cl| {
         let (ids, pts) = cl.sorted();
-        let mut inv = vec![0u32; ids.len()];
-        for (j, &q) in ids.iter().enumerate() {
-            inv[q as usize] = j as u32;
+        let mut inv = Vec::new();
+        if !cl.in_order() {
+            inv = vec![0u32; ids.len()];
+            for (j, &q) in ids.iter().enumerate() {
+                inv[q as usize] = j as u32;
+            }
         }
         (cl, ids, pts, inv)
     });
@@ -491,6 +513,8 @@ where
                 let inv_h2 = g[(0, 0)] * g[(0, 0)];
                 // The target's own position in the cell list's order (u32::MAX: none).
                 let me_pos = match (self_index, &cells) {
+                    (SelfIndex::Identity, Some((cl, ..))) if cl.in_order() => p as u32,
+                    (SelfIndex::Ids(ids), Some((cl, ..))) if cl.in_order() => ids[p] as u32,
                     (SelfIndex::Identity, Some((_, _, _, inv))) => inv[p],
                     (SelfIndex::Ids(ids), Some((_, _, _, inv))) => inv[ids[p]],
                     _ => u32::MAX,
@@ -597,13 +621,13 @@ where
                 let row = &mut idx[start..];
                 let mut kept = 0;
                 match &cells {
-                    Some((_, ids, _, _)) => {
+                    Some((cl, ids, _, _)) if !cl.in_order() => {
                         for e in buf.as_slice() {
                             row[kept] = ids[e.1 as usize];
                             kept += usize::from(e.0 <= r2);
                         }
                     }
-                    None => {
+                    _ => {
                         for e in buf.as_slice() {
                             row[kept] = e.1;
                             kept += usize::from(e.0 <= r2);
@@ -611,7 +635,13 @@ where
                     }
                 }
                 idx.truncate(start + kept);
-                idx[start..].sort_unstable();
+                // Rows are kept in ascending order. Runs of a cell list in its sources' order
+                // (one target image) give them so already: sorting those was a fifth of the
+                // search's time.
+                let row = &mut idx[start..];
+                if !row.windows(2).fold(true, |up, w| up & (w[0] < w[1])) {
+                    row.sort_unstable();
+                }
                 counts.push(idx.len() - start);
                 radii.push(radius);
                 last = Some(radius);

@@ -109,80 +109,172 @@ impl<const D: usize> AutoSearch<D> {
     /// half the median box half-width in 2D, the whole of it in 3D (fewer lines of cells per
     /// query, measured faster), when the 10th and 90th percentiles of the densities are within a
     /// factor of 4 (quasi-uniform sets, corners and gaps included), else a [`KdTree`].
-    /// `at` gives the position of the `i`-th metric's particle.
+    /// `at` gives the position of the `i`-th metric's particle. The sample is drawn by the
+    /// particles' positions, not their indices, so that the same particles in any order get the
+    /// same search (what [`search_order`] relies on).
     pub fn for_count<M: Kernel<D>>(
         sources: &[[Real; D]],
         metrics: &[M],
-        at: impl Fn(usize) -> [Real; D],
+        at: impl Fn(usize) -> [Real; D] + Sync,
         k: usize,
     ) -> Result<Self>
     where
         Const<D>: SpaceDim<D>,
     {
-        if sources.len() < 64 || metrics.is_empty() {
-            return Ok(AutoSearch::Tree(KdTree::build(sources)?));
-        }
-        // The expected support from the mean density over the bounding box; a cell list with
-        // cells of a fraction of its width; its own occupancy then tells whether the set is quasi-uniform
-        // (the 10th and 90th percentiles of the local densities within a factor of 4) and whether
-        // the local widths agree with the expected one (else it is rebuilt once).
-        let (mut lo, mut hi) = ([Real::INFINITY; D], [Real::NEG_INFINITY; D]);
-        for p in sources {
-            for j in 0..D {
-                lo[j] = lo[j].min(p[j]);
-                hi[j] = hi[j].max(p[j]);
-            }
-        }
-        let omega = <Const<D> as SpaceDim<D>>::UNIT_BALL_VOLUME;
-        let step = metrics.len().div_ceil(2048).max(1);
-        let sample: Vec<usize> = (0..metrics.len()).step_by(step).collect();
-        let width = |m: &M, rho: Real| -> Real {
-            let det = <Const<D> as SpaceDim<D>>::determinant(&m.smoothing_tensor()).abs();
-            (k as Real / (omega * rho * det)).powf(1.0 / D as Real)
-                * m.half_widths().iter().cloned().fold(0.0, Real::max)
-        };
-        let vol: Real = (0..D).map(|j| (hi[j] - lo[j]).max(Real::MIN_POSITIVE)).product();
-        let rho_mean = sources.len() as Real / vol;
-        let mut w: Vec<Real> =
-            sample.iter().map(|&i| width(&metrics[i], rho_mean)).filter(|w| w.is_finite() && *w > 0.0).collect();
-        if w.len() < 8 {
-            return Ok(AutoSearch::Tree(KdTree::build(sources)?));
-        }
-        w.sort_by(|a, b| a.total_cmp(b));
-        let fraction = count_cell_fraction(D);
-        let mut cell = fraction * w[w.len() / 2];
-        for _ in 0..2 {
-            let cl = CellList::with_cell_size(sources, cell)?;
-            let c = cl.cell_size();
-            let mut density = Vec::with_capacity(sample.len());
-            let mut widths = Vec::with_capacity(sample.len());
-            for &i in &sample {
-                // The density of the cells within about one support width.
-                let (count, v) = cl.count_in_cells(&at(i), &[c / fraction; D]);
-                let rho = count as Real / v;
-                let wi = width(&metrics[i], rho);
-                if rho > 0.0 && wi.is_finite() && wi > 0.0 {
-                    density.push(rho);
-                    widths.push(wi);
-                }
-            }
-            if density.len() < 8 {
-                break;
-            }
-            density.sort_by(|a, b| a.total_cmp(b));
-            widths.sort_by(|a, b| a.total_cmp(b));
-            let (p10, p90) = (density[density.len() / 10], density[9 * density.len() / 10]);
-            if p90 > 4.0 * p10 {
-                break;
-            }
-            let want = fraction * widths[widths.len() / 2];
-            if (want / c - 1.0).abs() <= 0.3 {
-                return Ok(AutoSearch::Cells(cl));
-            }
-            cell = want;
-        }
-        Ok(AutoSearch::Tree(KdTree::build(sources)?))
+        Ok(match count_cells(sources, metrics, at, k)? {
+            Some(cl) => AutoSearch::Cells(cl),
+            None => AutoSearch::Tree(KdTree::build(sources)?),
+        })
     }
+}
+
+/// The cell list of [`AutoSearch::for_count`], `None` where it takes a kd-tree.
+fn count_cells<const D: usize, M: Kernel<D>>(
+    sources: &[[Real; D]],
+    metrics: &[M],
+    at: impl Fn(usize) -> [Real; D] + Sync,
+    k: usize,
+) -> Result<Option<CellList<D>>>
+where
+    Const<D>: SpaceDim<D>,
+{
+    if sources.len() < 64 || metrics.is_empty() {
+        return Ok(None);
+    }
+    // The expected support from the mean density over the bounding box; a cell list with
+    // cells of a fraction of its width; its own occupancy then tells whether the set is quasi-uniform
+    // (the 10th and 90th percentiles of the local densities within a factor of 4) and whether
+    // the local widths agree with the expected one (else it is rebuilt once).
+    let (mut lo, mut hi) = ([Real::INFINITY; D], [Real::NEG_INFINITY; D]);
+    for p in sources {
+        for j in 0..D {
+            lo[j] = lo[j].min(p[j]);
+            hi[j] = hi[j].max(p[j]);
+        }
+    }
+    let omega = <Const<D> as SpaceDim<D>>::UNIT_BALL_VOLUME;
+    let sample = sample_by_position(metrics.len(), &at, 2048);
+    let width = |m: &M, rho: Real| -> Real {
+        let det = <Const<D> as SpaceDim<D>>::determinant(&m.smoothing_tensor()).abs();
+        (k as Real / (omega * rho * det)).powf(1.0 / D as Real) * m.half_widths().iter().cloned().fold(0.0, Real::max)
+    };
+    let vol: Real = (0..D).map(|j| (hi[j] - lo[j]).max(Real::MIN_POSITIVE)).product();
+    let rho_mean = sources.len() as Real / vol;
+    let mut w: Vec<Real> =
+        sample.iter().map(|&i| width(&metrics[i], rho_mean)).filter(|w| w.is_finite() && *w > 0.0).collect();
+    if w.len() < 8 {
+        return Ok(None);
+    }
+    w.sort_by(|a, b| a.total_cmp(b));
+    let fraction = count_cell_fraction(D);
+    let mut cell = fraction * w[w.len() / 2];
+    for _ in 0..2 {
+        let cl = CellList::with_cell_size(sources, cell)?;
+        let c = cl.cell_size();
+        let mut density = Vec::with_capacity(sample.len());
+        let mut widths = Vec::with_capacity(sample.len());
+        for &i in &sample {
+            // The density of the cells within about one support width.
+            let (count, v) = cl.count_in_cells(&at(i), &[c / fraction; D]);
+            let rho = count as Real / v;
+            let wi = width(&metrics[i], rho);
+            if rho > 0.0 && wi.is_finite() && wi > 0.0 {
+                density.push(rho);
+                widths.push(wi);
+            }
+        }
+        if density.len() < 8 {
+            break;
+        }
+        density.sort_by(|a, b| a.total_cmp(b));
+        widths.sort_by(|a, b| a.total_cmp(b));
+        let (p10, p90) = (density[density.len() / 10], density[9 * density.len() / 10]);
+        if p90 > 4.0 * p10 {
+            break;
+        }
+        let want = fraction * widths[widths.len() / 2];
+        if (want / c - 1.0).abs() <= 0.3 {
+            return Ok(Some(cl));
+        }
+        cell = want;
+    }
+    Ok(None)
+}
+
+/// About `want` of the indices `0..n` (all of them when `n ≤ 2 want`), chosen by a hash of the
+/// position `at(i)`: the same particles whatever their order (a sample by index, every `n/want`-th,
+/// picked other particles once the set was reordered), in ascending order of index.
+fn sample_by_position<const D: usize>(n: usize, at: &(impl Fn(usize) -> [Real; D] + Sync), want: usize) -> Vec<usize> {
+    if n <= 2 * want {
+        return (0..n).collect();
+    }
+    let keep = |i: usize| {
+        let mut h = 0x9E37_79B9_7F4A_7C15u64;
+        for x in at(i) {
+            h = (h ^ x.to_bits()).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            h ^= h >> 31;
+        }
+        // Kept with probability want / n.
+        ((u128::from(h) * n as u128) >> 64) < want as u128
+    };
+    (0..n).into_par_iter().with_min_len(1 << 14).filter(|&i| keep(i)).collect()
+}
+
+/// The order in which the search by count of `k` neighbours (for particles at `positions` with
+/// these `metrics`, [`AutoSearch::for_count`]) visits them: the cell list's order, cell by cell
+/// and by position within a cell (coordinate by coordinate; equal positions by index), for a
+/// quasi-uniform set, else the Morton curve's ([`curve_order`]). `order[i]` is the particle to
+/// put at place `i`. It depends on the particles, not on their order: the same points in
+/// another order give the same sequence of positions.
+///
+/// A set reordered so ([`ParticleSet::reordered`](crate::particles::ParticleSet::reordered))
+/// is in that order already when searched again (the search's cells do not depend on the
+/// particles' order): its rows come out of the cells' runs in ascending order, without the
+/// mapping from the cells' order and the sort of every row (the search by count of 10⁶
+/// jittered-grid points, 2D gradient, order 2: 1.2–1.3× faster than on the same points in the
+/// curve's order), and neighbours sit in nearby memory for the build and the apply.
+/// [`DcPse::search_order`](crate::dcpse::DcPse::search_order) gives the order for the supports of
+/// a set of operators. Fails as the search does: on a non-finite position.
+pub fn search_order<const D: usize, M: Kernel<D>>(
+    positions: &[[Real; D]],
+    metrics: &[M],
+    k: usize,
+) -> Result<Vec<usize>>
+where
+    Const<D>: SpaceDim<D>,
+{
+    check_len("metrics (one per position)", positions.len(), metrics.len())?;
+    let Some(cl) = count_cells(positions, metrics, |i| positions[i], k)? else {
+        return Ok(curve_order(positions));
+    };
+    let starts = cl.starts();
+    let mut order: Vec<usize> = cl.sorted().0.par_iter().map(|&i| i as usize).collect();
+    // Within a cell by position (ties by index): the order is then that of the particles, not of
+    // their indices (computations on it give the same bits for the particles in any order).
+    let ncell = starts.len() - 1;
+    let block = ncell.div_ceil(64).max(1);
+    let mut parts = Vec::with_capacity(64);
+    let mut rest = order.as_mut_slice();
+    for c0 in (0..ncell).step_by(block) {
+        let c1 = (c0 + block).min(ncell);
+        let (head, tail) = std::mem::take(&mut rest).split_at_mut((starts[c1] - starts[c0]) as usize);
+        parts.push((c0, c1, head));
+        rest = tail;
+    }
+    let by_position = |&a: &usize, &b: &usize| {
+        let (pa, pb) = (&positions[a], &positions[b]);
+        (0..D).map(|j| pa[j].total_cmp(&pb[j])).find(|o| o.is_ne()).unwrap_or(a.cmp(&b))
+    };
+    parts.into_par_iter().for_each(|(c0, c1, part)| {
+        let base = starts[c0];
+        for c in c0..c1 {
+            let cell = &mut part[(starts[c] - base) as usize..(starts[c + 1] - base) as usize];
+            if cell.len() > 1 {
+                cell.sort_unstable_by(by_position);
+            }
+        }
+    });
+    Ok(order)
 }
 
 /// The cell width of the count search's cell list as a fraction of the expected support box's

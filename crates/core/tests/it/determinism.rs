@@ -41,8 +41,9 @@ fn one_and_two_threads_agree_bitwise() {
 /// weight (to 1e-12 of the row's largest weight): the build relabels large sets along a
 /// space-filling curve and puts rows and columns back, which must not depend on the order given.
 /// Random points with random tensors (2D, 12 000: above the size where the curve is used) and
-/// uniform random points (isotropic), shuffled, and put in the curve's order (which the build
-/// keeps as given: both paths meet).
+/// uniform random points (isotropic), shuffled, put in the curve's order (which the build
+/// keeps as given: both paths meet), and in the search's own order (`DcPse::search_order`,
+/// where rows come out of the cells ascending, unsorted).
 #[test]
 fn stencils_do_not_depend_on_the_order_of_the_particles() {
     let n = 12_000;
@@ -85,9 +86,11 @@ fn stencils_do_not_depend_on_the_order_of_the_particles() {
     let t = sample::random_tensors::<2>(n, 1.2 * h, 3.0, 43).unwrap();
     let a = dcpse.stencils(&ParticleSet::new(pts.clone(), t.clone()).unwrap(), &ops, None).unwrap();
     let curve = aniso_particles::neighbors::curve_order(&pts);
+    let search = dcpse.search_order(&ParticleSet::new(pts.clone(), t.clone()).unwrap(), &ops).unwrap();
     let iso = |p: Vec<[f64; 2]>| ParticleSet::with_uniform_metric(p, Iso::new(h).unwrap()).unwrap();
     let a_iso = dcpse.stencils(&iso(pts.clone()), &ops, None).unwrap();
-    for perm in [&shuffled, &curve] {
+    assert!(search != curve);
+    for perm in [&shuffled, &curve, &search] {
         let b = ParticleSet::new(perm.iter().map(|&p| pts[p]).collect(), perm.iter().map(|&p| t[p]).collect()).unwrap();
         check(perm, &a, &dcpse.stencils(&b, &ops, None).unwrap());
         check(perm, &a_iso, &dcpse.stencils(&iso(perm.iter().map(|&p| pts[p]).collect()), &ops, None).unwrap());

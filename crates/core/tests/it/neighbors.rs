@@ -2,7 +2,9 @@
 //! sets, for isotropic, anisotropic, symmetric, cross-set and periodic cases; the kd-tree and the
 //! brute-force search give identical lists.
 
-use aniso_particles::neighbors::{AutoSearch, BruteForce, CellList, KdTree, NeighborSearch, Rule};
+use aniso_particles::neighbors::{
+    AutoSearch, BruteForce, CellList, CountRule, CountedList, KdTree, NeighborSearch, Rule,
+};
 use aniso_particles::prelude::*;
 use nalgebra::Const;
 use rand::Rng;
@@ -169,4 +171,126 @@ fn strongly_varying_resolution_uses_the_tree() {
         AutoSearch::for_queries(uniform.positions(), uniform.metrics(), 1.0).unwrap(),
         AutoSearch::Cells(_)
     ));
+}
+
+/// Supports by count by their definition (METHOD §8), brute force: for target `p` with metric
+/// `m`, `ρ_k` is the `k`-th smallest `|G (x_p − x_q)|` over the sources `q ≠ p`, and the support
+/// is every `q` within `(1 + δ) ρ_k`. Returns the radius and the distances of every source.
+fn counted_definition<const D: usize, M: Kernel<D>>(
+    x: &[[f64; D]],
+    p: usize,
+    m: &M,
+    k: usize,
+    tie: f64,
+) -> (f64, Vec<f64>)
+where
+    Const<D>: SpaceDim<D>,
+{
+    let d: Vec<f64> = x
+        .iter()
+        .enumerate()
+        .map(|(q, xq)| {
+            if q == p {
+                return f64::INFINITY;
+            }
+            m.to_reference(&Vector::<D>::from(std::array::from_fn(|j| x[p][j] - xq[j]))).norm()
+        })
+        .collect();
+    let mut sorted = d.clone();
+    let (_, rho, _) = sorted.select_nth_unstable_by(k - 1, f64::total_cmp);
+    ((1.0 + tie) * *rho, d)
+}
+
+/// A counted list's rows against [`counted_definition`] (rows `rows[i]` of targets `targets[i]`
+/// with metrics `metrics[i]`): the radius to 1e-12, every source within it (1e-10 inside) in the
+/// row and none beyond it (1e-10 outside), rows strictly ascending.
+fn check_counted<const D: usize, M: Kernel<D>>(
+    what: &str,
+    x: &[[f64; D]],
+    targets: &[usize],
+    metrics: &[M],
+    c: &CountedList,
+    rule: CountRule,
+) where
+    Const<D>: SpaceDim<D>,
+{
+    assert_eq!(c.list.len(), targets.len(), "{what}");
+    for (i, (&p, m)) in targets.iter().zip(metrics).enumerate() {
+        let (r, d) = counted_definition(x, p, m, rule.k, rule.tie);
+        let row = c.list.row(i);
+        assert!((c.radius[i] - r).abs() <= 1e-12 * r, "{what}, particle {p}: radius {} against {r}", c.radius[i]);
+        assert!(row.windows(2).all(|w| w[0] < w[1]), "{what}, particle {p}: row not ascending");
+        assert!(row.len() >= rule.k, "{what}, particle {p}: {} neighbours of {}", row.len(), rule.k);
+        for &q in row {
+            assert!(d[q as usize] <= r * (1.0 + 1e-10), "{what}, particle {p}: {q} at {} beyond {r}", d[q as usize]);
+        }
+        let inside = d.iter().filter(|&&dq| dq <= r * (1.0 - 1e-10)).count();
+        let held = row.iter().filter(|&&q| d[q as usize] <= r * (1.0 - 1e-10)).count();
+        assert_eq!(held, inside, "{what}, particle {p}: {held} of the {inside} sources inside the support");
+    }
+}
+
+/// Supports by count equal their definition on sets nobody tuned the search for (uniform random
+/// points with varying resolutions, a shuffled jittered grid with random tensors, a dense cluster
+/// in sparse points, a 100:1 strip, 3D random points), searched as given, in the search's own
+/// order ([`search_order`]: a cell list then finds the rows already ascending) and for a subset
+/// with wider metrics (the fallback's search). The search's order is that of the particles, not
+/// of their indices: a set put in it is in it ([`search_order`] of the reordered set is the
+/// identity), its cell list takes it as given, and the same particles reversed are put in the
+/// same sequence.
+#[test]
+fn counted_supports_match_their_definition_in_any_order() {
+    use aniso_particles::neighbors::search_order;
+    fn case<const D: usize, M: Kernel<D>>(what: &str, set: ParticleSet<D, M>, k: usize, tie: f64, cells: bool)
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let rule = CountRule { k, tie };
+        let order = search_order(set.positions(), set.metrics(), k).unwrap();
+        let mut seen = vec![false; set.len()];
+        order.iter().for_each(|&p| seen[p] = true);
+        assert!(seen.iter().all(|&s| s), "{what}: the order is no permutation");
+        let sorted = set.reordered(&order).unwrap();
+        let again = search_order(sorted.positions(), sorted.metrics(), k).unwrap();
+        assert!(again.iter().enumerate().all(|(i, &p)| i == p), "{what}: a set in the search's order is not in it");
+        // The same particles reversed: the same sequence of positions.
+        let rev: Vec<usize> = (0..set.len()).rev().collect();
+        let reversed = set.reordered(&rev).unwrap();
+        let order_rev = search_order(reversed.positions(), reversed.metrics(), k).unwrap();
+        let seq = |s: &ParticleSet<D, M>, o: &[usize]| o.iter().map(|&p| s.positions()[p]).collect::<Vec<_>>();
+        assert!(seq(&set, &order) == seq(&reversed, &order_rev), "{what}: the order depends on the indices");
+        for (name, s) in [("as given", &set), ("in the search's order", &sorted)] {
+            let x = s.positions();
+            let search = AutoSearch::for_count(x, s.metrics(), |i| x[i], k).unwrap();
+            match &search {
+                AutoSearch::Cells(cl) => {
+                    assert!(cells, "{what}: cells where a tree was expected");
+                    assert_eq!(cl.in_order(), name != "as given", "{what} {name}: the cell list's order");
+                }
+                AutoSearch::Tree(_) => assert!(!cells, "{what}: a tree where cells were expected"),
+            }
+            let all: Vec<usize> = (0..s.len()).collect();
+            let c = NeighborList::by_count(s, rule, None).unwrap();
+            check_counted(&format!("{what} {name}"), x, &all, s.metrics(), &c, rule);
+            let ids: Vec<usize> = (0..s.len()).step_by(13).collect();
+            let wide: Vec<M> = ids.iter().map(|&p| s.metrics()[p].scaled(1.5)).collect();
+            let c = NeighborList::by_count_subset(&search, s, &ids, &wide, rule, None).unwrap();
+            check_counted(&format!("{what} {name}, subset"), x, &ids, &wide, &c, rule);
+        }
+    }
+    let n = 6000;
+    let pts = sample::shuffled(random_points::<2>(n, 31), 32);
+    case("2D uniform random, varying h", ParticleSet::new(pts, iso_metrics(n, 33)).unwrap(), 14, 0.02, true);
+    let (grid, h) = sample::distorted_grid::<2>(80, 0.0, 1.0, 0.3, 34).unwrap();
+    let grid = sample::shuffled(grid, 35);
+    let t = sample::random_tensors::<2>(grid.len(), 1.5 * h, 5.0, 36).unwrap();
+    case("2D shuffled jittered grid, random tensors", ParticleSet::new(grid, t).unwrap(), 14, 0.0, true);
+    let mut clus = random_points::<2>(4000, 37);
+    clus.extend(random_points::<2>(2000, 38).into_iter().map(|p| [0.3 + 0.01 * p[0], 0.6 + 0.01 * p[1]]));
+    let clus = sample::shuffled(clus, 39);
+    case("2D cluster", ParticleSet::with_uniform_metric(clus, Iso::new(0.01).unwrap()).unwrap(), 12, 0.02, false);
+    let strip: Vec<[f64; 2]> = random_points::<2>(n, 40).into_iter().map(|p| [p[0], 0.01 * p[1]]).collect();
+    case("2D 100:1 strip", ParticleSet::with_uniform_metric(strip, Iso::new(1e-3).unwrap()).unwrap(), 14, 0.02, true);
+    let m3: Vec<Iso> = iso_metrics(n, 42).into_iter().map(|m| Iso::new(2.0 * m.h()).unwrap()).collect();
+    case("3D uniform random", ParticleSet::new(random_points::<3>(n, 41), m3).unwrap(), 22, 0.02, true);
 }
