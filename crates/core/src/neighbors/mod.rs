@@ -234,7 +234,8 @@ fn sample_by_position<const D: usize>(n: usize, at: &(impl Fn(usize) -> [Real; D
 /// jittered-grid points, 2D gradient, order 2: 1.2–1.3× faster than on the same points in the
 /// curve's order), and neighbours sit in nearby memory for the build and the apply.
 /// [`DcPse::search_order`](crate::dcpse::DcPse::search_order) gives the order for the supports of
-/// a set of operators. Fails as the search does: on a non-finite position.
+/// a set of operators. Fails on a non-finite position (naming the first) and on lengths that
+/// differ.
 pub fn search_order<const D: usize, M: Kernel<D>>(
     positions: &[[Real; D]],
     metrics: &[M],
@@ -244,6 +245,11 @@ where
     Const<D>: SpaceDim<D>,
 {
     check_len("metrics (one per position)", positions.len(), metrics.len())?;
+    for (i, p) in positions.iter().enumerate() {
+        if let Some(v) = p.iter().find(|v| !v.is_finite()) {
+            return Err(Error::NonFinite { what: "position".into(), index: i, value: *v });
+        }
+    }
     let Some(cl) = count_cells(positions, metrics, |i| positions[i], k)? else {
         return Ok(curve_order(positions));
     };

@@ -231,3 +231,26 @@ fn diagnostics_reorder_with_their_rows() {
     let e = d.reordered(&bad).unwrap_err().to_string();
     assert!(e.contains(&format!("place {}: row {}", n - 1, bad[3])), "{e}");
 }
+
+/// The search's order refuses what it cannot order: a non-finite coordinate (the first one
+/// named, in a set large enough for the cell list) and metrics of another length; a basis
+/// larger than the set through `DcPse::search_order`, as `DcPse::supports` refuses it.
+#[test]
+fn search_order_names_the_first_bad_position() {
+    use aniso_particles::neighbors::search_order;
+    let mut pts = sample::uniform_random::<2>(5000, [0.0; 2], [1.0; 2], 91).unwrap();
+    let m = vec![Iso::new(0.02).unwrap(); pts.len()];
+    assert!(search_order(&pts, &m, 14).is_ok());
+    pts[4321][1] = f64::INFINITY;
+    pts[4800][0] = f64::NAN;
+    match search_order(&pts, &m, 14) {
+        Err(Error::NonFinite { index, .. }) => assert_eq!(index, 4321),
+        other => panic!("expected a non-finite position, got {other:?}"),
+    }
+    assert!(matches!(search_order(&pts[..100], &m, 14), Err(Error::LengthMismatch { expected: 100, found: 5000, .. })));
+    let small = ParticleSet::with_uniform_metric(pts[..4].to_vec(), Iso::new(0.5).unwrap()).unwrap();
+    let d = DcPse::new(2).unwrap();
+    let ops = [Derivative::<2>::dx()];
+    let want = d.supports(&small, &ops, None).unwrap_err().to_string();
+    assert_eq!(d.search_order(&small, &ops).unwrap_err().to_string(), want);
+}
