@@ -245,11 +245,7 @@ where
     Const<D>: SpaceDim<D>,
 {
     check_len("metrics (one per position)", positions.len(), metrics.len())?;
-    for (i, p) in positions.iter().enumerate() {
-        if let Some(v) = p.iter().find(|v| !v.is_finite()) {
-            return Err(Error::NonFinite { what: "position".into(), index: i, value: *v });
-        }
-    }
+    check_positions("position", positions)?;
     let Some(cl) = count_cells(positions, metrics, |i| positions[i], k)? else {
         return Ok(curve_order(positions));
     };
@@ -281,6 +277,16 @@ where
         }
     });
     Ok(order)
+}
+
+/// Every coordinate of `points` finite, else the first point with one that is not (as `what`).
+fn check_positions<const D: usize>(what: &str, points: &[[Real; D]]) -> Result<()> {
+    for (i, p) in points.iter().enumerate() {
+        if let Some(v) = p.iter().find(|v| !v.is_finite()) {
+            return Err(Error::NonFinite { what: what.into(), index: i, value: *v });
+        }
+    }
+    Ok(())
 }
 
 /// The cell width of the count search's cell list as a fraction of the expected support box's
@@ -528,11 +534,7 @@ impl NeighborList {
         Const<D>: SpaceDim<D>,
     {
         check_len("target metrics (one per target)", targets.len(), target_metrics.len())?;
-        for (i, p) in targets.iter().enumerate() {
-            if let Some(v) = p.iter().find(|v| !v.is_finite()) {
-                return Err(Error::NonFinite { what: "target position".into(), index: i, value: *v });
-            }
-        }
+        check_positions("target position", targets)?;
         build(search, targets, sources, target_metrics, None, cutoff, periodic, SelfIndex::None)
     }
 
@@ -668,13 +670,8 @@ impl NeighborList {
         Const<D>: SpaceDim<D>,
     {
         check_len("target metrics (one per target)", targets.len(), target_metrics.len())?;
-        for (what, pts) in [("target position", targets), ("source position", sources)] {
-            for (i, p) in pts.iter().enumerate() {
-                if let Some(v) = p.iter().find(|v| !v.is_finite()) {
-                    return Err(Error::NonFinite { what: what.into(), index: i, value: *v });
-                }
-            }
-        }
+        check_positions("target position", targets)?;
+        check_positions("source position", sources)?;
         let search = AutoSearch::for_count(sources, target_metrics, |i| targets[i], rule.k)?;
         count::build_counted(
             &search,
