@@ -535,9 +535,11 @@ struct Built {
 /// results put back in the input's order. On that order neighbours sit in nearby memory, the
 /// library skips its own reordering of every search and build (measured on 10⁶ randomly ordered
 /// points, 2D gradient: search + build + apply 1.7× faster), and the search finds every row in
-/// ascending order (no sort); only per-particle results move back, never the stencils. One process and `K` ranks compute on the same order, so their outputs stay the
-/// same bitwise. Where an error arises, the run repeats in the input's order, so that the error
-/// names the lowest particle of the input, as the library reports it.
+/// ascending order (no sort); only per-particle results move back, never the stencils. One
+/// process and `K` ranks compute on the same order, so their outputs stay the same bitwise; the
+/// order depends on the particles, not on their order in the input. Where an error arises, the
+/// run repeats in the input's order, so that the error names the lowest particle of the input,
+/// as the library reports it.
 #[allow(clippy::too_many_arguments)]
 fn build<const D: usize, M: Kernel<D> + Pack>(
     ranks: &Ranks,

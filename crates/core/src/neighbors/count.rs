@@ -378,6 +378,12 @@ fn is_local<const D: usize>(points: &[[Real; D]], lo: &[Real; D], hi: &[Real; D]
     20 * long <= steps
 }
 
+/// Positions compared coordinate by coordinate (`total_cmp`): the order within a cell or a curve's
+/// key that makes an order the points' own, whatever their indices.
+pub(crate) fn position_order<const D: usize>(a: &[Real; D], b: &[Real; D]) -> std::cmp::Ordering {
+    (0..D).map(|j| a[j].total_cmp(&b[j])).find(|o| o.is_ne()).unwrap_or(std::cmp::Ordering::Equal)
+}
+
 /// The indices of `points` (within the box `lo`–`hi`) along a Morton (Z-order) curve over that
 /// box, 16 bits per axis; points of one key by position, equal positions by index. `None` when
 /// the points are in that order already.
@@ -394,10 +400,8 @@ fn morton_order<const D: usize>(points: &[[Real; D]], lo: &[Real; D], hi: &[Real
     let mut keyed: Vec<(u64, usize)> = points.par_iter().enumerate().map(|(i, p)| (key(p), i)).collect();
     // Points of one key by position (coordinate by coordinate), equal positions by index: the
     // order is that of the points, whatever their indices.
-    let by_position = |a: &(u64, usize), b: &(u64, usize)| {
-        let (pa, pb) = (&points[a.1], &points[b.1]);
-        (0..D).map(|j| pa[j].total_cmp(&pb[j])).find(|o| o.is_ne()).unwrap_or(a.1.cmp(&b.1))
-    };
+    let by_position =
+        |a: &(u64, usize), b: &(u64, usize)| position_order(&points[a.1], &points[b.1]).then(a.1.cmp(&b.1));
     if keyed.par_windows(2).all(|w| w[0].0 < w[1].0 || (w[0].0 == w[1].0 && by_position(&w[0], &w[1]).is_lt())) {
         return None;
     }

@@ -263,10 +263,7 @@ where
         parts.push((c0, c1, head));
         rest = tail;
     }
-    let by_position = |&a: &usize, &b: &usize| {
-        let (pa, pb) = (&positions[a], &positions[b]);
-        (0..D).map(|j| pa[j].total_cmp(&pb[j])).find(|o| o.is_ne()).unwrap_or(a.cmp(&b))
-    };
+    let by_position = |&a: &usize, &b: &usize| count::position_order(&positions[a], &positions[b]).then(a.cmp(&b));
     parts.into_par_iter().for_each(|(c0, c1, part)| {
         let base = starts[c0];
         for c in c0..c1 {
