@@ -201,9 +201,9 @@ where
     ((1.0 + tie) * *rho, d)
 }
 
-/// A counted list's rows against [`counted_definition`] (rows `rows[i]` of targets `targets[i]`
-/// with metrics `metrics[i]`): the radius to 1e-12, every source within it (1e-10 inside) in the
-/// row and none beyond it (1e-10 outside), rows strictly ascending.
+/// A counted list's rows against [`counted_definition`] (row `i` is target `targets[i]` with
+/// metric `metrics[i]`): the radius to 1e-12, every source within it (1e-10 inside) in the row and
+/// none beyond it (1e-10 outside), rows strictly ascending and at least `k` long.
 fn check_counted<const D: usize, M: Kernel<D>>(
     what: &str,
     x: &[[f64; D]],
