@@ -155,11 +155,21 @@ where
         }
         // The gathers in parallel.
         let pick = |v: &[Real]| order.par_iter().with_min_len(4096).map(|&p| v[p]).collect::<Vec<Real>>();
-        Ok(ParticleSet {
+        let mut out = self.gathered(order);
+        out.fields = self.fields.iter().map(|(n, v)| (n.clone(), pick(v))).collect();
+        Ok(out)
+    }
+
+    /// The positions and metrics of the particles `order` (a permutation, unchecked), without the
+    /// fields: the shape a search or a build reads.
+    pub(crate) fn gathered(&self, order: &[usize]) -> Self {
+        use rayon::prelude::*;
+        debug_assert_eq!(order.len(), self.len());
+        ParticleSet {
             positions: order.par_iter().with_min_len(4096).map(|&p| self.positions[p]).collect(),
             metrics: order.par_iter().with_min_len(4096).map(|&p| self.metrics[p]).collect(),
-            fields: self.fields.iter().map(|(n, v)| (n.clone(), pick(v))).collect(),
-        })
+            fields: Vec::new(),
+        }
     }
 
     /// Bytes of heap memory held per particle by positions and metrics (fields excluded).

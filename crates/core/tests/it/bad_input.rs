@@ -254,3 +254,32 @@ fn search_order_names_the_first_bad_position() {
     let want = d.supports(&small, &ops, None).unwrap_err().to_string();
     assert_eq!(d.search_order(&small, &ops).unwrap_err().to_string(), want);
 }
+
+/// `DcPse::derivatives` computes in the search order, but its errors are those of the stages in
+/// the set's own order: the lowest particle of the input named (a NaN of the field at 800 and at
+/// 4321, whichever the search order meets first), a field of the wrong length, and a duplicated
+/// particle as `DcPse::stencils` names it.
+#[test]
+fn derivatives_name_the_particle_in_the_inputs_order() {
+    let pts = sample::uniform_random::<2>(6000, [0.0; 2], [1.0; 2], 93).unwrap();
+    let set = ParticleSet::new(pts.clone(), vec![Iso::new(1.0).unwrap(); pts.len()]).unwrap();
+    let d = DcPse::new(2).unwrap();
+    let ops = Derivative::<2>::gradient();
+    let mut u: Vec<f64> = pts.iter().map(|x| x[0] * x[1]).collect();
+    assert!(d.derivatives(&set, &ops, &u, None).is_ok());
+    u[4321] = f64::NAN;
+    u[800] = f64::INFINITY;
+    match d.derivatives(&set, &ops, &u, None) {
+        Err(Error::NonFinite { index, .. }) => assert_eq!(index, 800),
+        other => panic!("expected a non-finite value, got {other:?}"),
+    }
+    let e = d.derivatives(&set, &ops, &u[..5999], None).unwrap_err();
+    assert!(matches!(e, Error::LengthMismatch { expected: 6000, found: 5999, .. }), "{e}");
+    let mut dup = pts.clone();
+    dup[4000] = dup[17];
+    let set = ParticleSet::new(dup, vec![Iso::new(1.0).unwrap(); pts.len()]).unwrap();
+    let want = d.stencils(&set, &ops, None).unwrap_err().to_string();
+    let got = d.derivatives(&set, &ops, &vec![1.0; pts.len()], None).unwrap_err().to_string();
+    assert_eq!(got, want);
+    assert!(got.contains("17") && got.contains("4000"), "{got}");
+}

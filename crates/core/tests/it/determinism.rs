@@ -327,3 +327,67 @@ fn one_call_and_the_two_stages_agree_bitwise() {
     let e = e.expect_err("a duplicated particle is an error");
     assert!(e.contains("17") && e.contains("4321"), "{e}");
 }
+
+/// `DcPse::derivatives`, which searches, builds and applies on the set in its search order and
+/// puts the values back, gives the values of the stencils applied (to rounding: a row's sum
+/// visits its neighbours in another order), and the same values bitwise whatever the order the
+/// particles come in (the search order depends on the positions only) and with 1 or 2 threads:
+/// random tensors on uniform random points in 2D, circles on two clusters in 3D, both above the
+/// size where the search order leaves the given one.
+#[test]
+fn derivatives_are_the_stencils_applied_in_any_order() {
+    fn check<const D: usize, M: Kernel<D>>(pts: Vec<[f64; D]>, metrics: Vec<M>, ops: &[Derivative<D>])
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let n = pts.len();
+        let field = |x: &[f64; D]| (3.0 * x[0]).sin() * (2.0 * x[1]).cos() + x[D - 1] * x[D - 1];
+        let dcpse = DcPse::new(2).unwrap();
+        let set = ParticleSet::new(pts.clone(), metrics.clone()).unwrap();
+        let u: Vec<f64> = pts.iter().map(field).collect();
+        let st = dcpse.stencils(&set, ops, None).unwrap();
+        let want = st.apply_all(&u).unwrap();
+        assert_ne!(dcpse.search_order(&set, ops).unwrap(), (0..n).collect::<Vec<_>>());
+        let got = dcpse.derivatives(&set, ops, &u, None).unwrap();
+        assert_eq!(got.len(), ops.len());
+        for (k, ((a, b), s)) in want.iter().zip(&got).zip(&st.stencils).enumerate() {
+            for p in 0..n {
+                // The weights of the two orders agree to 1e-12 of the row's largest (the test
+                // above), so the sums to 1e-12 · max |K_pq| · Σ |u_q|.
+                let (lo, hi) = (s.neighbors().offsets()[p], s.neighbors().offsets()[p + 1]);
+                let d = s.diagonal().unwrap()[p];
+                let wmax = s.weights()[lo..hi].iter().fold(d.abs(), |m, w| m.max(w.abs()));
+                let usum: f64 = u[p].abs() + s.neighbors().row(p).iter().map(|&q| u[q as usize].abs()).sum::<f64>();
+                let bound = 1e-12 * wmax * usum;
+                assert!(
+                    (a[p] - b[p]).abs() <= bound,
+                    "operator {k}, particle {p}: {} against {} (bound {bound:.1e})",
+                    a[p],
+                    b[p]
+                );
+            }
+        }
+        let perm = sample::shuffled((0..n).collect::<Vec<usize>>(), 77);
+        let shuffled =
+            ParticleSet::new(perm.iter().map(|&p| pts[p]).collect(), perm.iter().map(|&p| metrics[p]).collect())
+                .unwrap();
+        let us: Vec<f64> = perm.iter().map(|&p| u[p]).collect();
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        let again = one.install(|| dcpse.derivatives(&shuffled, ops, &us, None).unwrap());
+        for (k, (b, c)) in got.iter().zip(&again).enumerate() {
+            for (i, &p) in perm.iter().enumerate() {
+                assert_eq!(c[i].to_bits(), b[p].to_bits(), "operator {k}, particle {p}: {} against {}", c[i], b[p]);
+            }
+        }
+    }
+    let n = 12_000;
+    let pts = sample::uniform_random::<2>(n, [0.0; 2], [1.0; 2], 51).unwrap();
+    let t = sample::random_tensors::<2>(n, 1.2 / (n as f64).sqrt(), 3.0, 52).unwrap();
+    let mut ops = Derivative::<2>::gradient();
+    ops.push(Derivative::laplacian());
+    check(pts, t, &ops);
+    let mut pts = sample::uniform_random::<3>(3000, [0.0; 3], [0.4, 1.0, 1.0], 53).unwrap();
+    pts.extend(sample::uniform_random::<3>(3000, [0.6, 0.0, 0.0], [1.0; 3], 54).unwrap());
+    let circles = vec![Iso::new(1.0).unwrap(); pts.len()];
+    check(pts, circles, &[Derivative::<3>::dx(), Derivative::of(MultiIndex([0, 0, 2]))]);
+}
