@@ -87,14 +87,66 @@ fn method(order: usize, support: Option<usize>) -> Res<DcPse> {
     Ok(d)
 }
 
-/// Stencils for `ops` on the points, with tensors (or metrics) or circles.
-fn build<const D: usize>(
+/// What a call computes on its particle set, whatever its dimension and kernel.
+trait Job {
+    type Out;
+    fn run<const D: usize, M: Kernel<D>>(
+        self,
+        d: &DcPse,
+        set: &ParticleSet<D, M>,
+        ops: &[Derivative<D>],
+    ) -> Res<Self::Out>
+    where
+        Const<D>: SpaceDim<D>;
+}
+
+/// The stencils of the operators.
+struct Stencils;
+
+impl Job for Stencils {
+    type Out = StencilSet;
+    fn run<const D: usize, M: Kernel<D>>(
+        self,
+        d: &DcPse,
+        set: &ParticleSet<D, M>,
+        ops: &[Derivative<D>],
+    ) -> Res<StencilSet>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        d.stencils(set, ops, None)
+    }
+}
+
+/// The operators' names and their values on a field, from [`DcPse::derivatives`] (built in the
+/// search order, only the values put back), not from the stencils applied.
+struct Values<'a>(&'a [f64]);
+
+impl Job for Values<'_> {
+    type Out = (Vec<String>, Vec<Vec<f64>>);
+    fn run<const D: usize, M: Kernel<D>>(
+        self,
+        d: &DcPse,
+        set: &ParticleSet<D, M>,
+        ops: &[Derivative<D>],
+    ) -> Res<Self::Out>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let names = ops.iter().map(|o| o.name().to_string()).collect();
+        Ok((names, d.derivatives(set, ops, self.0, None)?))
+    }
+}
+
+/// `job` for `ops` on the points in `D` dimensions, with tensors (or metrics) or circles.
+fn build<const D: usize, J: Job>(
     pts: &[f64],
     ops: &str,
     order: usize,
     metrics: Option<(&[f64], bool)>,
     support: Option<usize>,
-) -> Res<StencilSet>
+    job: J,
+) -> Res<J::Out>
 where
     Const<D>: SpaceDim<D>,
 {
@@ -103,15 +155,26 @@ where
     let ops = Derivative::<D>::parse_list(ops)?;
     let d = method(order, support)?;
     match metrics {
-        Some((flat, is_metric)) => {
-            let set = ParticleSet::new(x, parse_tensors::<D>(flat, n, is_metric)?)?;
-            d.stencils(&set, &ops, None)
-        }
+        Some((flat, is_metric)) => job.run(&d, &ParticleSet::new(x, parse_tensors::<D>(flat, n, is_metric)?)?, &ops),
         // The count rule needs no size: unit circles give every particle its shape.
-        None => {
-            let set = ParticleSet::new(x, vec![Iso::new(1.0)?; n])?;
-            d.stencils(&set, &ops, None)
-        }
+        None => job.run(&d, &ParticleSet::new(x, vec![Iso::new(1.0)?; n])?, &ops),
+    }
+}
+
+/// [`build`] in the points' dimension `d` (2 or 3, as [`dim_of`] checked).
+fn build_in<J: Job>(
+    d: usize,
+    pts: &[f64],
+    ops: &str,
+    order: usize,
+    metrics: Option<(&[f64], bool)>,
+    support: Option<usize>,
+    job: J,
+) -> Res<J::Out> {
+    if d == 2 {
+        build::<2, J>(pts, ops, order, metrics, support, job)
+    } else {
+        build::<3, J>(pts, ops, order, metrics, support, job)
     }
 }
 
@@ -158,15 +221,7 @@ fn derive<'py>(
 ) -> PyResult<Columns<'py>> {
     let (d, p, t) = inputs(&points, &tensors, &metric)?;
     let u = slice(&values, "values")?;
-    let n = points.shape()[0];
-    let out: Res<(Vec<String>, Vec<Vec<f64>>)> = py.detach(|| {
-        if u.len() != n {
-            return Err(Error::LengthMismatch { what: "values (one per point)".into(), expected: n, found: u.len() });
-        }
-        let st = if d == 2 { build::<2>(p, ops, order, t, support)? } else { build::<3>(p, ops, order, t, support)? };
-        let names = st.stencils.iter().map(|s| s.name().to_string()).collect();
-        Ok((names, st.apply_all(u)?))
-    });
+    let out = py.detach(|| build_in(d, p, ops, order, t, support, Values(u)));
     let (names, cols) = out.map_err(|e| raise(py, e))?;
     Ok((names, cols.into_iter().map(|c| c.into_pyarray(py)).collect()))
 }
@@ -189,7 +244,7 @@ fn stencils<'py>(
     let (d, p, t) = inputs(&points, &tensors, &metric)?;
     type Raw = (String, Vec<i64>, Vec<i64>, Vec<f64>);
     let out: Res<Vec<Raw>> = py.detach(|| {
-        let st = if d == 2 { build::<2>(p, ops, order, t, support)? } else { build::<3>(p, ops, order, t, support)? };
+        let st = build_in(d, p, ops, order, t, support, Stencils)?;
         Ok(st
             .stencils
             .iter()
