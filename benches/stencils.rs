@@ -6,7 +6,9 @@
 //! per second.
 //!
 //! `supports/count/search-order` is the search by count on the set put in the search's own order
-//! ([`search_order`](aniso_particles::neighbors::search_order)).
+//! ([`search_order`](aniso_particles::neighbors::search_order)). `derivatives` is
+//! [`DcPse::derivatives`] (the gradient's values in one call) against `stencils+apply_all`, on the
+//! set as given and shuffled.
 //!
 //! `cargo bench --bench stencils` (all), or e.g. `cargo bench --bench stencils -- "2D/iso"`,
 //! `cargo bench --bench stencils -- "laplacian/r3"`, `cargo bench --bench stencils -- supports`.
@@ -24,14 +26,10 @@ fn dcpse<const D: usize>() -> DcPse
 where
     Const<D>: SpaceDim<D>,
 {
-    dcpse_for::<D>(2, &Derivative::<D>::gradient())
+    dcpse_for(2)
 }
 
-fn dcpse_for<const D: usize>(order: usize, ops: &[Derivative<D>]) -> DcPse
-where
-    Const<D>: SpaceDim<D>,
-{
-    let _ = ops;
+fn dcpse_for(order: usize) -> DcPse {
     let mut d = DcPse::new(order).expect("dcpse");
     d.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
     d
@@ -97,7 +95,7 @@ where
             ("laplacian", vec![Derivative::laplacian()]),
             ("hessian", Derivative::hessian()),
         ] {
-            let dd = dcpse_for::<D>(order, &family);
+            let dd = dcpse_for(order);
             g.bench_with_input(BenchmarkId::new(format!("build/{name}/r{order}"), n), set, |b, s| {
                 b.iter(|| black_box(dd.stencils(s, &family, None).expect("stencils")))
             });
@@ -108,6 +106,23 @@ where
     let mut out = vec![0.0; n];
     g.bench_with_input(BenchmarkId::new("apply", n), &u, |b, u| {
         b.iter(|| st.stencils[0].apply(black_box(u), &mut out).expect("apply"))
+    });
+    // The values in one call (`DcPse::derivatives`: search, build and apply in the search order,
+    // the values put back) against the two stages, on the set as given and shuffled (seeded).
+    g.bench_with_input(BenchmarkId::new("stencils+apply_all", n), &u, |b, u| {
+        b.iter(|| black_box(d.stencils(set, &ops, None).expect("stencils").apply_all(u).expect("apply")))
+    });
+    g.bench_with_input(BenchmarkId::new("derivatives", n), &u, |b, u| {
+        b.iter(|| black_box(d.derivatives(set, &ops, u, None).expect("derivatives")))
+    });
+    let perm = sample::shuffled((0..n).collect::<Vec<usize>>(), 5);
+    let shuffled = set.reordered(&perm).expect("shuffled");
+    let us: Vec<f64> = perm.iter().map(|&p| u[p]).collect();
+    g.bench_with_input(BenchmarkId::new("stencils+apply_all/shuffled", n), &us, |b, u| {
+        b.iter(|| black_box(d.stencils(&shuffled, &ops, None).expect("stencils").apply_all(u).expect("apply")))
+    });
+    g.bench_with_input(BenchmarkId::new("derivatives/shuffled", n), &us, |b, u| {
+        b.iter(|| black_box(d.derivatives(&shuffled, &ops, u, None).expect("derivatives")))
     });
     g.finish();
 }
