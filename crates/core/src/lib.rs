@@ -28,6 +28,9 @@
 //! let u: Vec<f64> = set.positions().iter().map(|p| p[0] * p[0] + 3.0 * p[1]).collect();
 //! let dudy = grad.stencils[1].apply_vec(&u)?;
 //! assert!(dudy.iter().all(|v| (v - 3.0).abs() < 1e-9));
+//! // The values alone, in one call (built in the search's order, only the values put back).
+//! let values = dcpse.derivatives(&set, &Derivative::gradient(), &u, None)?;
+//! assert!(values[1].iter().zip(&dudy).all(|(a, b)| (a - b).abs() < 1e-12));
 //! # Ok::<(), aniso_particles::Error>(())
 //! ```
 
