@@ -24,7 +24,7 @@ use std::time::Instant;
 use aniso_particles::monitor::Vicinity;
 use aniso_particles::observe::{Event, Observer};
 use aniso_particles::organize::StartRule;
-use paper::burgers::{self, BurgersCase, BurgersOutput, u0};
+use paper::burgers::{BurgersCase, BurgersOutput, u0};
 use paper::experiments::MonitorKind;
 use paper::spectral::SpectralBurgers;
 
@@ -105,7 +105,7 @@ fn main() {
         eprintln!("{} particles, {vicinity} vicinity:", case.label());
         let sub = dir.join(vicinity);
         let out = BurgersOutput { vtk_dir: Some(sub.join("vtk")), vtk_every, png_dir: Some(sub) };
-        let r = burgers::run(case, &reference, &out, &mut Every10).unwrap_or_else(|e| fail(e));
+        let r = paper::fixed::burgers(case, &reference, &out, &mut Every10).unwrap_or_else(|e| fail(e));
         rows.push((vicinity, r));
     }
     println!();

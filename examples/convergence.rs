@@ -13,9 +13,9 @@
 mod support;
 
 use aniso_particles::io::plot::{Series, loglog};
-use aniso_particles::space::SpaceDim;
 use nalgebra::Const;
-use paper::experiments::{ConvergenceRow, TestFunction, convergence_row, rate};
+use paper::experiments::{ConvergenceRow, TestFunction, rate};
+use paper::fixed::{Fixed, convergence_row};
 
 struct Case {
     dim: usize,
@@ -26,7 +26,7 @@ struct Case {
 
 fn run_case<const D: usize>(f: TestFunction, aniso: bool, order: usize, ns: &[usize]) -> Case
 where
-    Const<D>: SpaceDim<D>,
+    Const<D>: Fixed<D>,
 {
     let rows = ns
         .iter()

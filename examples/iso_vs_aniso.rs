@@ -10,11 +10,11 @@
 mod support;
 
 use aniso_particles::io::plot::{Series, loglog};
-use aniso_particles::optim::{Backtracking, Lbfgs};
-use paper::experiments::{MonitorKind, RidgeRun, count_at_error, organize_ridge};
+use paper::experiments::{MonitorKind, RidgeRun, count_at_error};
+use paper::fixed::organize_ridge;
 
 fn run(d: f64, cap: MonitorKind) -> RidgeRun {
-    organize_ridge(d, cap, Lbfgs::new(Backtracking::default()), 11).unwrap_or_else(|e| {
+    organize_ridge(d, cap, 11).unwrap_or_else(|e| {
         eprintln!("Dmax {d}, cap {cap:?}: {e}");
         std::process::exit(2)
     })

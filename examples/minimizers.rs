@@ -19,7 +19,8 @@ use aniso_particles::observe::Event;
 use aniso_particles::optim::*;
 use aniso_particles::organize::{Morse, PairEnergy};
 use aniso_particles::prelude::*;
-use paper::experiments::{MonitorKind, organize_ridge, ridge, ridge_start};
+use paper::experiments::{MonitorKind, ridge, ridge_start};
+use paper::fixed::{Method, organize_ridge_with};
 
 fn frozen<M: Minimizer>(
     m: &mut M,
@@ -48,10 +49,10 @@ fn main() {
     let dir = support::out_dir("minimizers");
     // 1. Full self-organization with each minimizer.
     let runs = vec![
-        ("SD", organize_ridge(0.05, MonitorKind::Aniso(5.0), SteepestDescent::new(Backtracking::default()), 7)),
-        ("CG", organize_ridge(0.05, MonitorKind::Aniso(5.0), NonlinearCg::new(StrongWolfe::for_cg()), 7)),
-        ("BFGS", organize_ridge(0.05, MonitorKind::Aniso(5.0), Bfgs::new(StrongWolfe::default()), 7)),
-        ("L-BFGS", organize_ridge(0.05, MonitorKind::Aniso(5.0), Lbfgs::new(Backtracking::default()), 7)),
+        ("SD", organize_ridge_with(0.05, MonitorKind::Aniso(5.0), Method::SteepestDescent, 7)),
+        ("CG", organize_ridge_with(0.05, MonitorKind::Aniso(5.0), Method::NonlinearCg, 7)),
+        ("BFGS", organize_ridge_with(0.05, MonitorKind::Aniso(5.0), Method::BfgsWolfe, 7)),
+        ("L-BFGS", organize_ridge_with(0.05, MonitorKind::Aniso(5.0), Method::Lbfgs, 7)),
     ];
     println!("\nSelf-organization of the ridge, anisotropic, Dmax = 0.05:");
     println!(

@@ -26,13 +26,12 @@ use std::path::Path;
 use aniso_particles::dcpse::SupportFallback;
 use aniso_particles::io::csv;
 use aniso_particles::io::plot::{Series, loglog};
-use aniso_particles::optim::{
-    Backtracking, Bfgs, Lbfgs, Minimizer, NonlinearCg, Objective, SteepestDescent, StrongWolfe,
-};
+use aniso_particles::optim::Objective;
 use aniso_particles::organize::{Morse, PairEnergy};
 use aniso_particles::prelude::*;
 use nalgebra::Const;
-use paper::experiments::{MonitorKind, TestFunction, apply_bytes, convergence_row, organize_ridge, triad_bandwidth};
+use paper::experiments::{MonitorKind, TestFunction, apply_bytes, triad_bandwidth};
+use paper::fixed::{Method, convergence_row, organize_ridge, organize_ridge_with};
 
 /// The Markdown written to `report.md`, mirrored on stdout.
 struct Out {
@@ -418,8 +417,8 @@ fn main() {
     let (mut iso_n, mut iso_t, mut an_n, mut an_t, mut n_dmax_iso, mut n_dmax_an) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for &dm in dmaxes {
-        let i = organize_ridge(dm, MonitorKind::Iso, Lbfgs::new(Backtracking::default()), 7).expect("iso");
-        let a = organize_ridge(dm, MonitorKind::Aniso(5.0), Lbfgs::new(Backtracking::default()), 7).expect("aniso");
+        let i = organize_ridge(dm, MonitorKind::Iso, 7).expect("iso");
+        let a = organize_ridge(dm, MonitorKind::Aniso(5.0), 7).expect("aniso");
         o.line(format!(
             "| {dm} | {} | {:.2e} | {:.2} | {} ({:?}) | {} | {:.2e} | {:.2} | {} ({:?}) |",
             i.n, i.max_error, i.seconds, i.outer, i.termination, a.n, a.max_error, a.seconds, a.outer, a.termination
@@ -467,7 +466,7 @@ fn main() {
     // Fig. 5: the cost of anisotropy against the cap, at one Dmax.
     let dm = if quick { 0.14 } else { 0.045 };
     o.line(format!("\n### The cost of anisotropy against its cap (Fig. 5), Dmax = {dm}\n"));
-    let iso = organize_ridge(dm, MonitorKind::Iso, Lbfgs::new(Backtracking::default()), 11).expect("iso");
+    let iso = organize_ridge(dm, MonitorKind::Iso, 11).expect("iso");
     o.line(format!(
         "isotropic: N = {}, max error {:.2e}, {:.2} s, {} outer iterations ({:?})\n",
         iso.n, iso.max_error, iso.seconds, iso.outer, iso.termination
@@ -476,7 +475,7 @@ fn main() {
     o.line("|---|---|---|---|");
     let (mut rn, mut rt) = (Vec::new(), Vec::new());
     for cap in [1.0, 1.15, 2.0, 5.0, 10.0] {
-        let a = organize_ridge(dm, MonitorKind::Aniso(cap), Lbfgs::new(Backtracking::default()), 11).expect("aniso");
+        let a = organize_ridge(dm, MonitorKind::Aniso(cap), 11).expect("aniso");
         let (n_r, t_r, e_r) = (a.n as f64 / iso.n as f64, a.seconds / iso.seconds, a.max_error / iso.max_error);
         o.line(format!("| {cap} | {n_r:.2} | {t_r:.2} | {e_r:.2} |"));
         rn.push((cap, n_r));
@@ -506,18 +505,18 @@ fn main() {
     o.line("| minimizer | N | max error | seconds | final energy |");
     o.line("|---|---|---|---|---|");
     let mut s_energy = Vec::new();
-    fn row<Mn: Minimizer>(m: Mn, o: &mut Out, s: &mut Vec<Series>) {
+    fn row(m: Method, o: &mut Out, s: &mut Vec<Series>) {
         let name = m.name();
-        let r = organize_ridge(0.08, MonitorKind::Aniso(5.0), m, 7).expect("run");
+        let r = organize_ridge_with(0.08, MonitorKind::Aniso(5.0), m, 7).expect("run");
         let last = r.energy_history.last().map_or(f64::NAN, |e| e.1);
         o.line(format!("| {name} | {} | {:.2e} | {:.2} | {last:.5e} |", r.n, r.max_error, r.seconds));
         let e0 = r.energy_history.iter().map(|e| e.1.abs()).fold(0.0, f64::max).max(1e-300);
         s.push(series(name, r.energy_history.iter().map(|&(t, e)| (t, e.abs() / e0)).collect()));
     }
-    row(SteepestDescent::new(Backtracking::default()), &mut o, &mut s_energy);
-    row(NonlinearCg::new(StrongWolfe::for_cg()), &mut o, &mut s_energy);
-    row(Bfgs::new(Backtracking::default()), &mut o, &mut s_energy);
-    row(Lbfgs::new(Backtracking::default()), &mut o, &mut s_energy);
+    row(Method::SteepestDescent, &mut o, &mut s_energy);
+    row(Method::NonlinearCg, &mut o, &mut s_energy);
+    row(Method::Bfgs, &mut o, &mut s_energy);
+    row(Method::Lbfgs, &mut o, &mut s_energy);
     plot(
         &dir,
         "minimizers_energy_vs_time",

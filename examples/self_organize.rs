@@ -16,15 +16,12 @@
 mod support;
 
 use aniso_particles::io::plot::{Series, loglog, particles_2d};
-use aniso_particles::optim::{Backtracking, Lbfgs};
 use aniso_particles::organize::{FillOptions, StartRule};
-use paper::experiments::{
-    MonitorKind, RidgeRun, count_at_error, organize_field_from, organize_ridge, organize_to_tolerance, ridge,
-    ridge_start,
-};
+use paper::experiments::{MonitorKind, RidgeRun, count_at_error, ridge, ridge_start};
+use paper::fixed::{organize_field_from, organize_ridge, organize_to_tolerance};
 
 fn run(dmax: f64, cap: MonitorKind) -> RidgeRun {
-    organize_ridge(dmax, cap, Lbfgs::new(Backtracking::default()), 7).unwrap_or_else(|e| {
+    organize_ridge(dmax, cap, 7).unwrap_or_else(|e| {
         eprintln!("Dmax = {dmax}: {e}");
         std::process::exit(2)
     })
@@ -127,7 +124,7 @@ fn main() {
     let mut tol_runs = Vec::new();
     for &eps in tols {
         let start = ridge_start().expect("start");
-        match organize_to_tolerance(&start, ridge, eps, 0.25, 5.0, Lbfgs::new(Backtracking::default()), 7) {
+        match organize_to_tolerance(&start, ridge, eps, 0.25, 5.0, 7) {
             Ok(t) => {
                 eprintln!("ε {eps}: N {} ({:.1} s, {} rounds)", t.run.n, t.run.seconds, t.rounds.len());
                 tol_runs.push(t);
@@ -161,15 +158,7 @@ Error-target monitor (cap 5, Dmax 0.25), asked for the relative max gradient err
     };
     for &(d, m) in fill_cases {
         for (name, rule) in [("lattice", StartRule::Coarsened), ("fill", StartRule::Fill(FillOptions::default()))] {
-            match organize_field_from(
-                rule,
-                &ridge_start().expect("start"),
-                ridge,
-                d,
-                m,
-                Lbfgs::new(Backtracking::default()),
-                7,
-            ) {
+            match organize_field_from(rule, &ridge_start().expect("start"), ridge, d, m, 7) {
                 Ok(r) => println!(
                     "{:>22} | {:>7} {:>9.3e} {:>7.2} {:>6} {:>16} {:>7.3}",
                     format!("{} {d} {name}", if m == MonitorKind::Iso { "iso" } else { "aniso" }),

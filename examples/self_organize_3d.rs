@@ -16,11 +16,9 @@
 mod support;
 
 use aniso_particles::io::plot::{Series, loglog};
-use aniso_particles::optim::{Backtracking, Lbfgs};
 use aniso_particles::organize::{FillOptions, StartRule};
-use paper::experiments::{
-    MonitorKind, OrganizedRun, column, count_at_error, lattice_start, organize_field_from, organize_to_tolerance,
-};
+use paper::experiments::{MonitorKind, OrganizedRun, column, count_at_error, lattice_start};
+use paper::fixed::{organize_field_from, organize_to_tolerance};
 
 fn main() {
     let quick = support::flag("quick");
@@ -57,17 +55,15 @@ fn main() {
     let (mut iso_pts, mut s_iso, mut s_aniso) = (Vec::new(), Vec::new(), Vec::new());
     let mut rows = Vec::new();
     for &d in dmaxes {
-        let i = organize_field_from(rule, &start, column, d, MonitorKind::Iso, Lbfgs::new(Backtracking::default()), 5)
-            .unwrap_or_else(|e| {
-                eprintln!("iso Dmax {d}: {e}");
-                std::process::exit(2)
-            });
+        let i = organize_field_from(rule, &start, column, d, MonitorKind::Iso, 5).unwrap_or_else(|e| {
+            eprintln!("iso Dmax {d}: {e}");
+            std::process::exit(2)
+        });
         let aniso = MonitorKind::Aniso(5.0);
-        let a = organize_field_from(rule, &start, column, d, aniso, Lbfgs::new(Backtracking::default()), 5)
-            .unwrap_or_else(|e| {
-                eprintln!("aniso Dmax {d}: {e}");
-                std::process::exit(2)
-            });
+        let a = organize_field_from(rule, &start, column, d, aniso, 5).unwrap_or_else(|e| {
+            eprintln!("aniso Dmax {d}: {e}");
+            std::process::exit(2)
+        });
         eprintln!("Dmax {d}: iso N {} ({:.1} s), aniso N {} ({:.1} s)", i.n, i.seconds, a.n, a.seconds);
         iso_pts.push((i.max_error, i.n));
         s_iso.push((i.n as f64, i.max_error));
@@ -107,11 +103,10 @@ fn main() {
     );
     let mut s_tol = Vec::new();
     for &eps in tolerances {
-        let r = organize_to_tolerance(&start, column, eps, 0.35, 5.0, Lbfgs::new(Backtracking::default()), 5)
-            .unwrap_or_else(|e| {
-                eprintln!("tolerance {eps}: {e}");
-                std::process::exit(2)
-            });
+        let r = organize_to_tolerance(&start, column, eps, 0.35, 5.0, 5).unwrap_or_else(|e| {
+            eprintln!("tolerance {eps}: {e}");
+            std::process::exit(2)
+        });
         let run = &r.run;
         let estimate = r.rounds.last().map_or(f64::NAN, |x| x.estimate);
         let iso =

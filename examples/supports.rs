@@ -26,7 +26,8 @@ use aniso_particles::kernel::{COUNT_FACTOR, COUNT_MARGIN, DEFAULT_CUTOFF, Profil
 use aniso_particles::prelude::*;
 use nalgebra::Const;
 use paper::clouds::Cloud;
-use paper::experiments::{CloudLevel, CloudSlopes, cloud_level};
+use paper::experiments::{CloudLevel, CloudSlopes};
+use paper::fixed::{Fixed, cloud_level};
 
 struct Row {
     dim: usize,
@@ -43,7 +44,7 @@ struct Row {
 #[allow(clippy::too_many_arguments)]
 fn study<const D: usize>(sizes: &[usize], factor: f64, cutoff: f64, margin: usize, rows: &mut Vec<Row>)
 where
-    Const<D>: SpaceDim<D>,
+    Const<D>: Fixed<D>,
 {
     let method = |m: usize| -> Result<DcPse> {
         let k = (factor * m as f64).ceil() as usize + margin;

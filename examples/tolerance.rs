@@ -14,14 +14,13 @@
 mod support;
 
 use aniso_particles::io::plot::{Series, loglog, particles_2d};
-use aniso_particles::optim::{Backtracking, Lbfgs};
-use paper::experiments::{MonitorKind, front, lattice_start, organize_field, organize_to_tolerance};
+use paper::experiments::{MonitorKind, front, lattice_start};
+use paper::fixed::{compare_estimators, organize_field, organize_to_tolerance};
 
 fn main() {
     let quick = support::flag("quick");
     let dir = support::out_dir("tolerance");
     let start = lattice_start::<2>(40, |x| front(x).0).expect("start");
-    let lbfgs = || Lbfgs::new(Backtracking::default());
     let dmaxes: &[f64] = if quick { &[0.1] } else { &[0.1, 0.05, 0.025] };
     let mut csv =
         String::from("dmax_or_tolerance,method,n,max_error,rms_error,seconds,outer,steps,short,termination,rounds\n");
@@ -33,7 +32,7 @@ fn main() {
     );
     for &d in dmaxes {
         let run = |m| {
-            organize_field(&start, front, d, m, lbfgs(), 7).unwrap_or_else(|e| {
+            organize_field(&start, front, d, m, 7).unwrap_or_else(|e| {
                 eprintln!("Dmax = {d}: {e}");
                 std::process::exit(2)
             })
@@ -63,7 +62,7 @@ fn main() {
     let tols: &[f64] = if quick { &[3e-2, 1e-2] } else { &[3e-2, 1e-2, 3e-3, 1e-3] };
     let mut runs = Vec::new();
     for &eps in tols {
-        match organize_to_tolerance(&start, front, eps, 0.25, 5.0, lbfgs(), 7) {
+        match organize_to_tolerance(&start, front, eps, 0.25, 5.0, 7) {
             Ok(t) => runs.push(t),
             Err(e) => eprintln!("ε = {eps}: {e}"),
         }
@@ -85,7 +84,7 @@ fn main() {
                 .expect("tensors"),
         )
         .expect("set");
-        match paper::experiments::compare_estimators(&set, front) {
+        match compare_estimators(&set, front) {
             Ok((l, p)) => println!(
                 "{:>16} | {:>6.2} {:>6.2} {:>6.2} {:>7.2} | {:>6.2} {:>6.2} {:>6.2} {:>7.2}",
                 format!("front ε {:.0e}", t.tolerance),

@@ -8,9 +8,12 @@
 //! - [`clouds`]: the point-cloud families (jittered grid, uniform, clusters, strip) and the fill
 //!   distance;
 //! - [`burgers`]: the 2D Burgers case of §7.4 end to end; [`spectral`]: its pseudo-spectral
-//!   reference.
+//!   reference;
+//! - [`fixed`]: the experiments at `D = 2, 3` with L-BFGS, compiled once here for the examples
+//!   (each would otherwise compile the self-organizer again).
 
 pub mod burgers;
 pub mod clouds;
 pub mod experiments;
+pub mod fixed;
 pub mod spectral;

@@ -18,11 +18,12 @@ use aniso_particles::neighbors::{BruteForce, CountRule, NeighborList, NeighborSe
 use aniso_particles::prelude::*;
 use nalgebra::Const;
 use paper::clouds::Cloud;
-use paper::experiments::{CloudSlopes, cloud_level};
+use paper::experiments::CloudSlopes;
+use paper::fixed::{Fixed, cloud_level};
 
 fn study<const D: usize>(sizes: &[usize])
 where
-    Const<D>: SpaceDim<D>,
+    Const<D>: Fixed<D>,
 {
     let mut failures = Vec::new();
     for cloud in Cloud::ALL {

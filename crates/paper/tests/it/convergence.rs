@@ -9,13 +9,13 @@
 //! biases a two-point slope by up to about 0.5 at these sizes; the `convergence` example prints
 //! both norms over longer refinement sequences.
 
-use aniso_particles::space::SpaceDim;
 use nalgebra::Const;
-use paper::experiments::{TestFunction, convergence_row, rate};
+use paper::experiments::{TestFunction, rate};
+use paper::fixed::{Fixed, convergence_row};
 
 fn study<const D: usize>(n: (usize, usize), aniso: bool)
 where
-    Const<D>: SpaceDim<D>,
+    Const<D>: Fixed<D>,
 {
     for order in 1..=3 {
         let a = convergence_row::<D>(TestFunction::Smooth, order, aniso, n.0, 100).unwrap();

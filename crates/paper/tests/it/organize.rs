@@ -14,10 +14,8 @@ use aniso_particles::organize::{
     FillOptions, Morse, OrganizeOptions, OrganizeTermination, PairEnergy, PairPotential, SelfOrganizer, StartRule,
 };
 use aniso_particles::prelude::*;
-use paper::experiments::{
-    MonitorKind, RidgeRun, column, count_at_error, lattice_start, organize_field_from, organize_ridge, ridge,
-    ridge_start,
-};
+use paper::experiments::{MonitorKind, RidgeRun, column, count_at_error, lattice_start, ridge, ridge_start};
+use paper::fixed::{organize_field_from, organize_ridge, organize_to_tolerance};
 
 fn lbfgs() -> Lbfgs<Backtracking> {
     Lbfgs::new(Backtracking::default())
@@ -51,9 +49,9 @@ fn check_properties(r: &RidgeRun, max_short: f64, label: &str) {
 #[test]
 fn ridge_iso_and_aniso() {
     let iso: Vec<RidgeRun> =
-        [0.25, 0.14, 0.08].iter().map(|&d| organize_ridge(d, MonitorKind::Iso, lbfgs(), 7).unwrap()).collect();
+        [0.25, 0.14, 0.08].iter().map(|&d| organize_ridge(d, MonitorKind::Iso, 7).unwrap()).collect();
     let aniso: Vec<RidgeRun> =
-        [0.25, 0.14].iter().map(|&d| organize_ridge(d, MonitorKind::Aniso(5.0), lbfgs(), 7).unwrap()).collect();
+        [0.25, 0.14].iter().map(|&d| organize_ridge(d, MonitorKind::Aniso(5.0), 7).unwrap()).collect();
     for r in &iso {
         check_properties(r, 0.0, &format!("iso Dmax {}", r.dmax));
     }
@@ -87,7 +85,7 @@ fn ridge_iso_and_aniso() {
 fn runs_from_the_fill_converge() {
     for monitor in [MonitorKind::Iso, MonitorKind::Aniso(5.0), MonitorKind::Hessian { c: 0.045, cap: 5.0 }] {
         let rule = StartRule::Fill(FillOptions::default());
-        let r = organize_field_from(rule, &ridge_start().unwrap(), ridge, 0.045, monitor, lbfgs(), 7).unwrap();
+        let r = organize_field_from(rule, &ridge_start().unwrap(), ridge, 0.045, monitor, 7).unwrap();
         let label = format!("{monitor:?}");
         assert_eq!(r.termination, OrganizeTermination::Converged, "{label}: churn {:?}", r.churn);
         assert!(r.outer <= 40, "{label}: {} outer iterations", r.outer);
@@ -106,7 +104,7 @@ fn column_runs_from_the_fill_converge_in_3d() {
     let start = lattice_start::<3>(16, |x| column(x).0).unwrap();
     for monitor in [MonitorKind::Iso, MonitorKind::Aniso(5.0)] {
         let rule = StartRule::Fill(FillOptions::default());
-        let r = organize_field_from(rule, &start, column, 0.35, monitor, lbfgs(), 5).unwrap();
+        let r = organize_field_from(rule, &start, column, 0.35, monitor, 5).unwrap();
         let label = format!("{monitor:?}");
         assert_eq!(r.termination, OrganizeTermination::Converged, "{label}: churn {:?}", r.churn);
         assert!(r.outer <= 30, "{label}: {} outer iterations", r.outer);
@@ -171,7 +169,7 @@ fn minimizers_lower_the_particle_energy_monotonically() {
 fn same_seed_same_result_on_one_and_two_threads() {
     let run = |threads| {
         rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(|| {
-            let r = organize_ridge(0.14, MonitorKind::Aniso(5.0), lbfgs(), 3).unwrap();
+            let r = organize_ridge(0.14, MonitorKind::Aniso(5.0), 3).unwrap();
             let bits: Vec<u64> = r.positions.iter().flat_map(|p| p.iter().map(|v| v.to_bits())).collect();
             (r.n, bits, r.max_error.to_bits())
         })
@@ -322,8 +320,7 @@ fn corrected_vicinity_lies_between_the_paper_rule_and_pointwise() {
 fn error_target_meets_the_tolerance_on_the_ridge() {
     let mut n = Vec::new();
     for eps in [1e-2, 3e-3] {
-        let r = paper::experiments::organize_to_tolerance(&ridge_start().unwrap(), ridge, eps, 0.25, 5.0, lbfgs(), 7)
-            .unwrap();
+        let r = organize_to_tolerance(&ridge_start().unwrap(), ridge, eps, 0.25, 5.0, 7).unwrap();
         let e = r.run.max_error;
         assert!(r.met, "ε = {eps}: not met, rounds {:?}", r.rounds);
         assert!(r.rounds.len() <= 6);
