@@ -15,5 +15,6 @@
 pub mod burgers;
 pub mod clouds;
 pub mod experiments;
+#[cfg(feature = "fixed")]
 pub mod fixed;
 pub mod spectral;
