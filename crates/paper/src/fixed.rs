@@ -6,7 +6,8 @@
 //! self-organizer (monitor, stencils, pair energy, minimizer, insertion and removal) in its own
 //! crate: about 25 s of release build each, for each of the examples `cargo test` builds. The
 //! functions here take the same arguments (without the minimizer: it is L-BFGS with
-//! backtracking, the one every example uses) and return the same runs, but their bodies are
+//! backtracking, [`lbfgs`]; [`organize_ridge_with`] takes a [`Method`] for the comparisons of
+//! minimizers) and return the same runs, but their bodies are
 //! ordinary functions of this crate for `D = 2` and `D = 3` (the impls of [`Fixed`] for
 //! `Const<2>` and `Const<3>`): an example calling them compiles in about a second.
 //!

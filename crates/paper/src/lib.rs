@@ -9,8 +9,8 @@
 //!   distance;
 //! - [`burgers`]: the 2D Burgers case of §7.4 end to end; [`spectral`]: its pseudo-spectral
 //!   reference;
-//! - [`fixed`]: the experiments at `D = 2, 3` with L-BFGS, compiled once here for the examples
-//!   (each would otherwise compile the self-organizer again).
+//! - `fixed` (the default feature of the same name): the experiments at `D = 2, 3` with L-BFGS,
+//!   compiled once here for the examples (each would otherwise compile the self-organizer again).
 
 pub mod burgers;
 pub mod clouds;
