@@ -722,6 +722,32 @@ where
     let t = Instant::now();
     let supports = dcpse.supports(set, ops, None).map_err(d)?;
     let t_neighbors = t.elapsed().as_secs_f64();
+    if !estimate {
+        // Only the values and the diagnostics: built and applied block by block, the stencils
+        // never held whole (the apply counts with the build).
+        let t = Instant::now();
+        let (columns, diagnostics) = dcpse.values_from(set, supports, ops, u, None).map_err(d)?;
+        let t_stencil = t.elapsed().as_secs_f64();
+        let mut vtp = Vec::new();
+        if let Some(path) = vtp_paths.first() {
+            vtp.push((path.clone(), vtp_text(set, &a.field, u, names, &columns, &diagnostics.support)?));
+        }
+        return Ok(Built {
+            stencils: None,
+            diagnostics: Some(diagnostics),
+            columns: Some(columns),
+            estimates: Vec::new(),
+            near_median: None,
+            t_neighbors,
+            t_stencil,
+            t_apply: 0.0,
+            t_estimate: 0.0,
+            t_distribute: None,
+            t_gather: None,
+            vtp,
+            distributed: None,
+        });
+    }
     let t = Instant::now();
     let stencils = dcpse.stencils_from(set, supports, ops, None).map_err(d)?;
     let t_stencil = t.elapsed().as_secs_f64();

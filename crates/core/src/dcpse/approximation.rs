@@ -39,6 +39,11 @@ use crate::spare::Spare;
 
 const BUILD_CHUNK: usize = 128;
 
+/// Rows per block of [`DcPse::values_from`]: the stencils of one block (about 4 MB of weights
+/// for a 2D order-2 gradient) are applied and their buffers refilled by the next block, so a
+/// set's weights never exist at once.
+const VALUE_BLOCK: usize = 1 << 15;
+
 /// A particle prepared for its systems: its neighbours in reference coordinates `ẑ_q`, their row
 /// weights `w_q`, its scaled frame `Ĝ_p`, and (for the residual moments) `x_q − x_p`.
 struct Prep<const D: usize> {
@@ -47,6 +52,13 @@ struct Prep<const D: usize> {
     wq: Vec<Real>,
     dxs: Vec<[Real; D]>,
     g_hat: Matrix<D>,
+}
+
+/// The search structure of the fallback's re-queries over a whole set: by radius, or by count
+/// with the rule of the build.
+enum ReSearch<const D: usize> {
+    Radius(AutoSearch<D>),
+    Count(AutoSearch<D>, CountRule),
 }
 
 /// The reusable scratch of one particle's systems.
@@ -378,8 +390,9 @@ impl<W: Window> DcPse<W> {
     /// neighbours in another order), for a caller that needs the values, not the stencils. The
     /// set is searched, built and applied in its search order ([`DcPse::search_order`]), and only
     /// the values are put back: neighbours sit in nearby memory, the search finds every row in
-    /// order, the stencils are never permuted. Measured against the two stages (∂x, order 2,
-    /// circles; 10⁶ particles in 2D, 3·10⁵ in 3D; medians of 5 in one run): 0.64× the time on a
+    /// order, the stencils are never permuted, and never held whole ([`DcPse::values_from`]).
+    /// Measured against the two stages (∂x, order 2, circles; 10⁶ particles in 2D, 3·10⁵ in 3D;
+    /// medians of 5 in one run, before the blocks of `values_from`): 0.64× the time on a
     /// shuffled jittered grid, 0.70× on uniform random points, 0.79× on a shuffled jittered 3D
     /// grid, 0.82× on 3D clusters, 0.94× on a jittered grid given row by row. The fields of `set`
     /// are not copied. Where any error arises (a stencil that cannot be
@@ -397,13 +410,20 @@ impl<W: Window> DcPse<W> {
     {
         check_len("field (one value per particle)", set.len(), u.len())?;
         let in_place = || self.stencils(set, ops, periodic)?.apply_all(u);
-        let order = match self.search_order(set, ops) {
-            Ok(order) if !order.iter().enumerate().all(|(i, &p)| i == p) => order,
-            _ => return in_place(),
+        let values = |s: &ParticleSet<D, M>, v: &[Real]| {
+            let supports = self.supports(s, ops, periodic)?;
+            Ok::<_, Error>(self.values_from(s, supports, ops, v, periodic)?.0)
         };
+        let order = match self.search_order(set, ops) {
+            Ok(order) => order,
+            Err(_) => return in_place(),
+        };
+        if order.iter().enumerate().all(|(i, &p)| i == p) {
+            return values(set, u).or_else(|_| in_place());
+        }
         let sorted = set.gathered(&order);
         let us: Vec<Real> = order.par_iter().with_min_len(4096).map(|&p| u[p]).collect();
-        let Ok(columns) = self.stencils(&sorted, ops, periodic).and_then(|st| st.apply_all(&us)) else {
+        let Ok(columns) = values(&sorted, &us) else {
             return in_place();
         };
         Ok(columns
@@ -416,6 +436,82 @@ impl<W: Window> DcPse<W> {
                 back
             })
             .collect())
+    }
+
+    /// The values of the stencils [`DcPse::stencils_from`] builds on `supports`, applied to the
+    /// field `u` (one column per operator, in the order of `ops`), with the stencils'
+    /// diagnostics: what a caller that needs the derivatives and not the stencils asks for
+    /// ([`DcPse::derivatives`] calls it on the set in its search order). Sets of more than
+    /// 32 768 particles are built and applied in blocks of that many rows, each block's stencils
+    /// given back to a spare that the next block fills: the weights of the whole set (120 MB for
+    /// a 2D order-2 gradient of 10⁶ particles, first touched page by page) are never allocated,
+    /// and a block's weights are read by the apply while they are still in the cache. Every row
+    /// is the row [`DcPse::stencils_from`] builds (a row depends on its own support only; the
+    /// fallback's re-queries share one search structure over the set), so the values are those
+    /// of [`StencilSet::apply_all`] on its stencils, bit for bit, and so are the diagnostics.
+    /// The set is taken in its given order: one whose order is not local (see
+    /// [`DcPse::search_order`]) is built, but slower than by [`DcPse::stencils_from`].
+    pub fn values_from<const D: usize, M: Kernel<D>, O: Operator<D>>(
+        &self,
+        set: &ParticleSet<D, M>,
+        supports: CountedList,
+        ops: &[O],
+        u: &[Real],
+        periodic: Option<&PeriodicBox<D>>,
+    ) -> Result<(Vec<Vec<Real>>, Diagnostics)>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let n = set.len();
+        check_len("field (one value per particle)", n, u.len())?;
+        check_len("support rows (one per particle)", n, supports.list.len())?;
+        check_len("support radii (one per particle)", n, supports.radius.len())?;
+        if n <= VALUE_BLOCK {
+            let st = self.stencils_from(set, supports, ops, periodic)?;
+            let values = st.apply_all(u)?;
+            return Ok((values, st.diagnostics));
+        }
+        let mut spare = Spare::default();
+        let search = OnceCell::new();
+        let mut values: Vec<Vec<Real>> = (0..ops.len()).map(|_| Vec::with_capacity(n)).collect();
+        let mut diag = Diagnostics {
+            support: Vec::with_capacity(n),
+            condition: Vec::with_capacity(n),
+            moments: vec![Vec::new(); ops.len()],
+            moment_degree: Vec::new(),
+            radius: Vec::with_capacity(n),
+            basis_sizes: Vec::new(),
+            widened: Vec::new(),
+            lowered: Vec::new(),
+        };
+        let mut targets: Vec<usize> = Vec::with_capacity(VALUE_BLOCK);
+        for lo in (0..n).step_by(VALUE_BLOCK) {
+            let hi = (lo + VALUE_BLOCK).min(n);
+            targets.clear();
+            targets.extend(lo..hi);
+            let mut radius = spare.real_room(hi - lo);
+            radius.extend_from_slice(&supports.radius[lo..hi]);
+            let block = CountedList { list: supports.list.rows_range(lo, hi, &mut spare), radius };
+            let st = self.rows_from(set, Some(&targets), block, ops, periodic, &search, &mut spare)?;
+            for (all, v) in values.iter_mut().zip(st.apply_all(u)?) {
+                all.extend_from_slice(&v);
+            }
+            let d = &st.diagnostics;
+            diag.support.extend_from_slice(&d.support);
+            diag.condition.extend_from_slice(&d.condition);
+            diag.radius.extend_from_slice(&d.radius);
+            for (all, m) in diag.moments.iter_mut().zip(&d.moments) {
+                all.extend_from_slice(m);
+            }
+            if lo == 0 {
+                diag.moment_degree.clone_from(&d.moment_degree);
+                diag.basis_sizes.clone_from(&d.basis_sizes);
+            }
+            diag.widened.extend(d.widened.iter().map(|&(p, f)| (p + lo, f)));
+            diag.lowered.extend(d.lowered.iter().map(|&(p, o)| (p + lo, o)));
+            spare.keep(st);
+        }
+        Ok((values, diag))
     }
 
     /// The supports [`DcPse::stencils`] builds `ops` on (before any fallback grows some): every
@@ -520,7 +616,7 @@ impl<W: Window> DcPse<W> {
         let rule = self.count_rule::<D>(m, n - 1, n).ok()??;
         let order = spatial_order(set.positions())?;
         let along = NeighborList::by_count_in(set, rule, periodic, Some(&order), spare).ok()?;
-        let st = self.rows_from(set, Some(&order), along, ops, periodic, spare).ok()?;
+        let st = self.rows_from(set, Some(&order), along, ops, periodic, &OnceCell::new(), spare).ok()?;
         Some(st.rows_permuted(&order, spare))
     }
 
@@ -567,12 +663,12 @@ impl<W: Window> DcPse<W> {
                 list: supports.list.rows_in(&order, spare),
                 radius: order.iter().map(|&p| supports.radius[p]).collect(),
             };
-            if let Ok(st) = self.rows_from(set, Some(&order), permuted, ops, periodic, spare) {
+            if let Ok(st) = self.rows_from(set, Some(&order), permuted, ops, periodic, &OnceCell::new(), spare) {
                 spare.keep_list(Arc::new(supports.list));
                 return Ok(st.rows_permuted(&order, spare));
             }
         }
-        self.rows_from(set, None, supports, ops, periodic, spare)
+        self.rows_from(set, None, supports, ops, periodic, &OnceCell::new(), spare)
     }
 
     /// The stencils of the particles `targets` of `set` (row `i` is particle `targets[i]`; `None`:
@@ -585,6 +681,7 @@ impl<W: Window> DcPse<W> {
         supports: CountedList,
         ops: &[O],
         periodic: Option<&PeriodicBox<D>>,
+        search: &OnceCell<ReSearch<D>>,
         spare: &mut Spare,
     ) -> Result<StencilSet>
     where
@@ -626,19 +723,15 @@ impl<W: Window> DcPse<W> {
         };
         // The search structure for re-queries, built once, when the first particle needs one
         // (a set whose every system solves needs none: building it anyway was 5 % of the build
-        // of 10⁶ particles); widening re-queries only the particles it grows.
-        enum Search<const D: usize> {
-            Radius(AutoSearch<D>),
-            Count(AutoSearch<D>, CountRule),
-        }
-        let search: OnceCell<Search<D>> = OnceCell::new();
-        let search_structure = || -> Result<&Search<D>> {
+        // of 10⁶ particles); widening re-queries only the particles it grows. A caller that
+        // builds a set's rows block by block passes the same cell to every block.
+        let search_structure = || -> Result<&ReSearch<D>> {
             if let Some(s) = search.get() {
                 return Ok(s);
             }
             let s = match rule {
-                None => Search::Radius(AutoSearch::for_queries(set.positions(), set.metrics(), rc)?),
-                Some(r) => Search::Count(
+                None => ReSearch::Radius(AutoSearch::for_queries(set.positions(), set.metrics(), rc)?),
+                Some(r) => ReSearch::Count(
                     AutoSearch::for_count(set.positions(), set.metrics(), |i| set.positions()[i], r.k)?,
                     r,
                 ),
@@ -651,7 +744,7 @@ impl<W: Window> DcPse<W> {
             let mut rows = vec![Vec::new(); ids.len()];
             let mut radii = vec![0.0; ids.len()];
             match search_structure()? {
-                Search::Radius(s) => {
+                ReSearch::Radius(s) => {
                     let grown: Vec<M> = ids.iter().map(|&p| set.metrics()[at(p)].scaled(scale[p] * factor)).collect();
                     let particles: Vec<usize> = ids.iter().map(|&p| at(p)).collect();
                     rows = NeighborList::gather_subset(s, set, &particles, &grown, rc, periodic)?;
@@ -660,7 +753,7 @@ impl<W: Window> DcPse<W> {
                         radii[i] = rc * scale[p] * factor;
                     }
                 }
-                Search::Count(s, r) => {
+                ReSearch::Count(s, r) => {
                     // One search per distinct count (ids that entered the fallback in different
                     // rounds have grown by different factors).
                     let mut groups: Vec<(usize, Vec<usize>)> = Vec::new();
@@ -874,7 +967,7 @@ impl<W: Window> DcPse<W> {
                 NeighborList::by_count_subset(&search, set, targets, &metrics, rule, periodic)?
             }
         };
-        self.rows_from(set, Some(targets), supports, ops, periodic, &mut Spare::default())
+        self.rows_from(set, Some(targets), supports, ops, periodic, &OnceCell::new(), &mut Spare::default())
     }
 
     /// The kernel radius of every row of a given list: `r_c` in the radius rule, the row's

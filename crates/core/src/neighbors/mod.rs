@@ -784,6 +784,16 @@ impl NeighborList {
         (NeighborList { offsets, indices, n_sources: self.n_sources }, vals)
     }
 
+    /// Rows `lo..hi` of this list (the same sources), in buffers from `spare`.
+    pub(crate) fn rows_range(&self, lo: usize, hi: usize, spare: &mut Spare) -> Self {
+        let (a, b) = (self.offsets[lo], self.offsets[hi]);
+        let mut offsets = spare.usize_room(hi - lo + 1);
+        offsets.extend(self.offsets[lo..=hi].iter().map(|&o| o - a));
+        let mut indices = spare.u32_room(b - a);
+        indices.extend_from_slice(&self.indices[a..b]);
+        NeighborList { offsets, indices, n_sources: self.n_sources }
+    }
+
     /// The list whose row `i` is row `order[i]` of this one (in parallel, [`Self::rows_from`]).
     pub(crate) fn rows_in(&self, order: &[usize], spare: &mut Spare) -> Self {
         let src: Vec<u32> = order.iter().map(|&p| p as u32).collect();

@@ -391,3 +391,83 @@ fn derivatives_are_the_stencils_applied_in_any_order() {
     let circles = vec![Iso::new(1.0).unwrap(); pts.len()];
     check(pts, circles, &[Derivative::<3>::dx(), Derivative::of(MultiIndex([0, 0, 2]))]);
 }
+
+/// `DcPse::values_from` builds and applies a large set block by block (32 768 rows) without
+/// holding its stencils: its values and diagnostics are those of `stencils_from` then
+/// `apply_all` on the same supports, bit for bit, with 1 and 2 threads, on sets no block size was
+/// chosen for: 2D uniform random points with two dense clusters, the box's corners and points on
+/// two lines whose supports the fallback widens (in the first block and in later ones: the set is
+/// in its search order), with random tensors, the gradient and the Laplacian (two bases, residual
+/// moments); 3D circles on two slabs. A duplicated particle in a late block is named as
+/// `stencils_from` names it.
+#[test]
+fn values_from_is_the_stencils_applied_block_by_block() {
+    use aniso_particles::dcpse::SupportFallback;
+    fn bits(v: &[f64]) -> Vec<u64> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+    fn check<const D: usize, M: Kernel<D>>(dcpse: &DcPse, set: &ParticleSet<D, M>, ops: &[Derivative<D>]) -> usize
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let u: Vec<f64> = set.positions().iter().map(|x| (3.0 * x[0]).sin() * (2.0 * x[1]).cos() + x[D - 1]).collect();
+        let sup = dcpse.supports(set, ops, None).unwrap();
+        let st = dcpse.stencils_from(set, sup.clone(), ops, None).unwrap();
+        let want = st.apply_all(&u).unwrap();
+        let (got, diag) = dcpse.values_from(set, sup.clone(), ops, &u, None).unwrap();
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        let (again, _) = one.install(|| dcpse.values_from(set, sup, ops, &u, None).unwrap());
+        for k in 0..ops.len() {
+            assert!(bits(&got[k]) == bits(&want[k]), "operator {k}: values differ from the stencils applied");
+            assert!(bits(&again[k]) == bits(&got[k]), "operator {k}: 1 and 2 threads differ");
+        }
+        let d = &st.diagnostics;
+        assert_eq!(diag.support, d.support);
+        assert!(bits(&diag.condition) == bits(&d.condition), "condition estimates differ");
+        assert!(bits(&diag.radius) == bits(&d.radius), "radii differ");
+        assert_eq!(diag.moments.len(), d.moments.len());
+        for (a, b) in diag.moments.iter().zip(&d.moments) {
+            assert!(bits(a) == bits(b), "residual moments differ");
+        }
+        assert_eq!(diag.moment_degree, d.moment_degree);
+        assert_eq!(diag.basis_sizes, d.basis_sizes);
+        assert_eq!(diag.widened, d.widened);
+        assert_eq!(diag.lowered, d.lowered);
+        diag.widened.iter().filter(|w| w.0 >= 32_768).count()
+    }
+    let mut dcpse = DcPse::new(2).unwrap();
+    dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
+
+    let mut pts = sample::uniform_random::<2>(60_000, [0.0; 2], [1.0; 2], 61).unwrap();
+    pts.extend(sample::uniform_random::<2>(4000, [0.2, 0.7], [0.23, 0.73], 62).unwrap());
+    pts.extend(sample::uniform_random::<2>(4000, [0.8, 0.1], [0.801, 0.2], 63).unwrap());
+    pts.extend([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]);
+    for y in [0.15, 0.85] {
+        pts.extend((0..900).map(|i| [0.05 + 0.9 * (i as f64 + 0.5) / 900.0, y]));
+    }
+    let n = pts.len();
+    let t = sample::random_tensors::<2>(n, 1.0 / (n as f64).sqrt(), 3.0, 64).unwrap();
+    let set = ParticleSet::new(pts, t).unwrap();
+    let mut ops = Derivative::<2>::gradient();
+    ops.push(Derivative::laplacian());
+    let set = set.reordered(&dcpse.search_order(&set, &ops).unwrap()).unwrap();
+    let late = check(&dcpse, &set, &ops);
+    assert!(late > 0, "the line's widened supports are meant to reach the later blocks");
+
+    let mut pts = sample::uniform_random::<3>(20_000, [0.0; 3], [0.4, 1.0, 1.0], 65).unwrap();
+    pts.extend(sample::uniform_random::<3>(20_000, [0.6, 0.0, 0.0], [1.0, 1.0, 0.1], 66).unwrap());
+    let n = pts.len();
+    let set = ParticleSet::new(pts.clone(), vec![Iso::new(1.0).unwrap(); n]).unwrap();
+    let ops3 = [Derivative::<3>::dx(), Derivative::of(MultiIndex([0, 0, 2]))];
+    let set = set.reordered(&dcpse.search_order(&set, &ops3).unwrap()).unwrap();
+    check(&dcpse, &set, &ops3);
+
+    let mut dup = set.positions().to_vec();
+    dup[39_000] = dup[40];
+    let set = ParticleSet::new(dup, vec![Iso::new(1.0).unwrap(); n]).unwrap();
+    let sup = dcpse.supports(&set, &ops3, None).unwrap();
+    let want = dcpse.stencils_from(&set, sup.clone(), &ops3, None).unwrap_err().to_string();
+    let got = dcpse.values_from(&set, sup, &ops3, &vec![1.0; n], None).unwrap_err().to_string();
+    assert_eq!(got, want);
+    assert!(got.contains("40") && got.contains("39000"), "{got}");
+}
