@@ -308,23 +308,39 @@ impl Diagnostics {
                 max: *self.support.iter().max().unwrap() as usize,
             }
         };
-        // Largest condition first, ties by particle. Selections, not a sort: the median and
-        // the `k` worst (a full sort of 10⁶ estimates took a tenth of a second, serially).
+        // Largest condition first, ties by particle. Selections, not a sort (a full sort of 10⁶
+        // estimates took a tenth of a second, serially): the median among the values themselves
+        // (selected on their indices it was 10–18 ms of a 10⁶-particle `derive`), a few worst in
+        // one pass.
         let cmp = |a: &usize, b: &usize| self.condition[*b].total_cmp(&self.condition[*a]).then(a.cmp(b));
-        let mut order: Vec<usize> = (0..n).collect();
         let cond_median = if n == 0 {
             0.0
         } else {
-            let (_, mid, _) = order.select_nth_unstable_by(n / 2, cmp);
-            self.condition[*mid]
+            let mut values = self.condition.clone();
+            *values.select_nth_unstable_by(n / 2, |a, b| b.total_cmp(a)).1
         };
         let k = k.min(n);
-        if k > 0 && k < n {
-            order.select_nth_unstable_by(k - 1, cmp);
-        }
-        let mut worst: Vec<usize> = order[..k].to_vec();
-        worst.sort_unstable_by(cmp);
-        let cond_max = (0..n).min_by(cmp).map_or(0.0, |i| self.condition[i]);
+        let worst: Vec<usize> = if k <= 32 {
+            // The k worst so far, worst first; a particle enters where it is worse than the last.
+            let mut worst: Vec<usize> = Vec::with_capacity(k + 1);
+            for i in 0..n {
+                if worst.len() < k || worst.last().is_some_and(|l| cmp(&i, l).is_lt()) {
+                    let at = worst.partition_point(|w| cmp(w, &i).is_lt());
+                    worst.insert(at, i);
+                    worst.truncate(k);
+                }
+            }
+            worst
+        } else {
+            let mut order: Vec<usize> = (0..n).collect();
+            if k < n {
+                order.select_nth_unstable_by(k - 1, cmp);
+            }
+            let mut worst = order[..k].to_vec();
+            worst.sort_unstable_by(cmp);
+            worst
+        };
+        let cond_max = self.condition.iter().copied().max_by(Real::total_cmp).unwrap_or(0.0);
         DiagnosticsSummary {
             support,
             cond_max,

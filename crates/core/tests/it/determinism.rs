@@ -110,7 +110,7 @@ fn diagnostics_summary_matches_a_sort() {
     let c = &st.diagnostics.condition;
     let mut order: Vec<usize> = (0..n).collect();
     order.sort_by(|&a, &b| c[b].total_cmp(&c[a]).then(a.cmp(&b)));
-    for k in [0, 1, 5, n, n + 3] {
+    for k in [0, 1, 5, 40, n, n + 3] {
         let s = st.diagnostics.summary(k);
         assert_eq!(s.cond_max, c[order[0]]);
         assert_eq!(s.cond_median, c[order[n / 2]]);
