@@ -427,15 +427,17 @@ where
     // The output table.
     let t = Instant::now();
     let mut header: Vec<String> = AXES[..D].iter().map(|s| s.to_string()).collect();
-    let mut cols: Vec<Vec<f64>> = (0..D).map(|k| pts.positions.iter().map(|p| p[k]).collect()).collect();
-    for (name, c) in names.iter().zip(columns) {
+    // The coordinates as read (the positions' own columns, not copied out of them).
+    let mut cols: Vec<&[f64]> =
+        AXES[..D].iter().map(|c| pts.table.column(c).expect("checked by dimension()")).collect();
+    for (name, c) in names.iter().zip(&columns) {
         header.push(name.clone());
         cols.push(c);
     }
     if a.estimates {
         for (name, e) in names.iter().zip(&estimates) {
             header.push(format!("err_{name}"));
-            cols.push(e.clone());
+            cols.push(e);
         }
     }
     let written = outputs.write_file(&a.out, |w| csv::write_to(w, &header, &cols).map_err(|e| e.to_string()));

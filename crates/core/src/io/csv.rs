@@ -45,7 +45,7 @@ pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
     let data = data.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(data);
     let parts = rayon::current_num_threads().max(1) * 4;
     if data.len() < (1 << 22) || parts == 1 || data.contains(&b'"') {
-        return parse_sequential(data, file, 0, None);
+        return parse_sequential(data, file, 0, None, 0);
     }
     // The header: the first line with content.
     let mut pos = 0;
@@ -60,7 +60,7 @@ pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
         }
         pos = end;
     }
-    let head = parse_sequential(&data[..header_end], file, 0, None)?;
+    let head = parse_sequential(&data[..header_end], file, 0, None, 0)?;
     // Split the rest into parts at line ends.
     let body = &data[header_end..];
     let mut cuts = vec![0];
@@ -71,8 +71,7 @@ pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
     }
     cuts.push(body.len());
     cuts.dedup();
-    let newlines: Vec<usize> =
-        cuts.par_windows(2).map(|w| body[w[0]..w[1]].iter().filter(|&&b| b == b'\n').count()).collect();
+    let newlines: Vec<usize> = cuts.par_windows(2).map(|w| count_newlines(&body[w[0]..w[1]])).collect();
     let mut first_line = vec![lines_before; newlines.len()];
     for i in 1..newlines.len() {
         first_line[i] = first_line[i - 1] + newlines[i - 1];
@@ -82,7 +81,8 @@ pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
         .zip(&first_line)
         .collect::<Vec<_>>()
         .into_par_iter()
-        .map(|(w, &fl)| parse_sequential(&body[w[0]..w[1]], file, fl, Some(&head.header)))
+        .zip(&newlines)
+        .map(|((w, &fl), &rows)| parse_sequential(&body[w[0]..w[1]], file, fl, Some(&head.header), rows + 1))
         .collect();
     let tables: Vec<Table> = tables.into_iter().collect::<Result<_>>()?;
     // The parts' rows one after another, every part copied into its place in parallel (serial
@@ -118,9 +118,21 @@ pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
     Ok(Table { header: head.header, columns, lines })
 }
 
+/// The line ends of `data`, counted in bytes 255 at a time (a count in `usize` was vectorized
+/// two bytes to a register: 6 % of the samples of reading 10⁶ rows).
+fn count_newlines(data: &[u8]) -> usize {
+    data.chunks(255).map(|c| usize::from(c.iter().fold(0u8, |n, &b| n + u8::from(b == b'\n')))).sum()
+}
+
 /// Parses `data` (lines after `line_offset` lines of the file); with `header`, every line is a
-/// data row of that header.
-fn parse_sequential(data: &[u8], file: &str, line_offset: usize, header: Option<&[String]>) -> Result<Table> {
+/// data row of that header. `rows`: the room reserved for the rows (a guess; more may come).
+fn parse_sequential(
+    data: &[u8],
+    file: &str,
+    line_offset: usize,
+    header: Option<&[String]>,
+    rows: usize,
+) -> Result<Table> {
     let err = |line: usize, column: usize, reason: String| Error::Parse {
         file: file.to_string(),
         line: line + line_offset,
@@ -132,8 +144,9 @@ fn parse_sequential(data: &[u8], file: &str, line_offset: usize, header: Option<
     let mut rd = ::csv::ReaderBuilder::new().has_headers(false).flexible(true).from_reader(data);
     let mut rec = ::csv::ByteRecord::new();
     let mut header: Option<Vec<String>> = header.map(|h| h.to_vec());
-    let mut columns: Vec<Vec<Real>> = vec![Vec::new(); header.as_ref().map_or(0, |h| h.len())];
-    let mut lines = Vec::new();
+    let mut columns: Vec<Vec<Real>> =
+        (0..header.as_ref().map_or(0, |h| h.len())).map(|_| Vec::with_capacity(rows)).collect();
+    let mut lines = Vec::with_capacity(rows);
     loop {
         let more = rd.read_byte_record(&mut rec).map_err(|e| {
             let line = e.position().map_or(1, |p| p.line() as usize);
@@ -284,8 +297,9 @@ fn push_number(out: &mut Vec<u8>, buf: &mut zmij::Buffer, exp: &mut String, v: R
 }
 
 /// Writes named columns as CSV to `w`. Column names must be unique, not empty and free of
-/// commas, quotes and line breaks; every column must have the same length.
-pub fn write_to<W: Write + ?Sized>(w: &mut W, header: &[String], columns: &[Vec<Real>]) -> Result<()> {
+/// commas, quotes and line breaks; every column must have the same length. Columns may be owned
+/// (`Vec<f64>`) or borrowed (`&[f64]`: a table's own columns written without copying them).
+pub fn write_to<W: Write + ?Sized, C: AsRef<[Real]> + Sync>(w: &mut W, header: &[String], columns: &[C]) -> Result<()> {
     crate::error::check_len("columns (one per header name)", header.len(), columns.len())?;
     for (j, h) in header.iter().enumerate() {
         if h.is_empty() || h.contains([',', '"', '\n', '\r']) {
@@ -298,18 +312,21 @@ pub fn write_to<W: Write + ?Sized>(w: &mut W, header: &[String], columns: &[Vec<
             return Err(Error::param("header", format!("column name `{h}` appears twice")));
         }
     }
-    let n = columns.first().map_or(0, |c| c.len());
+    let n = columns.first().map_or(0, |c| c.as_ref().len());
     for (h, c) in header.iter().zip(columns) {
-        crate::error::check_len(&format!("column `{h}`"), n, c.len())?;
+        crate::error::check_len(&format!("column `{h}`"), n, c.as_ref().len())?;
     }
     let io = |e: std::io::Error| Error::Io(format!("write failed: {e}"));
     w.write_all(header.join(",").as_bytes()).map_err(io)?;
     w.write_all(b"\n").map_err(io)?;
-    // Rows formatted in parallel chunks, written in order.
+    // Rows formatted in parallel chunks, written in order a batch of chunks at a time (batches
+    // of 16 chunks, not all of them at once: the disk writes the first batches while the next are
+    // formatted, when the writer syncs as it goes).
     use rayon::prelude::*;
     const ROWS: usize = 16384;
+    const BATCH: usize = 16;
     let chunks: Vec<usize> = (0..n.div_ceil(ROWS)).collect();
-    for batch in chunks.chunks(64) {
+    for batch in chunks.chunks(BATCH) {
         let parts: Vec<Vec<u8>> = batch
             .par_iter()
             .map(|&c| {
@@ -321,7 +338,7 @@ pub fn write_to<W: Write + ?Sized>(w: &mut W, header: &[String], columns: &[Vec<
                         if j > 0 {
                             out.push(b',');
                         }
-                        push_number(&mut out, &mut buf, &mut exp, col[i]);
+                        push_number(&mut out, &mut buf, &mut exp, col.as_ref()[i]);
                     }
                     out.push(b'\n');
                 }
@@ -336,7 +353,7 @@ pub fn write_to<W: Write + ?Sized>(w: &mut W, header: &[String], columns: &[Vec<
 }
 
 /// Writes named columns as CSV to the file `path` (see [`write_to`]).
-pub fn write(path: &Path, header: &[String], columns: &[Vec<Real>]) -> Result<()> {
+pub fn write<C: AsRef<[Real]> + Sync>(path: &Path, header: &[String], columns: &[C]) -> Result<()> {
     let f = std::fs::File::create(path).map_err(|e| Error::Io(format!("cannot write {}: {e}", path.display())))?;
     let mut w = std::io::BufWriter::new(f);
     write_to(&mut w, header, columns).map_err(|e| match e {
@@ -348,6 +365,38 @@ pub fn write(path: &Path, header: &[String], columns: &[Vec<Real>]) -> Result<()
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The count by bytes equals a plain count, on lengths about the 255-byte blocks and on
+    /// blocks of line ends only (the most a byte counter holds).
+    #[test]
+    fn newlines_are_counted_exactly() {
+        let text: Vec<u8> = (0..3000u32).map(|i| if (i * 7919) % 11 < 3 { b'\n' } else { b'1' }).collect();
+        for len in [0, 1, 254, 255, 256, 509, 510, 511, 2999, 3000] {
+            let want = text[..len].iter().filter(|&&b| b == b'\n').count();
+            assert_eq!(count_newlines(&text[..len]), want, "length {len}");
+        }
+        assert_eq!(count_newlines(&[b'\n'; 1000]), 1000);
+    }
+
+    /// Rows over several batches of chunks are written in order, each as its numbers formatted
+    /// one by one; the columns may be borrowed slices.
+    #[test]
+    fn batches_of_rows_are_written_in_order() {
+        let n = 16 * 16384 + 16384 + 5;
+        let a: Vec<Real> = (0..n).map(|i| i as Real * 0.25).collect();
+        let b: Vec<Real> = (0..n).map(|i| (i as Real).sqrt() * -1e-7).collect();
+        let mut out = Vec::new();
+        write_to(&mut out, &["a".to_string(), "b".to_string()], &[a.as_slice(), b.as_slice()]).unwrap();
+        let mut want = b"a,b\n".to_vec();
+        let (mut buf, mut exp) = (zmij::Buffer::new(), String::new());
+        for i in 0..n {
+            push_number(&mut want, &mut buf, &mut exp, a[i]);
+            want.push(b',');
+            push_number(&mut want, &mut buf, &mut exp, b[i]);
+            want.push(b'\n');
+        }
+        assert!(out == want, "the written rows differ from the rows formatted one by one");
+    }
 
     /// Spaces around fields and names, CRLF line ends, blank lines, a byte-order mark and a quoted
     /// field: the values, and the 1-based line of every row and of a bad value.
