@@ -49,6 +49,73 @@ impl<W: Write> Write for Limited<W> {
     }
 }
 
+/// A file writer that, every [`SYNC_AHEAD`] bytes, hands what it has written so far to a thread
+/// of its own to sync, so that the disk writes a large file while its rest is formatted and the
+/// last sync waits only for the tail (the output of a 10⁶-particle `derive`, 58 MB: the sync at
+/// the end was 68 ms, the whole write 0.16 s; now 0.12 s). Small files start no thread.
+struct SyncAhead {
+    inner: io::BufWriter<std::fs::File>,
+    since: usize,
+    /// The syncing thread, started at the first [`SYNC_AHEAD`] bytes, and how to wake it.
+    behind: Option<(std::sync::mpsc::Sender<()>, std::thread::JoinHandle<io::Result<()>>)>,
+}
+
+/// Bytes between two syncs of a [`SyncAhead`].
+const SYNC_AHEAD: usize = 8 << 20;
+
+impl SyncAhead {
+    fn new(file: std::fs::File) -> Self {
+        SyncAhead { inner: io::BufWriter::new(file), since: 0, behind: None }
+    }
+
+    /// Flushes and asks the thread to sync the file (wakes pending at once merge into one sync).
+    fn sync_behind(&mut self) -> io::Result<()> {
+        self.inner.flush()?;
+        if self.behind.is_none() {
+            let file = self.inner.get_ref().try_clone()?;
+            let (tx, rx) = std::sync::mpsc::channel::<()>();
+            let thread = std::thread::spawn(move || {
+                while rx.recv().is_ok() {
+                    while rx.try_recv().is_ok() {}
+                    file.sync_data()?;
+                }
+                Ok(())
+            });
+            self.behind = Some((tx, thread));
+        }
+        if let Some((tx, _)) = &self.behind {
+            // A thread that stopped on an error has dropped its end: `finish` reports the error.
+            let _ = tx.send(());
+        }
+        Ok(())
+    }
+
+    /// Flushes, waits for the thread's syncs and syncs the whole file (data and metadata).
+    fn finish(self) -> io::Result<()> {
+        let file = self.inner.into_inner().map_err(io::IntoInnerError::into_error)?;
+        if let Some((tx, thread)) = self.behind {
+            drop(tx);
+            thread.join().map_err(|_| io::Error::other("the thread syncing the file panicked"))??;
+        }
+        file.sync_all()
+    }
+}
+
+impl Write for SyncAhead {
+    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+        self.inner.write_all(buf)?;
+        self.since += buf.len();
+        if self.since >= SYNC_AHEAD {
+            self.since = 0;
+            self.sync_behind()?;
+        }
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> io::Result<()> {
+        self.inner.flush()
+    }
+}
+
 /// What a path resolves to, for comparisons: its canonical form, and the file's identity when it
 /// exists.
 #[derive(Clone, Debug, PartialEq)]
@@ -167,14 +234,12 @@ impl Outputs {
         write: impl FnOnce(&mut dyn Write) -> Result<(), String>,
     ) -> Result<(), String> {
         let tmp = self.temp_name(target);
-        let file = std::fs::File::create(&tmp).map_err(|e| format!("cannot write {}: {e}", target.display()))?;
+        let cannot = |e: &dyn std::fmt::Display| format!("cannot write {}: {e}", target.display());
+        let file = std::fs::File::create(&tmp).map_err(|e| cannot(&e))?;
         self.staged.push((tmp.clone(), target.to_path_buf()));
-        let mut w = Limited { inner: io::BufWriter::new(file), limit: write_limit() };
-        write(&mut w).map_err(|e| format!("cannot write {}: {e}", target.display()))?;
-        w.flush().map_err(|e| format!("cannot write {}: {e}", target.display()))?;
-        let file = w.inner.into_inner().map_err(|e| format!("cannot write {}: {}", target.display(), e.error()))?;
-        file.sync_all().map_err(|e| format!("cannot write {}: {e}", target.display()))?;
-        Ok(())
+        let mut w = Limited { inner: SyncAhead::new(file), limit: write_limit() };
+        write(&mut w).map_err(|e| cannot(&e))?;
+        w.inner.finish().map_err(|e| cannot(&e))
     }
 
     /// A temporary folder standing in for the registered output folder `target` until commit.
@@ -297,6 +362,47 @@ mod tests {
         assert!(o.output("--report", &d.join("o.csv")).unwrap_err().contains("--out"));
         assert!(o.output("--out", Path::new("/dev/null")).unwrap_err().contains("not a regular file"));
         assert!(o.output("--out", &d.join("missing").join("o.csv")).unwrap_err().contains("cannot be used"));
+    }
+
+    /// A file of several sync intervals (the syncing thread started, woken in writes of every
+    /// size, from single bytes to more than an interval at once) is written whole and in order;
+    /// one that fails after the thread started leaves nothing, and the old file survives.
+    #[test]
+    fn large_files_synced_as_they_are_written_arrive_whole() {
+        let d = dir("large");
+        let target = d.join("big.csv");
+        std::fs::write(&target, "old").unwrap();
+        let byte = |i: usize| (i.wrapping_mul(2_654_435_761) >> 7) as u8;
+        let total = 3 * SYNC_AHEAD + 12_345;
+        let sizes = [1, 7, 4096, 1 << 20, SYNC_AHEAD + 3];
+        let write_all = |w: &mut dyn Write, stop: usize| -> Result<(), String> {
+            let (mut at, mut k) = (0, 0);
+            while at < total {
+                if at >= stop {
+                    return Err("the run failed while writing".into());
+                }
+                let len = sizes[k % sizes.len()].min(total - at);
+                let chunk: Vec<u8> = (at..at + len).map(byte).collect();
+                w.write_all(&chunk).map_err(|e| e.to_string())?;
+                (at, k) = (at + len, k + 1);
+            }
+            Ok(())
+        };
+        {
+            let mut o = Outputs::new();
+            o.output("--out", &target).unwrap();
+            let r = o.write_file(&target, |w| write_all(w, 2 * SYNC_AHEAD));
+            assert!(r.unwrap_err().contains("failed while writing"));
+        }
+        assert_eq!(std::fs::read_to_string(&target).unwrap(), "old");
+        assert_eq!(std::fs::read_dir(&d).unwrap().count(), 1, "a temporary file was left behind");
+        let mut o = Outputs::new();
+        o.output("--out", &target).unwrap();
+        o.write_file(&target, |w| write_all(w, usize::MAX)).unwrap();
+        o.commit().unwrap();
+        let back = std::fs::read(&target).unwrap();
+        assert_eq!(back.len(), total);
+        assert!(back.iter().enumerate().all(|(i, &b)| b == byte(i)), "the bytes differ from those written");
     }
 
     #[test]
