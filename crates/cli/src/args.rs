@@ -99,7 +99,8 @@ pub struct DeriveArgs {
     pub min_order: Option<usize>,
     /// A particle whose estimated error (METHOD §9: the stencil's residual moments with DC-PSE
     /// estimates of the next derivatives) exceeds this many times the median over its own support,
-    /// and 1 % of the largest estimate, is reported as suspect.
+    /// 1 % of the largest estimate and 1000 times the rounding in its own value (ε Σ |w| |u|), is
+    /// reported as suspect.
     #[arg(long, value_name = "F", default_value_t = 10.0)]
     pub suspect_factor: f64,
     /// Estimate every particle's error whatever the size (by default up to 200 000 particles,

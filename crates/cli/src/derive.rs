@@ -114,6 +114,34 @@ struct Report {
     warnings: Vec<String>,
 }
 
+/// How far rounding moves an estimated error at a particle: `ε (Σ_q |w_pq| |u_q| + |d_p| |u_p|)`
+/// for every row `p < rows` of `s` (`abs_u`: `|u|` at the stencil's columns, the row's own value
+/// at `p`), the size of the rounding in the operator's own value there. The estimates of a field
+/// that the operator differentiates exactly (a polynomial of degree below its order) are of that
+/// size, and so are the neighbours' they are compared with: an estimate under
+/// [`ROUNDING_FLOOR`] times it is no suspect, whatever its neighbours'.
+pub(crate) fn rounding_level(s: &Stencil, abs_u: &[f64], rows: usize) -> Vec<f64> {
+    let list = s.neighbors();
+    let (w, diag) = (s.weights(), s.diagonal());
+    let mut at = 0;
+    (0..rows)
+        .map(|p| {
+            let row = list.row(p);
+            let off: f64 = row.iter().zip(&w[at..at + row.len()]).map(|(&q, wq)| wq.abs() * abs_u[q as usize]).sum();
+            at += row.len();
+            f64::EPSILON * (off + diag.map_or(0.0, |d| d[p].abs() * abs_u[p]))
+        })
+        .collect()
+}
+
+/// Estimated errors below this many times their particle's [`rounding_level`] are rounding, not
+/// suspects. Measured with ∂x, ∂y and Δ at order 2 on 30 000 uniform random points with the
+/// corners, two clusters, a thin strip, and the first with random tensors:
+/// - for u = x² − 3xy + 2y² + x, which the operators differentiate exactly, the estimates the
+///   neighbourhood rule flagged (58 to 754 particles) came to at most 17 times the level;
+/// - for sin 3x cos 2y, the suspects came to at least 5.7·10⁷ times it.
+pub(crate) const ROUNDING_FLOOR: f64 = 1e3;
+
 /// The median of a slice (sorted copy; 0 for an empty one).
 pub(crate) fn median(v: &[f64]) -> f64 {
     let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
@@ -347,6 +375,7 @@ where
         columns,
         estimates,
         near_median,
+        rounding,
         t_neighbors: t_nb,
         t_stencil: t_st,
         t_apply,
@@ -375,6 +404,7 @@ where
     };
     let mut est_report = Vec::new();
     let mut suspects: Vec<(usize, f64)> = Vec::new();
+    let abs_u: Vec<f64> = u.iter().map(|v| v.abs()).collect();
     for (j, (e, col)) in estimates.iter().zip(&columns).enumerate() {
         let abs: Vec<f64> = e.iter().map(|v| v.abs()).collect();
         let med = median(&abs);
@@ -395,6 +425,11 @@ where
         // alike) among the errors that matter (at least 1 % of the largest).
         // The median over the support: from the stencils here, or as the ranks computed it.
         let mut near = Vec::new();
+        let level = match (&stencils, &rounding) {
+            (Some(st), _) => rounding_level(&st.stencils[j], &abs_u, abs.len()),
+            (None, Some(r)) => r[j].clone(),
+            (None, None) => unreachable!("estimates come with the stencils or their rounding levels"),
+        };
         for (p, &v) in abs.iter().enumerate() {
             if !(v >= 0.01 * max) {
                 continue;
@@ -408,7 +443,8 @@ where
                 (None, Some(m)) => m[j][p],
                 (None, None) => unreachable!("estimates come with the stencils or their supports' medians"),
             };
-            if v > a.suspect_factor * m {
+            // Rounding is no suspect, however it compares with the neighbours' rounding.
+            if v > a.suspect_factor * m && v > ROUNDING_FLOOR * level[p] {
                 suspects.push((p, v / scale));
             }
         }
@@ -521,6 +557,8 @@ struct Built {
     /// Per operator, the median of the estimated errors over every particle's support (from the
     /// ranks of a distributed run; one process reads its stencils).
     near_median: Option<Vec<Vec<f64>>>,
+    /// Per operator, every particle's [`rounding_level`] (as `near_median`).
+    rounding: Option<Vec<Vec<f64>>>,
     t_neighbors: f64,
     t_stencil: f64,
     t_apply: f64,
@@ -601,6 +639,15 @@ where
         (_, Some(m)) => Some(m.iter().map(|v| back(v)).collect()),
         _ => None,
     };
+    // The rounding levels likewise, on the reordered particles' own values.
+    let rounding = match (&built.stencils, &built.rounding) {
+        (Some(st), _) if !built.estimates.is_empty() => {
+            let abs_us: Vec<f64> = us.iter().map(|v| v.abs()).collect();
+            Some(st.stencils.iter().map(|s| back(&rounding_level(s, &abs_us, s.rows()))).collect())
+        }
+        (_, Some(r)) => Some(r.iter().map(|v| back(v)).collect()),
+        _ => None,
+    };
     let diagnostics = match &built.diagnostics {
         Some(d) => Some(d.reordered(&rank).map_err(|e| e.to_string())?),
         None => None,
@@ -621,6 +668,7 @@ where
         columns,
         estimates,
         near_median: near,
+        rounding,
         // The reordering counts with the search, putting the results back with the apply.
         t_neighbors: t_order + built.t_neighbors,
         t_apply: built.t_apply + t_back,
@@ -705,6 +753,7 @@ where
             columns: g.columns,
             estimates: g.estimates.unwrap_or_default(),
             near_median: g.near_median,
+            rounding: g.rounding,
             t_neighbors: 0.0,
             t_stencil: g.t_stencil,
             t_apply: g.t_apply,
@@ -740,6 +789,7 @@ where
             columns: Some(columns),
             estimates: Vec::new(),
             near_median: None,
+            rounding: None,
             t_neighbors,
             t_stencil,
             t_apply: 0.0,
@@ -770,6 +820,7 @@ where
         columns: Some(columns),
         estimates,
         near_median: None,
+        rounding: None,
         t_neighbors,
         t_stencil,
         t_apply,

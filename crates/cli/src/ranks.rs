@@ -105,6 +105,9 @@ pub struct Gathered<const D: usize, M> {
     pub estimates: Option<Vec<Vec<f64>>>,
     /// Per operator, the median estimated error over every particle's support (as `estimates`).
     pub near_median: Option<Vec<Vec<f64>>>,
+    /// Per operator, every particle's rounding level ([`crate::derive::rounding_level`], as
+    /// `estimates`).
+    pub rounding: Option<Vec<Vec<f64>>>,
     /// Seconds estimating errors.
     pub t_estimate: f64,
     /// This process's pieces (one per rank with `--ranks`, its own under MPI).
@@ -196,8 +199,15 @@ where
     let t = Instant::now();
     let mut est_owned = Vec::new();
     let mut near_owned = Vec::new();
+    let mut rounding_owned = Vec::new();
     if estimate {
         est_owned = dist::leading_term(c, &dec, &owned.local, &st, &owned.fields[0])?;
+        // |u| at every local particle, ghosts included: the rounding levels of the owned rows.
+        let abs_u: Vec<f64> = owned.fields[0].iter().map(|v| v.abs()).collect();
+        let abs_u = local.refresh(c, &abs_u)?;
+        for s in &st.stencils {
+            rounding_owned.push(crate::derive::rounding_level(s, &abs_u, owned.fields[0].len()));
+        }
         for (e, s) in est_owned.iter().zip(&st.stencils) {
             let abs: Vec<f64> = e.iter().map(|v| v.abs()).collect();
             let all = local.refresh(c, &abs)?;
@@ -225,6 +235,7 @@ where
     };
     let estimates = gather_all(&est_owned)?;
     let near_median = gather_all(&near_owned)?;
+    let rounding = gather_all(&rounding_owned)?;
     let columns: Vec<Option<Vec<f64>>> = values.iter().map(|v| gather(v)).collect::<Result<_>>()?;
     let d = &st.diagnostics;
     let f64s = |v: &[u32]| v.iter().map(|&x| x as f64).collect::<Vec<_>>();
@@ -265,6 +276,7 @@ where
         diagnostics,
         estimates,
         near_median,
+        rounding,
         t_estimate,
         pieces: vec![piece],
         t_distribute,

@@ -630,6 +630,60 @@ fn suspects_and_estimates_track_the_true_errors() {
     }
 }
 
+/// A field the operators differentiate exactly (a quadratic, order 2) has errors at the level of
+/// rounding only, and so have its estimates: no particle is a suspect, on point sets that no
+/// lattice made (uniform random points with the box's corners, isotropic and with random
+/// tensors; two clusters). The neighbourhood rule alone flagged 58 to 754 particles of such sets
+/// (rounding compared with rounding).
+#[test]
+fn rounding_is_no_suspect() {
+    let d = folder("rounding");
+    let mut uniform = sample::uniform_random::<2>(6000, [0.0; 2], [1.0; 2], 71).unwrap();
+    uniform.extend([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]]);
+    let mut clusters = sample::uniform_random::<2>(3000, [0.2, 0.2], [0.35, 0.3], 72).unwrap();
+    clusters.extend(sample::uniform_random::<2>(3000, [0.6, 0.5], [0.64, 0.9], 73).unwrap());
+    let f = |x: &[f64; 2]| x[0] * x[0] - 3.0 * x[0] * x[1] + 2.0 * x[1] * x[1] + x[0];
+    let exact = |x: &[f64; 2]| [2.0 * x[0] - 3.0 * x[1] + 1.0, -3.0 * x[0] + 4.0 * x[1], 6.0];
+    for (name, pts, tensors) in
+        [("uniform", &uniform, false), ("tensors", &uniform, true), ("clusters", &clusters, false)]
+    {
+        let (p, o, r) =
+            (d.join(format!("{name}.csv")), d.join(format!("{name}_o.csv")), d.join(format!("{name}.json")));
+        let mut text = String::from("x,y,u\n");
+        for x in pts.iter() {
+            text += &format!("{},{},{}\n", x[0], x[1], f(x));
+        }
+        std::fs::write(&p, text).unwrap();
+        let mut args = vec!["derive", "--points", s(&p), "--field", "u", "--op", "dx,dy,lap", "--estimates"];
+        let t = d.join(format!("{name}_t.csv"));
+        if tensors {
+            let h = 1.0 / (pts.len() as f64).sqrt();
+            let ts = sample::random_tensors::<2>(pts.len(), h, 4.0, 74).unwrap();
+            let mut text = String::from("t00,t01,t10,t11\n");
+            for m in &ts {
+                let a = m.smoothing_tensor();
+                text += &format!("{:e},{:e},{:e},{:e}\n", a[(0, 0)], a[(0, 1)], a[(1, 0)], a[(1, 1)]);
+            }
+            std::fs::write(&t, text).unwrap();
+            args.extend(["--tensors", s(&t)]);
+        }
+        args.extend(["--out", s(&o), "--report", s(&r)]);
+        let run = tool(&args);
+        assert_eq!(run.code, 0, "{name}: {}", run.stderr);
+        // Exact to rounding: the derivatives, and the estimates of their errors.
+        let out = csv::read(&o).unwrap();
+        for (k, op) in ["dx", "dy", "lap"].iter().enumerate() {
+            let (v, e) = (out.column(op).unwrap(), out.column(&format!("err_{op}")).unwrap());
+            let worst = pts.iter().enumerate().map(|(i, x)| (v[i] - exact(x)[k]).abs()).fold(0.0, f64::max);
+            let est = e.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+            assert!(worst < 1e-6 && est < 1e-6, "{name} {op}: error {worst:e}, estimate {est:e}");
+        }
+        let j = json(&r);
+        assert_eq!(j["suspect"]["count"].as_u64(), Some(0), "{name}: {}", j["suspect"]);
+        assert!(!run.stderr.contains("estimated error above"), "{name}: {}", run.stderr);
+    }
+}
+
 #[test]
 fn output_is_exact_valid_and_warned() {
     let d = folder("out");
