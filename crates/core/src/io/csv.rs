@@ -45,7 +45,7 @@ pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
     let data = data.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(data);
     let parts = rayon::current_num_threads().max(1) * 4;
     if data.len() < (1 << 22) || parts == 1 || data.contains(&b'"') {
-        return parse_sequential(data, file, 0, None, 0);
+        return parse_table(data, file);
     }
     // The header: the first line with content.
     let mut pos = 0;
@@ -60,7 +60,12 @@ pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
         }
         pos = end;
     }
-    let head = parse_sequential(&data[..header_end], file, 0, None, 0)?;
+    let head = parse_table(&data[..header_end], file)?;
+    // Rows in the header's line: records end in a lone `\r`, which the cuts at line feeds do not
+    // see (all the rows were lost so, before): parsed in one go.
+    if head.rows() > 0 {
+        return parse_table(data, file);
+    }
     // Split the rest into parts at line ends.
     let body = &data[header_end..];
     let mut cuts = vec![0];
@@ -76,26 +81,21 @@ pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
     for i in 1..newlines.len() {
         first_line[i] = first_line[i - 1] + newlines[i - 1];
     }
-    let tables: Vec<Result<Table>> = cuts
-        .windows(2)
-        .zip(&first_line)
-        .collect::<Vec<_>>()
-        .into_par_iter()
-        .zip(&newlines)
-        .map(|((w, &fl), &rows)| parse_sequential(&body[w[0]..w[1]], file, fl, Some(&head.header), rows + 1))
-        .collect();
-    let tables: Vec<Table> = tables.into_iter().collect::<Result<_>>()?;
-    // The parts' rows one after another, every part copied into its place in parallel (serial
-    // appends were 20–30 ms of reading 10⁶ rows, most of it the first touch of the columns).
-    let rows = tables.iter().map(Table::rows).sum();
-    let mut columns = vec![vec![0.0; rows]; head.header.len()];
-    let mut lines = vec![0; rows];
-    let mut places = Vec::with_capacity(tables.len());
+    // Every part parsed straight into its place in the columns: a part has a row per line at
+    // most (a line end closes a part but the last), and fewer only where lines are blank (then
+    // the parts are moved together). Parts parsed into tables of their own and copied into the
+    // columns afterwards touched 32 MB twice at 10⁶ rows of three columns (8 000 page faults).
+    let places: Vec<usize> =
+        cuts.windows(2).zip(&newlines).map(|(w, &nl)| nl + usize::from(body[w[1] - 1] != b'\n')).collect();
+    let total: usize = places.iter().sum();
+    let width = head.header.len();
+    let mut columns = vec![vec![0.0; total]; width];
+    let mut lines = vec![0; total];
+    let mut parts = Vec::with_capacity(places.len());
     {
         let mut col_rest: Vec<&mut [Real]> = columns.iter_mut().map(Vec::as_mut_slice).collect();
         let mut line_rest = lines.as_mut_slice();
-        for t in &tables {
-            let r = t.rows();
+        for &r in &places {
             let cols: Vec<&mut [Real]> = col_rest
                 .iter_mut()
                 .map(|c| {
@@ -106,16 +106,92 @@ pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
                 .collect();
             let (head, tail) = std::mem::take(&mut line_rest).split_at_mut(r);
             line_rest = tail;
-            places.push((cols, head));
+            parts.push(Places { cols, lines: head, len: 0, over: false });
         }
-        places.into_par_iter().zip(tables.par_iter()).for_each(|((cols, ls), t)| {
-            for (dst, src) in cols.into_iter().zip(&t.columns) {
-                dst.copy_from_slice(src);
+    }
+    let found: Vec<Result<Option<usize>>> = parts
+        .into_par_iter()
+        .zip(cuts.par_windows(2))
+        .zip(&first_line)
+        .map(|((mut out, w), &fl)| {
+            parse_sequential(&body[w[0]..w[1]], file, fl, Some(&head.header), &mut out)?;
+            Ok(if out.over { None } else { Some(out.len) })
+        })
+        .collect();
+    // More rows than line ends (records ended by a lone `\r`): parsed again in one go.
+    let found: Vec<Option<usize>> = found.into_iter().collect::<Result<_>>()?;
+    let Some(found) = found.into_iter().collect::<Option<Vec<usize>>>() else {
+        return parse_table(data, file);
+    };
+    // Blank lines left room: the parts' rows moved together.
+    if found != places {
+        let (mut to, mut from) = (0, 0);
+        for (&f, &p) in found.iter().zip(&places) {
+            for c in columns.iter_mut() {
+                c.copy_within(from..from + f, to);
             }
-            ls.copy_from_slice(&t.lines);
-        });
+            lines.copy_within(from..from + f, to);
+            to += f;
+            from += p;
+        }
+        for c in columns.iter_mut() {
+            c.truncate(to);
+        }
+        lines.truncate(to);
     }
     Ok(Table { header: head.header, columns, lines })
+}
+
+/// Where [`parse_sequential`] puts the rows it reads.
+trait Rows {
+    /// Room for about `rows` rows of `width` values (a guess; more may come).
+    fn start(&mut self, width: usize, rows: usize);
+    /// Value `j` of the current row.
+    fn value(&mut self, j: usize, v: Real);
+    /// The current row, at its 1-based line, is complete.
+    fn end_row(&mut self, line: usize);
+}
+
+impl Rows for Table {
+    fn start(&mut self, width: usize, rows: usize) {
+        self.columns = (0..width).map(|_| Vec::with_capacity(rows)).collect();
+        self.lines = Vec::with_capacity(rows);
+    }
+    fn value(&mut self, j: usize, v: Real) {
+        self.columns[j].push(v);
+    }
+    fn end_row(&mut self, line: usize) {
+        self.lines.push(line);
+    }
+}
+
+/// A part's place in the columns: room for as many rows as it has lines.
+struct Places<'a> {
+    cols: Vec<&'a mut [Real]>,
+    lines: &'a mut [usize],
+    /// Rows written.
+    len: usize,
+    /// Whether more rows came than there was room for (the rows past the room are dropped).
+    over: bool,
+}
+
+impl Rows for Places<'_> {
+    fn start(&mut self, _: usize, _: usize) {}
+    fn value(&mut self, j: usize, v: Real) {
+        match self.cols[j].get_mut(self.len) {
+            Some(slot) => *slot = v,
+            None => self.over = true,
+        }
+    }
+    fn end_row(&mut self, line: usize) {
+        match self.lines.get_mut(self.len) {
+            Some(slot) => {
+                *slot = line;
+                self.len += 1;
+            }
+            None => self.over = true,
+        }
+    }
 }
 
 /// The line ends of `data`, counted in bytes 255 at a time (a count in `usize` was vectorized
@@ -124,15 +200,16 @@ fn count_newlines(data: &[u8]) -> usize {
     data.chunks(255).map(|c| usize::from(c.iter().fold(0u8, |n, &b| n + u8::from(b == b'\n')))).sum()
 }
 
-/// Parses `data` (lines after `line_offset` lines of the file); with `header`, every line is a
-/// data row of that header. `rows`: the room reserved for the rows (a guess; more may come).
-fn parse_sequential(
+/// Parses `data` (lines after `line_offset` lines of the file) into `out`, and returns the
+/// header: with `header`, every line is a data row of that header, else the first line with
+/// content is the header.
+fn parse_sequential<R: Rows>(
     data: &[u8],
     file: &str,
     line_offset: usize,
     header: Option<&[String]>,
-    rows: usize,
-) -> Result<Table> {
+    out: &mut R,
+) -> Result<Vec<String>> {
     let err = |line: usize, column: usize, reason: String| Error::Parse {
         file: file.to_string(),
         line: line + line_offset,
@@ -144,9 +221,9 @@ fn parse_sequential(
     let mut rd = ::csv::ReaderBuilder::new().has_headers(false).flexible(true).from_reader(data);
     let mut rec = ::csv::ByteRecord::new();
     let mut header: Option<Vec<String>> = header.map(|h| h.to_vec());
-    let mut columns: Vec<Vec<Real>> =
-        (0..header.as_ref().map_or(0, |h| h.len())).map(|_| Vec::with_capacity(rows)).collect();
-    let mut lines = Vec::with_capacity(rows);
+    if let Some(h) = &header {
+        out.start(h.len(), 0);
+    }
     loop {
         let more = rd.read_byte_record(&mut rec).map_err(|e| {
             let line = e.position().map_or(1, |p| p.line() as usize);
@@ -179,7 +256,7 @@ fn parse_sequential(
                     }
                     h.push(name.to_string());
                 }
-                columns = vec![Vec::new(); h.len()];
+                out.start(h.len(), 0);
                 header = Some(h);
             }
             Some(h) => {
@@ -198,14 +275,20 @@ fn parse_sequential(
                     if !v.is_finite() {
                         return Err(err(line, j + 1, format!("`{t}` is not finite")));
                     }
-                    columns[j].push(v);
+                    out.value(j, v);
                 }
-                lines.push(line + line_offset);
+                out.end_row(line + line_offset);
             }
         }
     }
-    let header = header.ok_or_else(|| err(1, 1, "empty file: a header line is required".into()))?;
-    Ok(Table { header, columns, lines })
+    header.ok_or_else(|| err(1, 1, "empty file: a header line is required".into()))
+}
+
+/// [`parse_sequential`] into a table of its own.
+fn parse_table(data: &[u8], file: &str) -> Result<Table> {
+    let mut t = Table { header: Vec::new(), columns: Vec::new(), lines: Vec::new() };
+    t.header = parse_sequential(data, file, 0, None, &mut t)?;
+    Ok(t)
 }
 
 /// Parses CSV text (see [`parse_bytes`]).
@@ -376,6 +459,44 @@ mod tests {
             assert_eq!(count_newlines(&text[..len]), want, "length {len}");
         }
         assert_eq!(count_newlines(&[b'\n'; 1000]), 1000);
+    }
+
+    /// The parallel parse (parts parsed into their places in the columns) equals the parse in
+    /// one part on texts large enough to be cut: line ends `\n`, `\r\n`, a lone `\r`, and the
+    /// two last mixed (more records than line feeds: parsed again in one go), runs of blank lines, no line end after
+    /// the last row, and rows of one part fewer than its lines.
+    #[test]
+    fn parts_parse_into_place_as_one_part() {
+        for (eol, blank_every, last_eol) in [
+            ("\n", 0, true),
+            ("\n", 0, false),
+            ("\r\n", 37, true),
+            ("\r", 0, true),
+            ("\r\r", 0, true),
+            ("\n", 5000, false),
+        ] {
+            let mut text = String::from("x , y,u");
+            text += if eol == "\r\r" { "\n" } else { eol };
+            let mut i = 0u64;
+            while text.len() <= (1 << 22) + 4096 {
+                if blank_every > 0 && i % blank_every == 3 {
+                    text += eol;
+                    text += "  ";
+                    text += eol;
+                }
+                text += &format!("{},{},{}", i as f64 * 1e-3, (i as f64).sqrt(), -(i as f64 * 0.1).sin());
+                // "\r\r": a row ended by a lone `\r` every other row, the others by `\n`.
+                text += if eol == "\r\r" { ["\n", "\r"][(i % 2) as usize] } else { eol };
+                i += 1;
+            }
+            if !last_eol {
+                text.truncate(text.len() - eol.len());
+            }
+            let want = parse_table(text.as_bytes(), "t").unwrap();
+            let got = parse(&text, "t").unwrap();
+            assert_eq!(got.rows(), i as usize, "eol {eol:?} blank {blank_every} last {last_eol}");
+            assert_eq!(got, want, "eol {eol:?} blank {blank_every} last {last_eol}");
+        }
     }
 
     /// Rows over several batches of chunks are written in order, each as its numbers formatted
