@@ -488,219 +488,249 @@ where
         }
         (cl, ids, pts, inv)
     });
-    // Per chunk: the row lengths, the concatenated rows and the radii.
-    type Chunk = (Vec<usize>, Vec<u32>, Vec<Real>);
-    let chunks: Vec<Result<Chunk>> = (0..n.div_ceil(CHUNK))
-        .into_par_iter()
-        .map(|c| {
-            let range = c * CHUNK..((c + 1) * CHUNK).min(n);
-            let mut counts = Vec::with_capacity(range.len());
-            let mut radii = Vec::with_capacity(range.len());
-            let mut idx: Vec<u32> = Vec::with_capacity(range.len() * (k + k / 2));
-            // (squared distance as its bit pattern, index): non-negative floats order as their
-            // bits, and integer comparisons select faster.
-            let mut buf = Found::default();
-            let mut runs: Vec<(u32, u32)> = Vec::with_capacity(64);
-            let mut heap: Vec<u64> = Vec::with_capacity(k);
-            let mut last: Option<Real> = None;
-            // The periodic images of a target (at most 3^D), reused across queries.
-            let mut centers = [[0.0; D]; 27];
-            for s_i in range {
-                let p = order.map_or(s_i, |o| o[s_i]);
-                let xp = targets[p];
-                let mp = &metrics[p];
-                let hw = mp.half_widths();
-                let ext = mp.extent();
-                // Isotropic metrics scale |dx|²; tensors apply G.
-                let iso = M::ISOTROPIC;
-                let g = mp.frame();
-                let inv_h2 = g[(0, 0)] * g[(0, 0)];
-                // The target's own position in the cell list's order (u32::MAX: none).
-                let me_pos = match (self_index, &cells) {
-                    (SelfIndex::Identity, Some((cl, ..))) if cl.in_order() => p as u32,
-                    (SelfIndex::Ids(ids), Some((cl, ..))) if cl.in_order() => ids[p] as u32,
-                    (SelfIndex::Identity, Some((_, _, _, inv))) => inv[p],
-                    (SelfIndex::Ids(ids), Some((_, _, _, inv))) => inv[ids[p]],
-                    _ => u32::MAX,
+    // One chunk's rows into `out` (its lengths, concatenated rows and radii; the scratch of
+    // the search reused).
+    let search_chunk = |c: usize, out: &mut ChunkRows| -> Result<()> {
+        let range = c * CHUNK..((c + 1) * CHUNK).min(n);
+        let ChunkRows { counts, idx, radii, buf, runs, heap } = out;
+        counts.clear();
+        idx.clear();
+        radii.clear();
+        let mut last: Option<Real> = None;
+        // The periodic images of a target (at most 3^D), reused across queries.
+        let mut centers = [[0.0; D]; 27];
+        for s_i in range {
+            let p = order.map_or(s_i, |o| o[s_i]);
+            let xp = targets[p];
+            let mp = &metrics[p];
+            let hw = mp.half_widths();
+            let ext = mp.extent();
+            // Isotropic metrics scale |dx|²; tensors apply G.
+            let iso = M::ISOTROPIC;
+            let g = mp.frame();
+            let inv_h2 = g[(0, 0)] * g[(0, 0)];
+            // The target's own position in the cell list's order (u32::MAX: none).
+            let me_pos = match (self_index, &cells) {
+                (SelfIndex::Identity, Some((cl, ..))) if cl.in_order() => p as u32,
+                (SelfIndex::Ids(ids), Some((cl, ..))) if cl.in_order() => ids[p] as u32,
+                (SelfIndex::Identity, Some((_, _, _, inv))) => inv[p],
+                (SelfIndex::Ids(ids), Some((_, _, _, inv))) => inv[ids[p]],
+                _ => u32::MAX,
+            };
+            let mut s = last.map_or_else(|| global_guess(mp, k, sources.len(), &lo, &hi), |r| r * 1.06);
+            let radius = loop {
+                // The ball of radius s in the metric lies in the box x_p ± s·hw.
+                let half: [Real; D] = std::array::from_fn(|j| s * hw[j] * (1.0 + 1e-12));
+                if let Some(b) = periodic {
+                    for j in 0..D {
+                        if b.periodic[j] && 2.0 * half[j] >= b.hi[j] - b.lo[j] {
+                            return Err(Error::param(
+                                "support",
+                                format!(
+                                    "particle {p}: a support of {k} neighbours reaches {} along axis {j}, not below half the periodic length {}",
+                                    half[j],
+                                    b.hi[j] - b.lo[j]
+                                ),
+                            ));
+                        }
+                    }
+                }
+                let r = s * ext * (1.0 + 1e-12);
+                let s2 = s * s;
+                buf.clear();
+                // The periodic images of the target whose box reaches into the box.
+                let mut nc = 0;
+                match periodic {
+                    None => {
+                        centers[0] = xp;
+                        nc = 1;
+                    }
+                    Some(b) => for_each_image(b, &xp, &half, &mut |c: &[Real; D]| {
+                        centers[nc] = *c;
+                        nc += 1;
+                    }),
+                }
+                // The metric ball lies in the box: the distance alone decides.
+                let dist2 = |center: &[Real; D], xq: &[Real; D]| -> Real {
+                    let dx: [Real; D] = std::array::from_fn(|j| center[j] - xq[j]);
+                    if iso {
+                        inv_h2 * dx.iter().map(|v| v * v).sum::<Real>()
+                    } else {
+                        (g * Vector::<D>::from(dx)).norm_squared()
+                    }
                 };
-                let mut s = last.map_or_else(|| global_guess(mp, k, sources.len(), &lo, &hi), |r| r * 1.06);
-                let radius = loop {
-                    // The ball of radius s in the metric lies in the box x_p ± s·hw.
-                    let half: [Real; D] = std::array::from_fn(|j| s * hw[j] * (1.0 + 1e-12));
-                    if let Some(b) = periodic {
-                        for j in 0..D {
-                            if b.periodic[j] && 2.0 * half[j] >= b.hi[j] - b.lo[j] {
-                                return Err(Error::param(
-                                    "support",
-                                    format!(
-                                        "particle {p}: a support of {k} neighbours reaches {} along axis {j}, not below half the periodic length {}",
-                                        half[j],
-                                        b.hi[j] - b.lo[j]
-                                    ),
-                                ));
-                            }
-                        }
-                    }
-                    let r = s * ext * (1.0 + 1e-12);
-                    let s2 = s * s;
-                    buf.clear();
-                    // The periodic images of the target whose box reaches into the box.
-                    let mut nc = 0;
-                    match periodic {
-                        None => {
-                            centers[0] = xp;
-                            nc = 1;
-                        }
-                        Some(b) => for_each_image(b, &xp, &half, &mut |c: &[Real; D]| {
-                            centers[nc] = *c;
-                            nc += 1;
-                        }),
-                    }
-                    // The metric ball lies in the box: the distance alone decides.
-                    let dist2 = |center: &[Real; D], xq: &[Real; D]| -> Real {
-                        let dx: [Real; D] = std::array::from_fn(|j| center[j] - xq[j]);
-                        if iso { inv_h2 * dx.iter().map(|v| v * v).sum::<Real>() } else { (g * Vector::<D>::from(dx)).norm_squared() }
-                    };
-                    match cells {
-                        Some((cl, ids, pts, _)) => {
-                            // Positions in the cell list's order; mapped to indices at the end.
-                            for center in &centers[..nc] {
-                                runs.clear();
-                                cl.box_runs(center, &half, &mut runs);
-                                for &(a, e) in &runs {
-                                    let run = &pts[a as usize..e as usize];
-                                    if iso {
-                                        scan_iso(run, a, *center, inv_h2, s2, me_pos, &mut buf);
-                                    } else {
-                                        scan_tensor(run, a, *center, g, s2, me_pos, &mut buf);
-                                    }
+                match cells {
+                    Some((cl, ids, pts, _)) => {
+                        // Positions in the cell list's order; mapped to indices at the end.
+                        for center in &centers[..nc] {
+                            runs.clear();
+                            cl.box_runs(center, &half, runs);
+                            for &(a, e) in runs.iter() {
+                                let run = &pts[a as usize..e as usize];
+                                if iso {
+                                    scan_iso(run, a, *center, inv_h2, s2, me_pos, buf);
+                                } else {
+                                    scan_tensor(run, a, *center, g, s2, me_pos, buf);
                                 }
                             }
-                            let _ = ids;
                         }
-                        None => {
-                            for center in &centers[..nc] {
-                                search.for_each_run(center, &half, r * r, |qs, pts| {
-                                    for (&q, xq) in qs.iter().zip(pts) {
-                                        let d2 = dist2(center, xq);
-                                        if d2 <= s2 {
-                                            buf.push((d2.to_bits(), q));
-                                        }
+                        let _ = ids;
+                    }
+                    None => {
+                        for center in &centers[..nc] {
+                            search.for_each_run(center, &half, r * r, |qs, pts| {
+                                for (&q, xq) in qs.iter().zip(pts) {
+                                    let d2 = dist2(center, xq);
+                                    if d2 <= s2 {
+                                        buf.push((d2.to_bits(), q));
                                     }
-                                });
-                            }
-                        }
-                    }
-                    // The target itself is no neighbour of its own (skipped by the cell kernel).
-                    if cells.is_none()
-                        && let Some(me) = match self_index {
-                            SelfIndex::None => None,
-                            SelfIndex::Identity => Some(p as u32),
-                            SelfIndex::Ids(ids) => Some(ids[p] as u32),
-                        }
-                    {
-                        buf.retain(|e| e.1 != me);
-                    }
-                    if buf.len() >= k {
-                        let rho = kth_distance(buf.as_slice(), k, &mut heap);
-                        let radius = grow * rho;
-                        if radius <= s {
-                            break radius;
-                        }
-                        // The support reaches beyond the box searched: search exactly that far.
-                        s = radius * (1.0 + 1e-9);
-                    } else {
-                        // Fewer than k in the ball: grow it (the set holds at least k sources,
-                        // checked above, so this ends).
-                        let f = (k as Real / buf.len().max(1) as Real).powf(1.0 / D as Real) * 1.1;
-                        s *= f.clamp(1.25, 4.0);
-                    }
-                };
-                // The k-th itself is inside whatever the rounding of √ and of the square: the
-                // squared reach gets a few ulps of room (also with tie margin 0).
-                let r2 = (radius * radius * (1.0 + 4.0 * Real::EPSILON)).to_bits();
-                // Branch-free as the scan: every entry written, the kept ones counted.
-                let start = idx.len();
-                idx.resize(start + buf.len(), 0);
-                let row = &mut idx[start..];
-                let mut kept = 0;
-                match &cells {
-                    Some((cl, ids, _, _)) if !cl.in_order() => {
-                        for e in buf.as_slice() {
-                            row[kept] = ids[e.1 as usize];
-                            kept += usize::from(e.0 <= r2);
-                        }
-                    }
-                    _ => {
-                        for e in buf.as_slice() {
-                            row[kept] = e.1;
-                            kept += usize::from(e.0 <= r2);
+                                }
+                            });
                         }
                     }
                 }
-                idx.truncate(start + kept);
-                // Rows are kept in ascending order. Runs of a cell list in its sources' order
-                // (one target image) give them so already: sorting those was a fifth of the
-                // search's time.
-                let row = &mut idx[start..];
-                if !row.windows(2).fold(true, |up, w| up & (w[0] < w[1])) {
-                    row.sort_unstable();
+                // The target itself is no neighbour of its own (skipped by the cell kernel).
+                if cells.is_none()
+                    && let Some(me) = match self_index {
+                        SelfIndex::None => None,
+                        SelfIndex::Identity => Some(p as u32),
+                        SelfIndex::Ids(ids) => Some(ids[p] as u32),
+                    }
+                {
+                    buf.retain(|e| e.1 != me);
                 }
-                counts.push(idx.len() - start);
-                radii.push(radius);
-                last = Some(radius);
+                if buf.len() >= k {
+                    let rho = kth_distance(buf.as_slice(), k, heap);
+                    let radius = grow * rho;
+                    if radius <= s {
+                        break radius;
+                    }
+                    // The support reaches beyond the box searched: search exactly that far.
+                    s = radius * (1.0 + 1e-9);
+                } else {
+                    // Fewer than k in the ball: grow it (the set holds at least k sources,
+                    // checked above, so this ends).
+                    let f = (k as Real / buf.len().max(1) as Real).powf(1.0 / D as Real) * 1.1;
+                    s *= f.clamp(1.25, 4.0);
+                }
+            };
+            // The k-th itself is inside whatever the rounding of √ and of the square: the
+            // squared reach gets a few ulps of room (also with tie margin 0).
+            let r2 = (radius * radius * (1.0 + 4.0 * Real::EPSILON)).to_bits();
+            // Branch-free as the scan: every entry written, the kept ones counted.
+            let start = idx.len();
+            idx.resize(start + buf.len(), 0);
+            let row = &mut idx[start..];
+            let mut kept = 0;
+            match &cells {
+                Some((cl, ids, _, _)) if !cl.in_order() => {
+                    for e in buf.as_slice() {
+                        row[kept] = ids[e.1 as usize];
+                        kept += usize::from(e.0 <= r2);
+                    }
+                }
+                _ => {
+                    for e in buf.as_slice() {
+                        row[kept] = e.1;
+                        kept += usize::from(e.0 <= r2);
+                    }
+                }
             }
-            Ok((counts, idx, radii))
-        })
-        .collect();
-    let chunks: Vec<Chunk> = chunks.into_iter().collect::<Result<_>>()?;
-    // The large arrays of the list from the spare (a rebuild touches no new memory).
+            idx.truncate(start + kept);
+            // Rows are kept in ascending order. Runs of a cell list in its sources' order
+            // (one target image) give them so already: sorting those was a fifth of the
+            // search's time.
+            let row = &mut idx[start..];
+            if !row.windows(2).fold(true, |up, w| up & (w[0] < w[1])) {
+                row.sort_unstable();
+            }
+            counts.push(idx.len() - start);
+            radii.push(radius);
+            last = Some(radius);
+        }
+        Ok(())
+    };
+    // The rows as visited, a wave of chunks at a time: each wave's chunks searched in parallel
+    // into buffers kept from the wave before, then copied in parallel into the list. Holding
+    // every chunk's rows until the end (as this did before) touched the list's memory twice.
+    // The large arrays of the list from the spare (a rebuild touches no new memory); the
+    // indices sized for rows of `k + k/2` (zeros the allocator maps lazily: only the part
+    // written is touched), grown if the rows are longer.
+    let chunks = n.div_ceil(CHUNK);
     let mut offsets = spare.usize_room(n + 1);
     offsets.push(0);
-    let Some(order) = order.filter(|_| rows == Rows::ByTarget) else {
-        // The chunks' rows one after another: offsets and radii in one pass, the indices copied
-        // in parallel into their places (a serial copy was 15 % of the search of 10⁶ particles).
-        let mut radius = spare.real_room(n);
-        for (counts, _, radii) in &chunks {
-            for &c in counts {
+    let mut radius = spare.real_room(n);
+    let mut indices = spare.u32s(n * (k + k / 2));
+    let mut pool: Vec<ChunkRows> = (0..chunks.min(WAVE)).map(|_| ChunkRows::default()).collect();
+    let mut at = 0;
+    for w0 in (0..chunks).step_by(WAVE) {
+        let wave = &mut pool[..(chunks - w0).min(WAVE)];
+        wave.par_iter_mut().enumerate().try_for_each(|(i, out)| search_chunk(w0 + i, out))?;
+        let mut len = 0;
+        for out in wave.iter() {
+            for &c in &out.counts {
                 offsets.push(offsets.last().unwrap() + c);
             }
-            radius.extend_from_slice(radii);
+            radius.extend_from_slice(&out.radii);
+            len += out.idx.len();
         }
-        let mut indices = spare.u32s(offsets[n]);
-        let mut rest = indices.as_mut_slice();
-        let mut parts = Vec::with_capacity(chunks.len());
-        for (_, idx, _) in &chunks {
-            let (head, tail) = std::mem::take(&mut rest).split_at_mut(idx.len());
+        if indices.len() < at + len {
+            indices.resize((at + len).max(indices.len() + indices.len() / 4), 0);
+        }
+        let mut rest = &mut indices[at..at + len];
+        let mut parts = Vec::with_capacity(wave.len());
+        for out in wave.iter() {
+            let (head, tail) = std::mem::take(&mut rest).split_at_mut(out.idx.len());
             parts.push(head);
             rest = tail;
         }
-        parts.into_par_iter().zip(chunks.par_iter()).for_each(|(dst, c)| dst.copy_from_slice(&c.1));
-        return Ok(CountedList { list: NeighborList { offsets, indices, n_sources: sources.len() }, radius });
+        parts.into_par_iter().zip(wave.par_iter()).for_each(|(dst, out)| dst.copy_from_slice(&out.idx));
+        at += len;
+    }
+    indices.truncate(at);
+    let visited = CountedList { list: NeighborList { offsets, indices, n_sources: sources.len() }, radius };
+    let Some(order) = order.filter(|_| rows == Rows::ByTarget) else {
+        return Ok(visited);
     };
     // Rows back in the targets' order: lengths and radii first, then every row to its place.
+    let CountedList { list: seen, radius: seen_radius } = visited;
     let mut len = vec![0usize; n];
     let mut radius = spare.reals(n);
-    for (c, (counts, _, radii)) in chunks.iter().enumerate() {
-        for (i, (&l, &r)) in counts.iter().zip(radii).enumerate() {
-            let p = order[c * CHUNK + i];
-            len[p] = l;
-            radius[p] = r;
-        }
+    for (i, &p) in order.iter().enumerate() {
+        len[p] = seen.offsets[i + 1] - seen.offsets[i];
+        radius[p] = seen_radius[i];
     }
+    let mut offsets = spare.usize_room(n + 1);
+    offsets.push(0);
     for &l in &len {
         offsets.push(offsets.last().unwrap() + l);
     }
     let mut indices = spare.u32s(offsets[n]);
-    for (c, (counts, idx, _)) in chunks.iter().enumerate() {
-        let mut at = 0;
-        for (i, &l) in counts.iter().enumerate() {
-            let p = order[c * CHUNK + i];
-            indices[offsets[p]..offsets[p] + l].copy_from_slice(&idx[at..at + l]);
-            at += l;
-        }
+    for (i, &p) in order.iter().enumerate() {
+        indices[offsets[p]..offsets[p + 1]].copy_from_slice(&seen.indices[seen.offsets[i]..seen.offsets[i + 1]]);
     }
+    spare.keep_reals(seen_radius);
+    spare.keep_list(std::sync::Arc::new(seen));
     Ok(CountedList { list: NeighborList { offsets, indices, n_sources: sources.len() }, radius })
+}
+
+/// Chunks searched at once before their rows are copied into the list (a wave's buffers, about
+/// 1.5 MB of rows in 2D at order 2, stay in the caches; the threads wait for each other once a
+/// wave, on chunks of about 0.1 ms).
+const WAVE: usize = 64;
+
+/// One chunk's rows (lengths, concatenated indices, radii) and the search's scratch: kept from
+/// wave to wave, so that the search touches no new memory after the first.
+#[derive(Default)]
+struct ChunkRows {
+    counts: Vec<usize>,
+    idx: Vec<u32>,
+    radii: Vec<Real>,
+    /// (squared distance as its bit pattern, index): non-negative floats order as their bits,
+    /// and integer comparisons select faster.
+    buf: Found,
+    runs: Vec<(u32, u32)>,
+    heap: Vec<u64>,
 }
 
 #[cfg(test)]
