@@ -770,15 +770,12 @@ where
             }),
         });
     }
-    let t = Instant::now();
-    let supports = dcpse.supports(set, ops, None).map_err(d)?;
-    let t_neighbors = t.elapsed().as_secs_f64();
     if !estimate {
-        // Only the values and the diagnostics: built and applied block by block, the stencils
-        // never held whole (the apply counts with the build).
-        let t = Instant::now();
-        let (columns, diagnostics) = dcpse.values_from(set, supports, ops, u, None).map_err(d)?;
-        let t_stencil = t.elapsed().as_secs_f64();
+        // Only the values and the diagnostics: searched, built and applied a wave of rows at a
+        // time, neither the supports nor the stencils ever held whole (the apply counts with the
+        // build).
+        let (columns, diagnostics, times) = dcpse.values_searched(set, ops, u, None).map_err(d)?;
+        let (t_neighbors, t_stencil) = (times.search, times.build);
         let mut vtp = Vec::new();
         if let Some(path) = vtp_paths.first() {
             vtp.push((path.clone(), vtp_text(set, &a.field, u, names, &columns, &diagnostics.support)?));
@@ -800,6 +797,9 @@ where
             distributed: None,
         });
     }
+    let t = Instant::now();
+    let supports = dcpse.supports(set, ops, None).map_err(d)?;
+    let t_neighbors = t.elapsed().as_secs_f64();
     let t = Instant::now();
     let stencils = dcpse.stencils_from(set, supports, ops, None).map_err(d)?;
     let t_stencil = t.elapsed().as_secs_f64();

@@ -21,6 +21,7 @@
 use std::cell::OnceCell;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
 
 use nalgebra::Const;
 use rayon::prelude::*;
@@ -43,6 +44,40 @@ const BUILD_CHUNK: usize = 128;
 /// for a 2D order-2 gradient) are applied and their buffers refilled by the next block, so a
 /// set's weights never exist at once.
 const VALUE_BLOCK: usize = 1 << 15;
+
+/// Seconds spent in the two stages of [`DcPse::values_searched`], summed over its waves.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StageTimes {
+    /// Searching the supports.
+    pub search: f64,
+    /// Building the stencils and applying them.
+    pub build: f64,
+}
+
+/// The values and diagnostics of blocks of rows, appended block after block.
+struct Accumulated {
+    values: Vec<Vec<Real>>,
+    diag: Diagnostics,
+}
+
+impl Accumulated {
+    /// Room for `n` rows of `n_ops` operators.
+    fn new(n: usize, n_ops: usize) -> Self {
+        Accumulated {
+            values: (0..n_ops).map(|_| Vec::with_capacity(n)).collect(),
+            diag: Diagnostics {
+                support: Vec::with_capacity(n),
+                condition: Vec::with_capacity(n),
+                moments: vec![Vec::new(); n_ops],
+                moment_degree: Vec::new(),
+                radius: Vec::with_capacity(n),
+                basis_sizes: Vec::new(),
+                widened: Vec::new(),
+                lowered: Vec::new(),
+            },
+        }
+    }
+}
 
 /// A particle prepared for its systems: its neighbours in reference coordinates `ẑ_q`, their row
 /// weights `w_q`, its scaled frame `Ĝ_p`, and (for the residual moments) `x_q − x_p`.
@@ -390,7 +425,8 @@ impl<W: Window> DcPse<W> {
     /// neighbours in another order), for a caller that needs the values, not the stencils. The
     /// set is searched, built and applied in its search order ([`DcPse::search_order`]), and only
     /// the values are put back: neighbours sit in nearby memory, the search finds every row in
-    /// order, the stencils are never permuted, and never held whole ([`DcPse::values_from`]).
+    /// order, the stencils are never permuted, and neither they nor the supports are ever held
+    /// whole ([`DcPse::values_searched`]).
     /// Measured against the two stages (∂x, order 2, circles; 10⁶ particles in 2D, 3·10⁵ in 3D;
     /// medians of 5 in one run, before the blocks of `values_from`): 0.64× the time on a
     /// shuffled jittered grid, 0.70× on uniform random points, 0.79× on a shuffled jittered 3D
@@ -410,10 +446,7 @@ impl<W: Window> DcPse<W> {
     {
         check_len("field (one value per particle)", set.len(), u.len())?;
         let in_place = || self.stencils(set, ops, periodic)?.apply_all(u);
-        let values = |s: &ParticleSet<D, M>, v: &[Real]| {
-            let supports = self.supports(s, ops, periodic)?;
-            Ok::<_, Error>(self.values_from(s, supports, ops, v, periodic)?.0)
-        };
+        let values = |s: &ParticleSet<D, M>, v: &[Real]| Ok::<_, Error>(self.values_searched(s, ops, v, periodic)?.0);
         let order = match self.search_order(set, ops) {
             Ok(order) => order,
             Err(_) => return in_place(),
@@ -473,45 +506,110 @@ impl<W: Window> DcPse<W> {
         }
         let mut spare = Spare::default();
         let search = OnceCell::new();
-        let mut values: Vec<Vec<Real>> = (0..ops.len()).map(|_| Vec::with_capacity(n)).collect();
-        let mut diag = Diagnostics {
-            support: Vec::with_capacity(n),
-            condition: Vec::with_capacity(n),
-            moments: vec![Vec::new(); ops.len()],
-            moment_degree: Vec::new(),
-            radius: Vec::with_capacity(n),
-            basis_sizes: Vec::new(),
-            widened: Vec::new(),
-            lowered: Vec::new(),
-        };
-        let mut targets: Vec<usize> = Vec::with_capacity(VALUE_BLOCK);
+        let mut acc = Accumulated::new(n, ops.len());
         for lo in (0..n).step_by(VALUE_BLOCK) {
             let hi = (lo + VALUE_BLOCK).min(n);
-            targets.clear();
-            targets.extend(lo..hi);
             let mut radius = spare.real_room(hi - lo);
             radius.extend_from_slice(&supports.radius[lo..hi]);
             let block = CountedList { list: supports.list.rows_range(lo, hi, &mut spare), radius };
-            let st = self.rows_from(set, Some(&targets), block, ops, periodic, &search, &mut spare)?;
-            for (all, v) in values.iter_mut().zip(st.apply_all(u)?) {
-                all.extend_from_slice(&v);
-            }
-            let d = &st.diagnostics;
-            diag.support.extend_from_slice(&d.support);
-            diag.condition.extend_from_slice(&d.condition);
-            diag.radius.extend_from_slice(&d.radius);
-            for (all, m) in diag.moments.iter_mut().zip(&d.moments) {
-                all.extend_from_slice(m);
-            }
-            if lo == 0 {
-                diag.moment_degree.clone_from(&d.moment_degree);
-                diag.basis_sizes.clone_from(&d.basis_sizes);
-            }
-            diag.widened.extend(d.widened.iter().map(|&(p, f)| (p + lo, f)));
-            diag.lowered.extend(d.lowered.iter().map(|&(p, o)| (p + lo, o)));
-            spare.keep(st);
+            self.block_values(set, lo, block, ops, u, periodic, &search, &mut spare, &mut acc)?;
         }
-        Ok((values, diag))
+        Ok((acc.values, acc.diag))
+    }
+
+    /// The rows `lo..lo + block.len()` of [`DcPse::values_from`]: built on `block`, applied to
+    /// `u`, their values and diagnostics appended to `acc`, their buffers given back to `spare`.
+    #[allow(clippy::too_many_arguments)]
+    fn block_values<const D: usize, M: Kernel<D>, O: Operator<D>>(
+        &self,
+        set: &ParticleSet<D, M>,
+        lo: usize,
+        block: CountedList,
+        ops: &[O],
+        u: &[Real],
+        periodic: Option<&PeriodicBox<D>>,
+        search: &OnceCell<ReSearch<D>>,
+        spare: &mut Spare,
+        acc: &mut Accumulated,
+    ) -> Result<()>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let targets: Vec<usize> = (lo..lo + block.list.len()).collect();
+        let st = self.rows_from(set, Some(&targets), block, ops, periodic, search, spare)?;
+        for (all, v) in acc.values.iter_mut().zip(st.apply_all(u)?) {
+            all.extend_from_slice(&v);
+        }
+        let (diag, d) = (&mut acc.diag, &st.diagnostics);
+        diag.support.extend_from_slice(&d.support);
+        diag.condition.extend_from_slice(&d.condition);
+        diag.radius.extend_from_slice(&d.radius);
+        for (all, m) in diag.moments.iter_mut().zip(&d.moments) {
+            all.extend_from_slice(m);
+        }
+        if lo == 0 {
+            diag.moment_degree.clone_from(&d.moment_degree);
+            diag.basis_sizes.clone_from(&d.basis_sizes);
+        }
+        diag.widened.extend(d.widened.iter().map(|&(p, f)| (p + lo, f)));
+        diag.lowered.extend(d.lowered.iter().map(|&(p, o)| (p + lo, o)));
+        spare.keep(st);
+        Ok(())
+    }
+
+    /// [`DcPse::supports`] then [`DcPse::values_from`] in one pass, with the seconds each stage
+    /// took: the supports are searched a wave of rows at a time, and every wave is built and
+    /// applied while its rows are in the cache, so the neighbour list of the whole set is never
+    /// held (60 MB and 19 000 page faults for a 2D order-2 gradient of 10⁶ particles). The same
+    /// values and diagnostics as the two stages, bit for bit. The set is searched in its given
+    /// order: put it in its search order ([`DcPse::search_order`]) first. Where any error
+    /// arises, the two stages run instead, so that the error is theirs.
+    pub fn values_searched<const D: usize, M: Kernel<D>, O: Operator<D>>(
+        &self,
+        set: &ParticleSet<D, M>,
+        ops: &[O],
+        u: &[Real],
+        periodic: Option<&PeriodicBox<D>>,
+    ) -> Result<(Vec<Vec<Real>>, Diagnostics, StageTimes)>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let n = set.len();
+        let stages = || {
+            let t = Instant::now();
+            let supports = self.supports(set, ops, periodic)?;
+            let search = t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let (values, diag) = self.values_from(set, supports, ops, u, periodic)?;
+            Ok((values, diag, StageTimes { search, build: t.elapsed().as_secs_f64() }))
+        };
+        let rule = match self.largest_basis(ops, Form::WithinSet) {
+            Ok(m) => self.count_rule::<D>(m, n.saturating_sub(1), n),
+            Err(e) => Err(e),
+        };
+        let Ok(Some(rule)) = rule else {
+            return stages();
+        };
+        if n <= VALUE_BLOCK || u.len() != n {
+            return stages();
+        }
+        let t = Instant::now();
+        let mut build = 0.0;
+        let mut spare = Spare::default();
+        let search = OnceCell::new();
+        let mut acc = Accumulated::new(n, ops.len());
+        let fused = NeighborList::by_count_waves(set, rule, periodic, |lo, wave| {
+            let t = Instant::now();
+            let block = wave.to_list(n, &mut spare);
+            let r = self.block_values(set, lo, block, ops, u, periodic, &search, &mut spare, &mut acc);
+            build += t.elapsed().as_secs_f64();
+            r
+        });
+        if fused.is_err() {
+            return stages();
+        }
+        let search = t.elapsed().as_secs_f64() - build;
+        Ok((acc.values, acc.diag, StageTimes { search, build }))
     }
 
     /// The supports [`DcPse::stencils`] builds `ops` on (before any fallback grows some): every

@@ -8,7 +8,7 @@ mod operator;
 mod qr;
 mod stencil;
 
-pub use approximation::{DcPse, Quality, Support, SupportFallback};
+pub use approximation::{DcPse, Quality, StageTimes, Support, SupportFallback};
 pub use multi_index::{Basis, MAX_DEGREE, MultiIndex, of_degree};
 pub use operator::{Derivative, Operator};
 pub use stencil::{CsrMatrix, Diagnostics, DiagnosticsSummary, Stencil, StencilSet};

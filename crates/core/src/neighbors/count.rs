@@ -449,6 +449,89 @@ fn counted_in_order<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
 where
     Const<D>: SpaceDim<D>,
 {
+    // The waves' rows copied in parallel into the list as visited. The large arrays of the list
+    // from the spare (a rebuild touches no new memory); the indices sized for rows of `k + k/2`
+    // (zeros the allocator maps lazily: only the part written is touched), grown if the rows
+    // are longer.
+    let n = targets.len();
+    let k = rule.k;
+    let mut offsets = spare.usize_room(n + 1);
+    offsets.push(0);
+    let mut radius = spare.real_room(n);
+    let mut indices = spare.u32s(n * (k + k / 2));
+    let mut at = 0;
+    counted_waves(search, targets, metrics, sources, rule, periodic, self_index, order, |_, wave| {
+        let mut len = 0;
+        for out in wave.0 {
+            for &c in &out.counts {
+                offsets.push(offsets.last().unwrap() + c);
+            }
+            radius.extend_from_slice(&out.radii);
+            len += out.idx.len();
+        }
+        if indices.len() < at + len {
+            indices.resize((at + len).max(indices.len() + indices.len() / 4), 0);
+        }
+        let mut rest = &mut indices[at..at + len];
+        let mut parts = Vec::with_capacity(wave.0.len());
+        for out in wave.0 {
+            let (head, tail) = std::mem::take(&mut rest).split_at_mut(out.idx.len());
+            parts.push(head);
+            rest = tail;
+        }
+        parts.into_par_iter().zip(wave.0.par_iter()).for_each(|(dst, out)| dst.copy_from_slice(&out.idx));
+        at += len;
+        Ok(())
+    })?;
+    indices.truncate(at);
+    let visited = CountedList { list: NeighborList { offsets, indices, n_sources: sources.len() }, radius };
+    let Some(order) = order.filter(|_| rows == Rows::ByTarget) else {
+        return Ok(visited);
+    };
+    // Rows back in the targets' order: lengths and radii first, then every row to its place.
+    let CountedList { list: seen, radius: seen_radius } = visited;
+    let mut len = vec![0usize; n];
+    let mut radius = spare.reals(n);
+    for (i, &p) in order.iter().enumerate() {
+        len[p] = seen.offsets[i + 1] - seen.offsets[i];
+        radius[p] = seen_radius[i];
+    }
+    let mut offsets = spare.usize_room(n + 1);
+    offsets.push(0);
+    for &l in &len {
+        offsets.push(offsets.last().unwrap() + l);
+    }
+    let mut indices = spare.u32s(offsets[n]);
+    for (i, &p) in order.iter().enumerate() {
+        indices[offsets[p]..offsets[p + 1]].copy_from_slice(&seen.indices[seen.offsets[i]..seen.offsets[i + 1]]);
+    }
+    spare.keep_reals(seen_radius);
+    spare.keep_list(std::sync::Arc::new(seen));
+    Ok(CountedList { list: NeighborList { offsets, indices, n_sources: sources.len() }, radius })
+}
+
+/// The rows by count of `targets` in the order `order` visits them (`None`: as given), a wave
+/// of chunks at a time: each wave's chunks searched in parallel into buffers kept from the wave
+/// before, then given to `sink` with the first row's place in that order. Holding every chunk's
+/// rows until the end (as the search did before) touched the list's memory twice; a caller that
+/// consumes the rows wave by wave ([`DcPse::values_searched`](crate::dcpse::DcPse::values_searched))
+/// never holds them all. An error is that of the first chunk in the order that meets one (the
+/// waves before it given to `sink`), or `sink`'s.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn counted_waves<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
+    search: &S,
+    targets: &[[Real; D]],
+    metrics: &[M],
+    sources: &[[Real; D]],
+    rule: CountRule,
+    periodic: Option<&PeriodicBox<D>>,
+    self_index: SelfIndex<'_>,
+    order: Option<&[usize]>,
+    mut sink: impl FnMut(usize, &Wave<'_>) -> Result<()>,
+) -> Result<()>
+where
+    Const<D>: SpaceDim<D>,
+{
     let CountRule { k, tie } = rule;
     if k == 0 {
         return Err(Error::param("neighbours", "a support needs at least one neighbour"));
@@ -650,68 +733,37 @@ where
         }
         Ok(())
     };
-    // The rows as visited, a wave of chunks at a time: each wave's chunks searched in parallel
-    // into buffers kept from the wave before, then copied in parallel into the list. Holding
-    // every chunk's rows until the end (as this did before) touched the list's memory twice.
-    // The large arrays of the list from the spare (a rebuild touches no new memory); the
-    // indices sized for rows of `k + k/2` (zeros the allocator maps lazily: only the part
-    // written is touched), grown if the rows are longer.
     let chunks = n.div_ceil(CHUNK);
-    let mut offsets = spare.usize_room(n + 1);
-    offsets.push(0);
-    let mut radius = spare.real_room(n);
-    let mut indices = spare.u32s(n * (k + k / 2));
     let mut pool: Vec<ChunkRows> = (0..chunks.min(WAVE)).map(|_| ChunkRows::default()).collect();
-    let mut at = 0;
     for w0 in (0..chunks).step_by(WAVE) {
         let wave = &mut pool[..(chunks - w0).min(WAVE)];
         wave.par_iter_mut().enumerate().try_for_each(|(i, out)| search_chunk(w0 + i, out))?;
-        let mut len = 0;
-        for out in wave.iter() {
-            for &c in &out.counts {
-                offsets.push(offsets.last().unwrap() + c);
+        sink(w0 * CHUNK, &Wave(wave))?;
+    }
+    Ok(())
+}
+
+/// The rows of one wave of chunks: row lengths, rows and radii, chunk after chunk.
+pub(crate) struct Wave<'a>(&'a [ChunkRows]);
+
+impl Wave<'_> {
+    /// The wave's rows as a list (over `n_sources` sources), in buffers from `spare`.
+    pub(crate) fn to_list(&self, n_sources: usize, spare: &mut Spare) -> CountedList {
+        let rows: usize = self.0.iter().map(|c| c.counts.len()).sum();
+        let nnz: usize = self.0.iter().map(|c| c.idx.len()).sum();
+        let mut offsets = spare.usize_room(rows + 1);
+        let mut indices = spare.u32_room(nnz);
+        let mut radius = spare.real_room(rows);
+        offsets.push(0);
+        for c in self.0 {
+            for &l in &c.counts {
+                offsets.push(offsets.last().unwrap() + l);
             }
-            radius.extend_from_slice(&out.radii);
-            len += out.idx.len();
+            indices.extend_from_slice(&c.idx);
+            radius.extend_from_slice(&c.radii);
         }
-        if indices.len() < at + len {
-            indices.resize((at + len).max(indices.len() + indices.len() / 4), 0);
-        }
-        let mut rest = &mut indices[at..at + len];
-        let mut parts = Vec::with_capacity(wave.len());
-        for out in wave.iter() {
-            let (head, tail) = std::mem::take(&mut rest).split_at_mut(out.idx.len());
-            parts.push(head);
-            rest = tail;
-        }
-        parts.into_par_iter().zip(wave.par_iter()).for_each(|(dst, out)| dst.copy_from_slice(&out.idx));
-        at += len;
+        CountedList { list: NeighborList { offsets, indices, n_sources }, radius }
     }
-    indices.truncate(at);
-    let visited = CountedList { list: NeighborList { offsets, indices, n_sources: sources.len() }, radius };
-    let Some(order) = order.filter(|_| rows == Rows::ByTarget) else {
-        return Ok(visited);
-    };
-    // Rows back in the targets' order: lengths and radii first, then every row to its place.
-    let CountedList { list: seen, radius: seen_radius } = visited;
-    let mut len = vec![0usize; n];
-    let mut radius = spare.reals(n);
-    for (i, &p) in order.iter().enumerate() {
-        len[p] = seen.offsets[i + 1] - seen.offsets[i];
-        radius[p] = seen_radius[i];
-    }
-    let mut offsets = spare.usize_room(n + 1);
-    offsets.push(0);
-    for &l in &len {
-        offsets.push(offsets.last().unwrap() + l);
-    }
-    let mut indices = spare.u32s(offsets[n]);
-    for (i, &p) in order.iter().enumerate() {
-        indices[offsets[p]..offsets[p + 1]].copy_from_slice(&seen.indices[seen.offsets[i]..seen.offsets[i + 1]]);
-    }
-    spare.keep_reals(seen_radius);
-    spare.keep_list(std::sync::Arc::new(seen));
-    Ok(CountedList { list: NeighborList { offsets, indices, n_sources: sources.len() }, radius })
 }
 
 /// Chunks searched at once before their rows are copied into the list (a wave's buffers, about
@@ -722,7 +774,7 @@ const WAVE: usize = 64;
 /// One chunk's rows (lengths, concatenated indices, radii) and the search's scratch: kept from
 /// wave to wave, so that the search touches no new memory after the first.
 #[derive(Default)]
-struct ChunkRows {
+pub(crate) struct ChunkRows {
     counts: Vec<usize>,
     idx: Vec<u32>,
     radii: Vec<Real>,

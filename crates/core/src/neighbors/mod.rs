@@ -595,6 +595,22 @@ impl NeighborList {
         }
     }
 
+    /// Supports by count within one set, given to `sink` a wave of rows at a time with the first
+    /// row's particle ([`count::counted_waves`]); the set is searched in its given order.
+    pub(crate) fn by_count_waves<const D: usize, M: Kernel<D>>(
+        set: &ParticleSet<D, M>,
+        rule: CountRule,
+        periodic: Option<&PeriodicBox<D>>,
+        sink: impl FnMut(usize, &count::Wave<'_>) -> Result<()>,
+    ) -> Result<()>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let (p, m) = (set.positions(), set.metrics());
+        let search = AutoSearch::for_count(p, m, |i| p[i], rule.k)?;
+        count::counted_waves(&search, p, m, p, rule, periodic, SelfIndex::Identity, None, sink)
+    }
+
     /// Supports by count within one set with a given search structure over its positions.
     pub fn by_count_with<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
         search: &S,

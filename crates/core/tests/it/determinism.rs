@@ -393,13 +393,15 @@ fn derivatives_are_the_stencils_applied_in_any_order() {
 }
 
 /// `DcPse::values_from` builds and applies a large set block by block (32 768 rows) without
-/// holding its stencils: its values and diagnostics are those of `stencils_from` then
-/// `apply_all` on the same supports, bit for bit, with 1 and 2 threads, on sets no block size was
+/// holding its stencils, and `DcPse::values_searched` searches, builds and applies it a wave of
+/// 16 384 rows at a time without holding its supports: their values and diagnostics are those of
+/// `stencils_from` then `apply_all` on the same supports, bit for bit, with 1 and 2 threads, on
+/// sets no block size was
 /// chosen for: 2D uniform random points with two dense clusters, the box's corners and points on
 /// two lines whose supports the fallback widens (in the first block and in later ones: the set is
 /// in its search order), with random tensors, the gradient and the Laplacian (two bases, residual
 /// moments); 3D circles on two slabs. A duplicated particle in a late block is named as
-/// `stencils_from` names it.
+/// `stencils_from` names it, by both.
 #[test]
 fn values_from_is_the_stencils_applied_block_by_block() {
     use aniso_particles::dcpse::SupportFallback;
@@ -433,6 +435,15 @@ fn values_from_is_the_stencils_applied_block_by_block() {
         assert_eq!(diag.basis_sizes, d.basis_sizes);
         assert_eq!(diag.widened, d.widened);
         assert_eq!(diag.lowered, d.lowered);
+        for threads in [1, 2] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let (fused, fdiag, times) = pool.install(|| dcpse.values_searched(set, ops, &u, None).unwrap());
+            for k in 0..ops.len() {
+                assert!(bits(&fused[k]) == bits(&want[k]), "operator {k}, {threads} threads: searched values differ");
+            }
+            assert!(fdiag == diag, "{threads} threads: the searched diagnostics differ");
+            assert!(times.search > 0.0 && times.build > 0.0, "{times:?}");
+        }
         diag.widened.iter().filter(|w| w.0 >= 32_768).count()
     }
     let mut dcpse = DcPse::new(2).unwrap();
@@ -469,5 +480,7 @@ fn values_from_is_the_stencils_applied_block_by_block() {
     let want = dcpse.stencils_from(&set, sup.clone(), &ops3, None).unwrap_err().to_string();
     let got = dcpse.values_from(&set, sup, &ops3, &vec![1.0; n], None).unwrap_err().to_string();
     assert_eq!(got, want);
+    let searched = dcpse.values_searched(&set, &ops3, &vec![1.0; n], None).unwrap_err().to_string();
+    assert_eq!(searched, want);
     assert!(got.contains("40") && got.contains("39000"), "{got}");
 }
