@@ -41,13 +41,27 @@ impl Table {
 /// value must be a finite number; column names must be unique and not empty. Large files without
 /// quotes are split at line ends and their parts parsed in parallel (the same result).
 pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
-    use rayon::prelude::*;
     let data = data.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(data);
     let parts = rayon::current_num_threads().max(1) * 4;
     if data.len() < (1 << 22) || parts == 1 || data.contains(&b'"') {
         return parse_table(data, file);
     }
-    // The header: the first line with content.
+    let Some((header, header_end, lines_before)) = header_of(data, file)? else {
+        return parse_table(data, file);
+    };
+    let width = header.len();
+    let mut t = Table { header, columns: vec![Vec::new(); width], lines: Vec::new() };
+    let Some((rows, _)) = parse_body(&data[header_end..], file, lines_before, &mut t, 0, parts)? else {
+        return parse_table(data, file);
+    };
+    t.truncate(rows);
+    Ok(t)
+}
+
+/// The header of `data` (its first line with content), where the data rows begin, and the lines
+/// up to there; `None` when the header's line holds rows too (records ended by a lone `\r`,
+/// which cuts at line feeds do not see: all the rows were lost so, before).
+fn header_of(data: &[u8], file: &str) -> Result<Option<(Vec<String>, usize, usize)>> {
     let mut pos = 0;
     let mut header_end = 0;
     let mut lines_before = 0;
@@ -61,13 +75,50 @@ pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
         pos = end;
     }
     let head = parse_table(&data[..header_end], file)?;
-    // Rows in the header's line: records end in a lone `\r`, which the cuts at line feeds do not
-    // see (all the rows were lost so, before): parsed in one go.
-    if head.rows() > 0 {
-        return parse_table(data, file);
+    Ok((head.rows() == 0).then_some((head.header, header_end, lines_before)))
+}
+
+impl Table {
+    /// Keeps the first `rows` rows.
+    fn truncate(&mut self, rows: usize) {
+        for c in self.columns.iter_mut() {
+            c.truncate(rows);
+        }
+        self.lines.truncate(rows);
     }
-    // Split the rest into parts at line ends.
-    let body = &data[header_end..];
+
+    /// Room for at least `len` rows (fresh zeros the threads that write them touch first, the
+    /// rows before `keep` copied).
+    fn room(&mut self, len: usize, keep: usize) {
+        if self.lines.len() >= len {
+            return;
+        }
+        let len = len.max(self.lines.len() + self.lines.len() / 4);
+        for c in self.columns.iter_mut() {
+            let mut v = vec![0.0; len];
+            v[..keep].copy_from_slice(&c[..keep]);
+            *c = v;
+        }
+        let mut v = vec![0; len];
+        v[..keep].copy_from_slice(&self.lines[..keep]);
+        self.lines = v;
+    }
+}
+
+/// Parses the data lines `body` (after `lines_before` lines of the file; it ends at a line end
+/// or at the end of the file) in parallel parts into the rows of `t` from row `at` on, and
+/// returns the rows parsed and the line ends of `body`; `None` when a part holds more records
+/// than line ends (records ended by a lone `\r`).
+fn parse_body(
+    body: &[u8],
+    file: &str,
+    lines_before: usize,
+    t: &mut Table,
+    at: usize,
+    parts: usize,
+) -> Result<Option<(usize, usize)>> {
+    use rayon::prelude::*;
+    // Split into parts at line ends.
     let mut cuts = vec![0];
     for i in 1..parts {
         let guess = (body.len() * i / parts).max(*cuts.last().unwrap());
@@ -88,13 +139,12 @@ pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
     let places: Vec<usize> =
         cuts.windows(2).zip(&newlines).map(|(w, &nl)| nl + usize::from(body[w[1] - 1] != b'\n')).collect();
     let total: usize = places.iter().sum();
-    let width = head.header.len();
-    let mut columns = vec![vec![0.0; total]; width];
-    let mut lines = vec![0; total];
+    t.room(at + total, at);
+    let Table { header, columns, lines } = t;
     let mut parts = Vec::with_capacity(places.len());
     {
-        let mut col_rest: Vec<&mut [Real]> = columns.iter_mut().map(Vec::as_mut_slice).collect();
-        let mut line_rest = lines.as_mut_slice();
+        let mut col_rest: Vec<&mut [Real]> = columns.iter_mut().map(|c| &mut c[at..at + total]).collect();
+        let mut line_rest = &mut lines[at..at + total];
         for &r in &places {
             let cols: Vec<&mut [Real]> = col_rest
                 .iter_mut()
@@ -109,37 +159,33 @@ pub fn parse_bytes(data: &[u8], file: &str) -> Result<Table> {
             parts.push(Places { cols, lines: head, len: 0, over: false });
         }
     }
+    let header: &[String] = header;
     let found: Vec<Result<Option<usize>>> = parts
         .into_par_iter()
         .zip(cuts.par_windows(2))
         .zip(&first_line)
         .map(|((mut out, w), &fl)| {
-            parse_sequential(&body[w[0]..w[1]], file, fl, Some(&head.header), &mut out)?;
+            parse_sequential(&body[w[0]..w[1]], file, fl, Some(header), &mut out)?;
             Ok(if out.over { None } else { Some(out.len) })
         })
         .collect();
-    // More rows than line ends (records ended by a lone `\r`): parsed again in one go.
     let found: Vec<Option<usize>> = found.into_iter().collect::<Result<_>>()?;
     let Some(found) = found.into_iter().collect::<Option<Vec<usize>>>() else {
-        return parse_table(data, file);
+        return Ok(None);
     };
     // Blank lines left room: the parts' rows moved together.
-    if found != places {
-        let (mut to, mut from) = (0, 0);
-        for (&f, &p) in found.iter().zip(&places) {
+    let (mut to, mut from) = (at, at);
+    for (&f, &p) in found.iter().zip(&places) {
+        if to != from {
             for c in columns.iter_mut() {
                 c.copy_within(from..from + f, to);
             }
             lines.copy_within(from..from + f, to);
-            to += f;
-            from += p;
         }
-        for c in columns.iter_mut() {
-            c.truncate(to);
-        }
-        lines.truncate(to);
+        to += f;
+        from += p;
     }
-    Ok(Table { header: head.header, columns, lines })
+    Ok(Some((to - at, newlines.iter().sum())))
 }
 
 /// Where [`parse_sequential`] puts the rows it reads.
@@ -296,10 +342,111 @@ pub fn parse(text: &str, file: &str) -> Result<Table> {
     parse_bytes(text.as_bytes(), file)
 }
 
-/// Reads and parses a CSV file.
+/// Reads and parses a CSV file. A large regular file is read a block at a time, each block
+/// parsed in parallel parts while the next is read ([`read_in_blocks`]); the others are read
+/// whole, then parsed ([`parse_bytes`]). The same table either way.
 pub fn read(path: &Path) -> Result<Table> {
-    let data = read_bytes(path).map_err(|e| Error::Io(format!("cannot read {}: {e}", path.display())))?;
-    parse_bytes(&data, &path.display().to_string())
+    let io = |e: std::io::Error| Error::Io(format!("cannot read {}: {e}", path.display()));
+    let name = path.display().to_string();
+    if let Some(t) = read_in_blocks(path, &name).map_err(io)? {
+        return t;
+    }
+    let data = read_bytes(path).map_err(io)?;
+    parse_bytes(&data, &name)
+}
+
+/// The bytes of a block of a file read by [`read_in_blocks`].
+const BLOCK: usize = 1 << 23;
+
+/// Reads `file` on into `buf` until it is full or the file ends; the bytes read.
+fn read_full(mut file: &std::fs::File, buf: &mut [u8]) -> std::io::Result<usize> {
+    use std::io::Read;
+    let mut n = 0;
+    while n < buf.len() {
+        match file.read(&mut buf[n..]) {
+            Ok(0) => break,
+            Ok(k) => n += k,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(n)
+}
+
+/// A large regular file (16 MB or more, two threads or more) parsed a block of 8 MB at a time:
+/// each block, cut at its last line end, parsed in parallel parts into the columns while the
+/// next block is read into a second buffer (the rest of a cut line carried over). Reading the
+/// whole file first touched a buffer as large as the file (58 MB, 11 000 page faults of a 10⁶-row
+/// `derive`); two blocks are reused instead. The columns are sized from the line ends of the
+/// first block (fresh zeros, first touched by the threads that parse into them; grown if
+/// short). `None` (the caller reads the file whole) for a smaller file or one thread, and for a
+/// file the parts cannot be cut at line ends for: quotes, records ended by a lone `\r`, a line
+/// longer than a block.
+fn read_in_blocks(path: &Path, file_name: &str) -> std::io::Result<Option<Result<Table>>> {
+    let file = std::fs::File::open(path)?;
+    let meta = file.metadata()?;
+    let threads = rayon::current_num_threads();
+    if !meta.is_file() || meta.len() < (1 << 24) || threads < 2 {
+        return Ok(None);
+    }
+    let parts = threads * 4;
+    let (mut cur, mut next) = (vec![0u8; BLOCK], vec![0u8; BLOCK]);
+    let mut filled = read_full(&file, &mut cur)?;
+    let mut eof = filled < BLOCK;
+    let bom = if cur[..filled].starts_with(b"\xEF\xBB\xBF") { 3 } else { 0 };
+    let first = &cur[bom..filled];
+    // A header that is not whole inside the first block (or an error, which the whole file's
+    // parse then names): the file read whole.
+    let (header, header_end, mut line_count) = match header_of(first, file_name) {
+        Ok(Some(h)) if h.1 < first.len() || eof => h,
+        _ => return Ok(None),
+    };
+    let width = header.len();
+    let per_byte = count_newlines(first) as f64 / first.len() as f64;
+    let guess = (per_byte * meta.len() as f64 * 1.02) as usize + 1024;
+    let mut t = Table { header, columns: vec![vec![0.0; guess]; width], lines: vec![0; guess] };
+    let mut start = bom + header_end;
+    let mut rows = 0;
+    loop {
+        let data = &cur[..filled];
+        if data[start..].contains(&b'"') {
+            return Ok(None);
+        }
+        // Up to the block's last line end (all of it at the end of the file).
+        let cut = if eof {
+            filled
+        } else {
+            match data.iter().rposition(|&b| b == b'\n') {
+                Some(i) if i >= start => i + 1,
+                _ => return Ok(None),
+            }
+        };
+        let carry = filled - cut;
+        next[..carry].copy_from_slice(&cur[cut..filled]);
+        let (body, room) = (&cur[start..cut], &mut next[carry..]);
+        let (parsed, got) = rayon::join(
+            || parse_body(body, file_name, line_count, &mut t, rows, parts),
+            || if eof { Ok(0) } else { read_full(&file, room) },
+        );
+        match parsed {
+            Err(e) => return Ok(Some(Err(e))),
+            Ok(None) => return Ok(None),
+            Ok(Some((r, nl))) => {
+                rows += r;
+                line_count += nl;
+            }
+        }
+        if eof {
+            break;
+        }
+        let got = got?;
+        std::mem::swap(&mut cur, &mut next);
+        filled = carry + got;
+        eof = filled < BLOCK;
+        start = 0;
+    }
+    t.truncate(rows);
+    Ok(Some(Ok(t)))
 }
 
 /// A file's bytes; a large regular file is read in parts by the pool's threads at once (the

@@ -106,6 +106,64 @@ fn large_csv_file_reads_as_its_text_parses() {
     std::fs::remove_file(&path).unwrap();
 }
 
+/// Files large enough to be read a block at a time read as their texts parse, with 2 threads:
+/// a byte-order mark, blank lines and no line end after the last row; rows so long in the first
+/// block and so short after it that the columns sized from the first block must grow; a quoted
+/// field near the end and records ended by a lone `\r` (both read whole instead); a bad value in
+/// the last block, named at the same line as the text's parse names it.
+#[test]
+fn large_csv_files_read_in_blocks_as_their_texts_parse() {
+    use aniso_particles::io::csv;
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+    let path = std::env::temp_dir().join(format!("aniso-blocks-{}.csv", std::process::id()));
+    let make = |eol: &str, long_first: bool| {
+        let mut text = String::from("\u{feff}x,y,u");
+        text += eol;
+        let mut i = 0u64;
+        while text.len() <= (1 << 24) + (1 << 22) {
+            if long_first && text.len() > 1 << 23 {
+                text += &format!("{},{},{}", i % 10, i % 7, i % 3);
+            } else {
+                text += &format!("{},{},{}", i as f64 * 1e-3, (i as f64).sqrt() * 1e-7, -(i as f64 * 0.1).sin());
+            }
+            text += eol;
+            if i % 1013 == 11 {
+                text += eol;
+            }
+            i += 1;
+        }
+        text
+    };
+    let mut cases = Vec::new();
+    let mut no_end = make("\n", false);
+    no_end.pop();
+    cases.push(("no final line end", no_end));
+    cases.push(("long rows first", make("\r\n", true)));
+    let mut quoted = make("\n", false);
+    let at = quoted.len() - 100;
+    let at = at + quoted[at..].find('\n').unwrap() + 1;
+    quoted.insert_str(at, "\"1.5\",2,3\n");
+    cases.push(("a quoted field", quoted));
+    cases.push(("lone CR", make("\r", false)));
+    for (what, text) in &cases {
+        std::fs::write(&path, text).unwrap();
+        let want = csv::parse(text, "t").unwrap();
+        let got = pool.install(|| csv::read(&path)).unwrap();
+        assert!(got.rows() > 300_000, "{what}: {} rows", got.rows());
+        assert_eq!((&got.header, &got.columns, &got.lines), (&want.header, &want.columns, &want.lines), "{what}");
+    }
+    let mut bad = make("\n", false);
+    let at = bad.len() - 1000;
+    let at = at + bad[at..].find('\n').unwrap() + 1;
+    bad.insert_str(at, "1,oops,3\n");
+    std::fs::write(&path, &bad).unwrap();
+    let want = csv::parse(&bad, "t").unwrap_err().to_string();
+    let got = pool.install(|| csv::read(&path)).unwrap_err().to_string();
+    let line = |m: &str| m[m.find("line").unwrap()..].to_string();
+    assert_eq!(line(&got), line(&want));
+    std::fs::remove_file(&path).unwrap();
+}
+
 mod gmf {
     use aniso_particles::io::gmf::{mesh_vertices_string, metric_at, parse_mesh_vertices, parse_sol, sol_string};
     use aniso_particles::prelude::*;
