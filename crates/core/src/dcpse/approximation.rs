@@ -560,7 +560,8 @@ impl<W: Window> DcPse<W> {
     /// [`DcPse::supports`] then [`DcPse::values_from`] in one pass, with the seconds each stage
     /// took: the supports are searched a wave of rows at a time, and every wave is built and
     /// applied while its rows are in the cache, so the neighbour list of the whole set is never
-    /// held (60 MB and 19 000 page faults for a 2D order-2 gradient of 10⁶ particles). The same
+    /// held (`aniso-particles derive`, ∂x at order 2 on 10⁶ 2D particles: peak RSS 251 → 185 MB,
+    /// page faults 90 500 → 82 000 against the two stages on the same waves of the search). The same
     /// values and diagnostics as the two stages, bit for bit. The set is searched in its given
     /// order: put it in its search order ([`DcPse::search_order`]) first. Where any error
     /// arises, the two stages run instead, so that the error is theirs.

@@ -342,9 +342,10 @@ pub fn parse(text: &str, file: &str) -> Result<Table> {
     parse_bytes(text.as_bytes(), file)
 }
 
-/// Reads and parses a CSV file. A large regular file is read a block at a time, each block
-/// parsed in parallel parts while the next is read ([`read_in_blocks`]); the others are read
-/// whole, then parsed ([`parse_bytes`]). The same table either way.
+/// Reads and parses a CSV file. A regular file of 16 MB or more is read 8 MB at a time, each
+/// block parsed in parallel parts while the next is read; the others (and files whose lines
+/// cannot be cut at line feeds: quotes, lone CRs) are read whole, then parsed
+/// ([`parse_bytes`]). The same table either way.
 pub fn read(path: &Path) -> Result<Table> {
     let io = |e: std::io::Error| Error::Io(format!("cannot read {}: {e}", path.display()));
     let name = path.display().to_string();
