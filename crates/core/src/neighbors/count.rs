@@ -261,24 +261,26 @@ where
     // given order), unless their given order is local already ([`spatial_order`]); the rows are
     // the same whatever the order. An error is that of the lowest particle: where the curve's
     // order meets one, the search runs again in the given order.
+    let q = Query { search, targets, metrics, sources, rule, periodic, self_index };
     if targets.len() >= SPATIAL_MIN
         && let Some(order) = spatial_order(targets)
-        && let Ok(c) = counted_in_order(
-            search,
-            targets,
-            metrics,
-            sources,
-            rule,
-            periodic,
-            self_index,
-            Some(&order),
-            Rows::ByTarget,
-            spare,
-        )
+        && let Ok(c) = counted_in_order(&q, Some(&order), Rows::ByTarget, spare)
     {
         return Ok(c);
     }
-    counted_in_order(search, targets, metrics, sources, rule, periodic, self_index, None, Rows::ByTarget, spare)
+    counted_in_order(&q, None, Rows::ByTarget, spare)
+}
+
+/// One search by count: the targets, their metrics, the sources (through `search`), the rule,
+/// the periodic box, and which source is the target itself.
+pub(super) struct Query<'a, const D: usize, M, S> {
+    pub(super) search: &'a S,
+    pub(super) targets: &'a [[Real; D]],
+    pub(super) metrics: &'a [M],
+    pub(super) sources: &'a [[Real; D]],
+    pub(super) rule: CountRule,
+    pub(super) periodic: Option<&'a PeriodicBox<D>>,
+    pub(super) self_index: SelfIndex<'a>,
 }
 
 /// Supports by count of every point of `points` among the others, with the rows in the order
@@ -298,8 +300,9 @@ where
     Const<D>: SpaceDim<D>,
 {
     check_len("order (one per point)", points.len(), order.len())?;
-    let me = SelfIndex::Identity;
-    counted_in_order(search, points, metrics, points, rule, periodic, me, Some(order), Rows::AsVisited, spare)
+    let q =
+        Query { search, targets: points, metrics, sources: points, rule, periodic, self_index: SelfIndex::Identity };
+    counted_in_order(&q, Some(order), Rows::AsVisited, spare)
 }
 
 /// Where [`counted_in_order`] puts the rows of a list searched in an order.
@@ -433,15 +436,8 @@ pub fn curve_order<const D: usize>(points: &[[Real; D]]) -> Vec<usize> {
 
 /// [`build_counted`] with the targets searched in `order` (`None`: as given), the rows by target
 /// or as visited.
-#[allow(clippy::too_many_arguments)]
 fn counted_in_order<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
-    search: &S,
-    targets: &[[Real; D]],
-    metrics: &[M],
-    sources: &[[Real; D]],
-    rule: CountRule,
-    periodic: Option<&PeriodicBox<D>>,
-    self_index: SelfIndex<'_>,
+    q: &Query<'_, D, M, S>,
     order: Option<&[usize]>,
     rows: Rows,
     spare: &mut Spare,
@@ -449,6 +445,7 @@ fn counted_in_order<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
 where
     Const<D>: SpaceDim<D>,
 {
+    let Query { targets, sources, rule, .. } = *q;
     // The waves' rows copied in parallel into the list as visited. The large arrays of the list
     // from the spare (a rebuild touches no new memory); the indices sized for rows of `k + k/2`
     // (zeros the allocator maps lazily: only the part written is touched), grown if the rows
@@ -460,7 +457,7 @@ where
     let mut radius = spare.real_room(n);
     let mut indices = spare.u32s(n * (k + k / 2));
     let mut at = 0;
-    counted_waves(search, targets, metrics, sources, rule, periodic, self_index, order, |_, wave| {
+    counted_waves(q, order, |_, wave| {
         let mut len = 0;
         for out in wave.0 {
             for &c in &out.counts {
@@ -517,21 +514,15 @@ where
 /// consumes the rows wave by wave ([`DcPse::values_searched`](crate::dcpse::DcPse::values_searched))
 /// never holds them all. An error is that of the first chunk in the order that meets one (the
 /// waves before it given to `sink`), or `sink`'s.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn counted_waves<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
-    search: &S,
-    targets: &[[Real; D]],
-    metrics: &[M],
-    sources: &[[Real; D]],
-    rule: CountRule,
-    periodic: Option<&PeriodicBox<D>>,
-    self_index: SelfIndex<'_>,
+pub(super) fn counted_waves<const D: usize, M: Kernel<D>, S: NeighborSearch<D>>(
+    q: &Query<'_, D, M, S>,
     order: Option<&[usize]>,
     mut sink: impl FnMut(usize, &Wave<'_>) -> Result<()>,
 ) -> Result<()>
 where
     Const<D>: SpaceDim<D>,
 {
+    let Query { search, targets, metrics, sources, rule, periodic, self_index } = *q;
     let CountRule { k, tie } = rule;
     if k == 0 {
         return Err(Error::param("neighbours", "a support needs at least one neighbour"));

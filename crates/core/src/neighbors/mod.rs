@@ -608,7 +608,16 @@ impl NeighborList {
     {
         let (p, m) = (set.positions(), set.metrics());
         let search = AutoSearch::for_count(p, m, |i| p[i], rule.k)?;
-        count::counted_waves(&search, p, m, p, rule, periodic, SelfIndex::Identity, None, sink)
+        let q = count::Query {
+            search: &search,
+            targets: p,
+            metrics: m,
+            sources: p,
+            rule,
+            periodic,
+            self_index: SelfIndex::Identity,
+        };
+        count::counted_waves(&q, None, sink)
     }
 
     /// Supports by count within one set with a given search structure over its positions.
