@@ -54,10 +54,12 @@ pub struct StageTimes {
     pub build: f64,
 }
 
-/// The values and diagnostics of blocks of rows, appended block after block.
+/// The values and diagnostics of blocks of rows, appended block after block (and a block's
+/// target indices, reused).
 struct Accumulated {
     values: Vec<Vec<Real>>,
     diag: Diagnostics,
+    targets: Vec<usize>,
 }
 
 impl Accumulated {
@@ -75,6 +77,7 @@ impl Accumulated {
                 widened: Vec::new(),
                 lowered: Vec::new(),
             },
+            targets: Vec::new(),
         }
     }
 }
@@ -535,8 +538,9 @@ impl<W: Window> DcPse<W> {
     where
         Const<D>: SpaceDim<D>,
     {
-        let targets: Vec<usize> = (lo..lo + block.list.len()).collect();
-        let st = self.rows_from(set, Some(&targets), block, ops, periodic, search, spare)?;
+        acc.targets.clear();
+        acc.targets.extend(lo..lo + block.list.len());
+        let st = self.rows_from(set, Some(&acc.targets), block, ops, periodic, search, spare)?;
         for (all, v) in acc.values.iter_mut().zip(st.apply_all(u)?) {
             all.extend_from_slice(&v);
         }
@@ -584,10 +588,8 @@ impl<W: Window> DcPse<W> {
             let (values, diag) = self.values_from(set, supports, ops, u, periodic)?;
             Ok((values, diag, StageTimes { search, build: t.elapsed().as_secs_f64() }))
         };
-        let rule = match self.largest_basis(ops, Form::WithinSet) {
-            Ok(m) => self.count_rule::<D>(m, n.saturating_sub(1), n),
-            Err(e) => Err(e),
-        };
+        let rule =
+            self.largest_basis(ops, Form::WithinSet).and_then(|m| self.count_rule::<D>(m, n.saturating_sub(1), n));
         let Ok(Some(rule)) = rule else {
             return stages();
         };
