@@ -295,11 +295,18 @@ mod tests {
 
     /// The lane functions give, lane by lane, the very numbers of the one-system functions, for
     /// systems of different row counts padded with zero rows to the longest, with one right-hand
-    /// side and with three, and a rank-deficient lane (a zero column) flagged as the scalar is.
+    /// side and with two, three and five, and a rank-deficient lane (a zero column) flagged as the
+    /// scalar is; for bases of 1 to 10 columns.
     #[test]
     fn lanes_equal_the_one_system_functions() {
-        let m = 6;
-        let rows = [9, 14, 11, 6];
+        for m in 1..=10 {
+            lanes_equal_for(m);
+        }
+    }
+
+    fn lanes_equal_for(m: usize) {
+        let rows = [m + 3, m + 8, m + 5, m];
+        let zero_at = 3 % m;
         let n = *rows.iter().max().unwrap();
         let mut state = 0x9e37_79b9_7f4a_7c15_u64;
         let mut rnd = move || {
@@ -313,10 +320,10 @@ mod tests {
                 .iter()
                 .enumerate()
                 .map(|(l, &nl)| {
-                    (0..nl * m).map(|i| if zero_column && l == 2 && i / nl == 3 { 0.0 } else { rnd() }).collect()
+                    (0..nl * m).map(|i| if zero_column && l == 2 && i / nl == zero_at { 0.0 } else { rnd() }).collect()
                 })
                 .collect();
-            for nr in [1, 3] {
+            for nr in [1, 2, 3, 5] {
                 let rhs: Vec<Vec<f64>> = (0..LANES).map(|_| (0..m * nr).map(|_| rnd()).collect()).collect();
                 let mut a = vec![[0.0; LANES]; n * m];
                 let mut b = vec![[0.0; LANES]; m * nr];
@@ -342,21 +349,21 @@ mod tests {
                     let (mut ts, mut rs, mut ws) = (vec![0.0; m], vec![0.0; m], vec![0.0; m]);
                     factorize(&mut s, nl, m, &mut ts, &mut rs);
                     let cs = condition(&s, nl, m, &rs, &mut ws);
-                    assert_eq!(cond[l], cs, "lane {l}: condition");
-                    assert_eq!(cs.is_infinite(), zero_column && l == 2, "lane {l}: rank deficiency");
+                    assert_eq!(cond[l], cs, "m {m}, lane {l}: condition");
+                    assert_eq!(cs.is_infinite(), zero_column && l == 2, "m {m}, lane {l}: rank deficiency");
                     if cs.is_infinite() {
                         continue;
                     }
                     for j in 0..m {
-                        assert_eq!(rdiag[j][l], rs[j], "lane {l}, column {j}: diagonal of R");
-                        assert_eq!(tau[j][l], ts[j], "lane {l}, column {j}: tau");
+                        assert_eq!(rdiag[j][l], rs[j], "m {m}, lane {l}, column {j}: diagonal of R");
+                        assert_eq!(tau[j][l], ts[j], "m {m}, lane {l}, column {j}: tau");
                     }
                     let (mut cc, mut yy) = (vec![0.0; m * nr], vec![0.0; nl * nr]);
                     min_norm_solve_many(&s, nl, m, &ts, &rs, &rhs[l], nr, &mut cc, &mut yy);
                     for r in 0..nr {
                         for i in 0..n {
                             let expect = if i < nl { yy[r * nl + i] } else { 0.0 };
-                            assert_eq!(y[r * n + i][l], expect, "lane {l}, rhs {r}, row {i}");
+                            assert_eq!(y[r * n + i][l], expect, "m {m}, lane {l}, rhs {r}, row {i}");
                         }
                     }
                 }
