@@ -116,6 +116,9 @@ struct Scratch {
 
 /// The reusable scratch of [`qr::LANES`] particles' systems side by side.
 struct LaneScratch {
+    /// The batch's reference coordinates (`D` entries per row) and row weights, lane by lane.
+    z: Vec<qr::Lanes>,
+    w: Vec<qr::Lanes>,
     b: Vec<qr::Lanes>,
     tau: Vec<qr::Lanes>,
     rdiag: Vec<qr::Lanes>,
@@ -1491,21 +1494,41 @@ impl<W: Window> DcPse<W> {
                         }
                     }
                 };
+                // The batch's coordinates and weights side by side (unused lanes repeat the
+                // first system, shorter ones end in zero rows): the weighted monomials are then
+                // computed for all lanes at once.
+                sl.z.clear();
+                sl.z.resize(rows * D, [0.0; qr::LANES]);
+                sl.w.clear();
+                sl.w.resize(rows, [0.0; qr::LANES]);
+                for l in 0..qr::LANES {
+                    let pr = &preps[if l < k { l } else { 0 }];
+                    for (i, (z, &w)) in pr.zs.iter().zip(&pr.wq).enumerate() {
+                        for a in 0..D {
+                            sl.z[i * D + a][l] = z[a];
+                        }
+                        sl.w[i][l] = w;
+                    }
+                }
                 for (basis, members, compiled, _, _, _) in &groups {
                     let m = basis.len();
-                    sl.b.clear();
                     sl.b.resize(rows * m, [0.0; qr::LANES]);
-                    for (l, pr) in preps.iter().enumerate() {
-                        let nq = pr.wq.len();
-                        s.bmat.resize(nq * m, 0.0);
-                        basis.weighted_columns(&pr.zs, &pr.wq, &mut s.bmat);
-                        for j in 0..m {
-                            for (e, &v) in sl.b[j * rows..j * rows + nq].iter_mut().zip(&s.bmat[j * nq..(j + 1) * nq]) {
-                                e[l] = v;
+                    if !basis.weighted_columns_lanes(&sl.z, &sl.w, &mut sl.b) {
+                        sl.b.clear();
+                        sl.b.resize(rows * m, [0.0; qr::LANES]);
+                        for (l, pr) in preps.iter().enumerate() {
+                            let nq = pr.wq.len();
+                            s.bmat.resize(nq * m, 0.0);
+                            basis.weighted_columns(&pr.zs, &pr.wq, &mut s.bmat);
+                            for j in 0..m {
+                                let lane = sl.b[j * rows..j * rows + nq].iter_mut();
+                                for (e, &v) in lane.zip(&s.bmat[j * nq..(j + 1) * nq]) {
+                                    e[l] = v;
+                                }
                             }
                         }
+                        pad(&mut sl.b);
                     }
-                    pad(&mut sl.b);
                     qr::factorize_lanes(&mut sl.b, rows, m, &mut sl.tau, &mut sl.rdiag);
                     let cond = qr::condition_lanes(&sl.b, rows, m, &sl.rdiag, &mut sl.work);
                     for l in 0..k {
@@ -1597,6 +1620,8 @@ impl<W: Window> DcPse<W> {
                     ident: Vec::new(),
                 };
                 let mut sl = LaneScratch {
+                    z: Vec::new(),
+                    w: Vec::new(),
                     b: Vec::new(),
                     tau: vec![[0.0; qr::LANES]; m_max],
                     rdiag: vec![[0.0; qr::LANES]; m_max],

@@ -204,6 +204,57 @@ impl<const D: usize> Basis<D> {
             }
         }
     }
+    /// [`Basis::weighted_columns`] of [`LANES`](super::qr::LANES) systems side by side, for
+    /// the lane-by-lane factorization (`qr::factorize_lanes`): `zs[i·D + a]` holds coordinate
+    /// `a` of the `i`-th point of every lane and `w[i]` its weights; column `γ` goes to
+    /// `out[γ n .. (γ + 1) n]`, `n = w.len()`. Lane by lane the very numbers of
+    /// `weighted_columns` (the same products in the same order), computed for all lanes at once
+    /// instead of one system at a time and then moved into the lanes. A row of zero
+    /// coordinates and weight gives a row of `+0.0` (a lane's padding). Returns false, writing
+    /// nothing, for a basis without the recurrence (a lowest degree above 1).
+    pub(crate) fn weighted_columns_lanes(
+        &self,
+        zs: &[super::qr::Lanes],
+        w: &[super::qr::Lanes],
+        out: &mut [super::qr::Lanes],
+    ) -> bool {
+        use super::qr::LANES;
+        let Some(rec) = &self.recurrence else {
+            return false;
+        };
+        let n = w.len();
+        let out = &mut out[..n * rec.len()];
+        let zs = &zs[..n * D];
+        for (j, &(parent, axis)) in rec.iter().enumerate() {
+            let (done, rest) = out.split_at_mut(j * n);
+            let col = &mut rest[..n];
+            let axis = axis as usize;
+            match parent {
+                CONSTANT => col.fill([1.0; LANES]),
+                u32::MAX => {
+                    for (c, z) in col.iter_mut().zip(zs.chunks_exact(D)) {
+                        *c = z[axis];
+                    }
+                }
+                p => {
+                    let pc = &done[p as usize * n..(p as usize + 1) * n];
+                    for ((c, v), z) in col.iter_mut().zip(pc).zip(zs.chunks_exact(D)) {
+                        for l in 0..LANES {
+                            c[l] = v[l] * z[axis][l];
+                        }
+                    }
+                }
+            }
+        }
+        for col in out.chunks_exact_mut(n) {
+            for (c, wi) in col.iter_mut().zip(w) {
+                for l in 0..LANES {
+                    c[l] *= wi[l];
+                }
+            }
+        }
+        true
+    }
     /// Writes every monomial's value at `z` into `out` (length [`Basis::len`]).
     #[inline]
     pub fn eval_into(&self, z: &[Real; D], out: &mut [Real]) {
@@ -259,5 +310,61 @@ mod tests {
         }
         check([0.3, -0.7]);
         check([-0.45, 0.8, 0.55]);
+    }
+
+    /// The lanes' weighted columns are, lane by lane and bit for bit, those of
+    /// `weighted_columns` on each lane's own points, with `+0.0` in the zero rows that pad the
+    /// shorter lanes; a basis without the recurrence declines. 2D and 3D, degrees from 0 and 1.
+    #[test]
+    fn weighted_columns_lanes_equal_each_lane_alone() {
+        use crate::dcpse::qr::{LANES, Lanes};
+        fn check<const D: usize>() {
+            let mut state = 0x2545_f491_4f6c_dd1d_u64;
+            let mut rnd = move || {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 11) as Real / (1u64 << 53) as Real * 2.0 - 1.0
+            };
+            let lens = [7, 12, 3, 9];
+            let n = *lens.iter().max().unwrap();
+            let pts: Vec<Vec<[Real; D]>> =
+                lens.iter().map(|&l| (0..l).map(|_| std::array::from_fn(|_| rnd())).collect()).collect();
+            let ws: Vec<Vec<Real>> = lens.iter().map(|&l| (0..l).map(|_| rnd().abs()).collect()).collect();
+            let mut zs = vec![[0.0; LANES]; n * D];
+            let mut w = vec![[0.0; LANES]; n];
+            for l in 0..LANES {
+                for (i, (z, &wi)) in pts[l].iter().zip(&ws[l]).enumerate() {
+                    for a in 0..D {
+                        zs[i * D + a][l] = z[a];
+                    }
+                    w[i][l] = wi;
+                }
+            }
+            for (lo, hi) in [(0, 2), (1, 1), (1, 2), (1, 4)] {
+                let b = Basis::<D>::graded(lo, hi).unwrap();
+                let m = b.len();
+                let mut out: Vec<Lanes> = vec![[Real::NAN; LANES]; n * m];
+                assert!(b.weighted_columns_lanes(&zs, &w, &mut out), "{D}D {lo}..{hi}");
+                for l in 0..LANES {
+                    let nl = lens[l];
+                    let mut one = vec![0.0; nl * m];
+                    b.weighted_columns(&pts[l], &ws[l], &mut one);
+                    for j in 0..m {
+                        for i in 0..n {
+                            let got = out[j * n + i][l];
+                            let want = if i < nl { one[j * nl + i] } else { 0.0 };
+                            assert_eq!(got.to_bits(), want.to_bits(), "{D}D {lo}..{hi}, lane {l}, column {j}, row {i}");
+                        }
+                    }
+                }
+            }
+            let high = Basis::<D>::graded(2, 3).unwrap();
+            let mut out = vec![[Real::NAN; LANES]; n * high.len()];
+            assert!(!high.weighted_columns_lanes(&zs, &w, &mut out));
+            assert!(out.iter().all(|e| e.iter().all(|v| v.is_nan())), "{D}D: nothing written");
+        }
+        check::<2>();
+        check::<3>();
     }
 }
