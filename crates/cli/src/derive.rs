@@ -8,7 +8,7 @@ use aniso_particles::dcpse::{Diagnostics, Quality, Support, SupportFallback, est
 use aniso_particles::dist::Pack;
 use aniso_particles::io::{csv, vtk};
 use aniso_particles::kernel::{Profile, default_support};
-use aniso_particles::neighbors::local_spacing;
+use aniso_particles::neighbors::{CellList, local_spacing};
 use aniso_particles::prelude::*;
 use nalgebra::Const;
 use rayon::prelude::*;
@@ -597,15 +597,18 @@ where
 {
     let t = Instant::now();
     // An error (a basis larger than the set) is reported by the build in the input's order.
-    let order = match dcpse.search_order(set, ops) {
-        Ok(order) if !order.iter().enumerate().all(|(i, &p)| i == p) => order,
-        _ => return build_in(ranks, dcpse, set, ops, pts, u, estimate, a, names),
+    // The search's cell list comes along, put in that order (the search of the reordered set
+    // does not bin it again).
+    let (order, cells) = match dcpse.search_order_with_cells(set, ops) {
+        Ok((order, cells)) if !order.iter().enumerate().all(|(i, &p)| i == p) => (order, cells),
+        Ok((_, cells)) => return build_in(ranks, dcpse, set, ops, pts, u, estimate, a, names, cells),
+        _ => return build_in(ranks, dcpse, set, ops, pts, u, estimate, a, names, None),
     };
     let sorted = set.reordered(&order).map_err(|e| input::describe(&e, pts))?;
-    let us: Vec<f64> = order.iter().map(|&p| u[p]).collect();
+    let us: Vec<f64> = order.par_iter().with_min_len(4096).map(|&p| u[p]).collect();
     let t_order = t.elapsed().as_secs_f64();
-    let Ok(built) = build_in(ranks, dcpse, &sorted, ops, pts, &us, estimate, a, names) else {
-        return build_in(ranks, dcpse, set, ops, pts, u, estimate, a, names);
+    let Ok(built) = build_in(ranks, dcpse, &sorted, ops, pts, &us, estimate, a, names, cells) else {
+        return build_in(ranks, dcpse, set, ops, pts, u, estimate, a, names, None);
     };
     let t = Instant::now();
     // Where every particle went: row `rank[p]` of the results is particle `p`'s.
@@ -711,6 +714,7 @@ fn build_in<const D: usize, M: Kernel<D> + Pack>(
     estimate: bool,
     a: &DeriveArgs,
     names: &[String],
+    cells: Option<CellList<D>>,
 ) -> Result<Built, String>
 where
     Const<D>: SpaceDim<D>,
@@ -774,7 +778,7 @@ where
         // Only the values and the diagnostics: searched, built and applied a wave of rows at a
         // time, neither the supports nor the stencils ever held whole (the apply counts with the
         // build).
-        let (columns, diagnostics, times) = dcpse.values_searched(set, ops, u, None).map_err(d)?;
+        let (columns, diagnostics, times) = dcpse.values_searched_with(set, ops, u, None, cells).map_err(d)?;
         let (t_neighbors, t_stencil) = (times.search, times.build);
         let mut vtp = Vec::new();
         if let Some(path) = vtp_paths.first() {

@@ -33,7 +33,9 @@ use super::stencil::{Diagnostics, Stencil, StencilSet};
 use crate::error::{Error, Result, check_len};
 use crate::kernel::{DEFAULT_CUTOFF, Gaussian, Profile, Window, default_count};
 use crate::metric::Kernel;
-use crate::neighbors::{AutoSearch, CountRule, CountedList, NeighborList, PeriodicBox, SPATIAL_MIN, spatial_order};
+use crate::neighbors::{
+    AutoSearch, CellList, CountRule, CountedList, NeighborList, PeriodicBox, SPATIAL_MIN, spatial_order,
+};
 use crate::particles::ParticleSet;
 use crate::space::{Matrix, Real, SpaceDim, Vector};
 use crate::spare::Spare;
@@ -425,6 +427,27 @@ impl<W: Window> DcPse<W> {
         }
     }
 
+    /// [`DcPse::search_order`] with the search's cell list over the set put in that order
+    /// ([`search_order_with_cells`](crate::neighbors::search_order_with_cells); `None` in the
+    /// radius rule and where the search takes a kd-tree or the curve): what
+    /// [`DcPse::values_searched_with`] takes for the reordered set, saving its search the binning
+    /// of the set a second time.
+    #[allow(clippy::type_complexity)]
+    pub fn search_order_with_cells<const D: usize, M: Kernel<D>, O: Operator<D>>(
+        &self,
+        set: &ParticleSet<D, M>,
+        ops: &[O],
+    ) -> Result<(Vec<usize>, Option<CellList<D>>)>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let m = self.largest_basis(ops, Form::WithinSet)?;
+        match self.count_rule::<D>(m, set.len().saturating_sub(1), set.len())? {
+            Some(rule) => crate::neighbors::search_order_with_cells(set.positions(), set.metrics(), rule.k),
+            None => Ok((crate::neighbors::curve_order(set.positions()), None)),
+        }
+    }
+
     /// The derivatives `ops` of the field `u` (one value per particle of `set`): one column per
     /// operator, in the order of `ops`, each in the particles' order. The values of
     /// [`DcPse::stencils`] then [`StencilSet::apply_all`] (to rounding: a sum visits the
@@ -452,17 +475,19 @@ impl<W: Window> DcPse<W> {
     {
         check_len("field (one value per particle)", set.len(), u.len())?;
         let in_place = || self.stencils(set, ops, periodic)?.apply_all(u);
-        let values = |s: &ParticleSet<D, M>, v: &[Real]| Ok::<_, Error>(self.values_searched(s, ops, v, periodic)?.0);
-        let order = match self.search_order(set, ops) {
-            Ok(order) => order,
+        let values = |s: &ParticleSet<D, M>, v: &[Real], cells| {
+            Ok::<_, Error>(self.values_searched_with(s, ops, v, periodic, cells)?.0)
+        };
+        let (order, cells) = match self.search_order_with_cells(set, ops) {
+            Ok(found) => found,
             Err(_) => return in_place(),
         };
         if order.iter().enumerate().all(|(i, &p)| i == p) {
-            return values(set, u).or_else(|_| in_place());
+            return values(set, u, cells).or_else(|_| in_place());
         }
         let sorted = set.gathered(&order);
         let us: Vec<Real> = order.par_iter().with_min_len(4096).map(|&p| u[p]).collect();
-        let Ok(columns) = values(&sorted, &us) else {
+        let Ok(columns) = values(&sorted, &us, cells) else {
             return in_place();
         };
         Ok(columns
@@ -582,6 +607,32 @@ impl<W: Window> DcPse<W> {
     where
         Const<D>: SpaceDim<D>,
     {
+        self.values_searched_with(set, ops, u, periodic, None)
+    }
+
+    /// [`DcPse::values_searched`] through `cells`, a cell list over the positions of `set` in
+    /// their order (as [`DcPse::search_order_with_cells`] gives it for the set put in its search
+    /// order), instead of one it bins itself; the same values and diagnostics. Fails when `cells`
+    /// is not over the set's positions in their order.
+    pub fn values_searched_with<const D: usize, M: Kernel<D>, O: Operator<D>>(
+        &self,
+        set: &ParticleSet<D, M>,
+        ops: &[O],
+        u: &[Real],
+        periodic: Option<&PeriodicBox<D>>,
+        cells: Option<CellList<D>>,
+    ) -> Result<(Vec<Vec<Real>>, Diagnostics, StageTimes)>
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        if let Some(cl) = &cells
+            && !(cl.in_order() && cl.sorted().1 == set.positions())
+        {
+            return Err(Error::param(
+                "cells",
+                format!("the cell list is not over the {} positions of the set in their order", set.len()),
+            ));
+        }
         let n = set.len();
         let stages = || {
             let t = Instant::now();
@@ -604,7 +655,7 @@ impl<W: Window> DcPse<W> {
         let mut spare = Spare::default();
         let search = OnceCell::new();
         let mut acc = Accumulated::new(n, ops.len());
-        let fused = NeighborList::by_count_waves(set, rule, periodic, |lo, wave| {
+        let fused = NeighborList::by_count_waves(set, rule, periodic, cells, |lo, wave| {
             let t = Instant::now();
             let block = wave.to_list(n, &mut spare);
             let r = self.block_values(set, lo, block, ops, u, periodic, &search, &mut spare, &mut acc);

@@ -112,6 +112,19 @@ impl<const D: usize> CellList<D> {
         Ok(CellList { lo, hi, inv, dims, start, idx, pts, in_order: false })
     }
 
+    /// This list's cells over the points put in the order `order` (`order[i]` the point at place
+    /// `i`; `points` in their given order): `order` must list the points cell by cell, as this
+    /// list's own order does up to the order within a cell. The list is then in its points'
+    /// order ([`CellList::in_order`]): a position is the index of the reordered point. The
+    /// binning is not repeated, and the buffers are this list's (no memory is touched anew).
+    pub(crate) fn into_in_order(self, order: &[usize], points: &[[Real; D]]) -> CellList<D> {
+        let CellList { lo, hi, inv, dims, start, mut idx, mut pts, .. } = self;
+        debug_assert_eq!(order.len(), pts.len());
+        idx.par_iter_mut().with_min_len(4096).enumerate().for_each(|(i, v)| *v = i as u32);
+        pts.par_iter_mut().with_min_len(4096).zip(order.par_iter()).for_each(|(q, &p)| *q = points[p]);
+        CellList { lo, hi, inv, dims, start, idx, pts, in_order: true }
+    }
+
     /// The points' indices and positions, cell by cell (the order the runs refer to).
     pub(crate) fn sorted(&self) -> (&[u32], &[[Real; D]]) {
         (&self.idx, &self.pts)
@@ -312,7 +325,7 @@ mod tests {
     /// The parallel scatter is a stable counting sort, whatever the number of blocks: on 40 000
     /// points (uniform, plus a dense cluster that fills a few cells), the cell-by-cell order equals
     /// the indices sorted by (cell, index), on 1 and 3 threads; the points put in that order are
-    /// kept in it.
+    /// kept in it, and the list put in that order (`into_in_order`) is the one binned anew.
     #[test]
     fn binning_is_a_stable_sort_by_cell() {
         let mut points = crate::sample::uniform_random::<2>(32_000, [0.0; 2], [1.0; 2], 61).unwrap();
@@ -345,6 +358,17 @@ mod tests {
             assert_eq!(again.sorted().0, (0..points.len() as u32).collect::<Vec<_>>().as_slice());
             assert_eq!(again.sorted().1, pts);
             assert_eq!((again.start.as_slice(), again.dims, again.inv), (cl.start.as_slice(), cl.dims, cl.inv));
+            // The list put in its own order is the list binned anew over the reordered points.
+            let order: Vec<usize> = idx.iter().map(|&i| i as usize).collect();
+            let moved =
+                pool.install(|| CellList::with_cell_size(&points, 0.01).unwrap().into_in_order(&order, &points));
+            assert!(moved.in_order());
+            assert_eq!(moved.sorted(), again.sorted());
+            assert_eq!(
+                (moved.start.as_slice(), moved.dims, moved.inv),
+                (again.start.as_slice(), again.dims, again.inv)
+            );
+            assert_eq!((moved.lo, moved.hi), (again.lo, again.hi));
         }
     }
 }

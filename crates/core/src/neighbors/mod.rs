@@ -244,10 +244,40 @@ pub fn search_order<const D: usize, M: Kernel<D>>(
 where
     Const<D>: SpaceDim<D>,
 {
+    Ok(search_order_in(positions, metrics, k, false)?.0)
+}
+
+/// [`search_order`] with the search's cell list over the points put in that order (`None` where
+/// the search takes a kd-tree, and the order is the curve's): the list the search by count of
+/// the reordered set would build, from the buffers of the one that found the order. A caller that
+/// reorders its set and searches it then
+/// ([`DcPse::values_searched_with`](crate::dcpse::DcPse::values_searched_with)) saves the
+/// search the binning of the reordered set (`aniso-particles derive`, 10⁶ 2D points: 25–40 ms).
+pub fn search_order_with_cells<const D: usize, M: Kernel<D>>(
+    positions: &[[Real; D]],
+    metrics: &[M],
+    k: usize,
+) -> Result<(Vec<usize>, Option<CellList<D>>)>
+where
+    Const<D>: SpaceDim<D>,
+{
+    search_order_in(positions, metrics, k, true)
+}
+
+/// [`search_order`], and with `keep` its cell list put in that order.
+fn search_order_in<const D: usize, M: Kernel<D>>(
+    positions: &[[Real; D]],
+    metrics: &[M],
+    k: usize,
+    keep: bool,
+) -> Result<(Vec<usize>, Option<CellList<D>>)>
+where
+    Const<D>: SpaceDim<D>,
+{
     check_len("metrics (one per position)", positions.len(), metrics.len())?;
     check_positions("position", positions)?;
     let Some(cl) = count_cells(positions, metrics, |i| positions[i], k)? else {
-        return Ok(curve_order(positions));
+        return Ok((curve_order(positions), None));
     };
     let starts = cl.starts();
     let mut order: Vec<usize> = cl.sorted().0.par_iter().map(|&i| i as usize).collect();
@@ -273,7 +303,8 @@ where
             }
         }
     });
-    Ok(order)
+    let cells = keep.then(|| cl.into_in_order(&order, positions));
+    Ok((order, cells))
 }
 
 /// Every coordinate of `points` finite, else the first point with one that is not (as `what`).
@@ -596,18 +627,24 @@ impl NeighborList {
     }
 
     /// Supports by count within one set, given to `sink` a wave of rows at a time with the first
-    /// row's particle ([`count::counted_waves`]); the set is searched in its given order.
+    /// row's particle ([`count::counted_waves`]); the set is searched in its given order, through
+    /// `cells` where given (a cell list over the set's positions in their order), else through the
+    /// structure [`AutoSearch::for_count`] builds.
     pub(crate) fn by_count_waves<const D: usize, M: Kernel<D>>(
         set: &ParticleSet<D, M>,
         rule: CountRule,
         periodic: Option<&PeriodicBox<D>>,
+        cells: Option<CellList<D>>,
         sink: impl FnMut(usize, &count::Wave<'_>) -> Result<()>,
     ) -> Result<()>
     where
         Const<D>: SpaceDim<D>,
     {
         let (p, m) = (set.positions(), set.metrics());
-        let search = AutoSearch::for_count(p, m, |i| p[i], rule.k)?;
+        let search = match cells {
+            Some(cl) => AutoSearch::Cells(cl),
+            None => AutoSearch::for_count(p, m, |i| p[i], rule.k)?,
+        };
         let q = count::Query {
             search: &search,
             targets: p,

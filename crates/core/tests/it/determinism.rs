@@ -1,6 +1,7 @@
 //! Results are bitwise identical with 1 and 2 rayon threads: neighbour lists, stencil weights,
 //! diagnostics and applied derivatives.
 
+use aniso_particles::neighbors::CellList;
 use aniso_particles::prelude::*;
 
 fn run(threads: usize) -> (Vec<u32>, Vec<u64>, Vec<u64>, Vec<u64>) {
@@ -400,7 +401,9 @@ fn derivatives_are_the_stencils_applied_in_any_order() {
 /// chosen for: 2D uniform random points with two dense clusters, the box's corners and points on
 /// two lines whose supports the fallback widens (in the first block and in later ones: the set is
 /// in its search order), with random tensors, the gradient and the Laplacian (two bases, residual
-/// moments); 3D circles on two slabs. A duplicated particle in a late block is named as
+/// moments); 3D circles on two slabs and in a box. `DcPse::values_searched_with` through the cell list that
+/// `search_order_with_cells` found the order with gives the same bits, and refuses a cell list
+/// over the set in another order. A duplicated particle in a late block is named as
 /// `stencils_from` names it, by both.
 #[test]
 fn values_from_is_the_stencils_applied_block_by_block() {
@@ -408,7 +411,12 @@ fn values_from_is_the_stencils_applied_block_by_block() {
     fn bits(v: &[f64]) -> Vec<u64> {
         v.iter().map(|x| x.to_bits()).collect()
     }
-    fn check<const D: usize, M: Kernel<D>>(dcpse: &DcPse, set: &ParticleSet<D, M>, ops: &[Derivative<D>]) -> usize
+    fn check<const D: usize, M: Kernel<D>>(
+        dcpse: &DcPse,
+        set: &ParticleSet<D, M>,
+        ops: &[Derivative<D>],
+        cells: Option<CellList<D>>,
+    ) -> usize
     where
         Const<D>: SpaceDim<D>,
     {
@@ -444,7 +452,32 @@ fn values_from_is_the_stencils_applied_block_by_block() {
             assert!(fdiag == diag, "{threads} threads: the searched diagnostics differ");
             assert!(times.search > 0.0 && times.build > 0.0, "{times:?}");
         }
+        let (with, wdiag, _) = dcpse.values_searched_with(set, ops, &u, None, cells).unwrap();
+        for k in 0..ops.len() {
+            assert!(bits(&with[k]) == bits(&want[k]), "operator {k}: values through the given cells differ");
+        }
+        assert!(wdiag == diag, "the diagnostics through the given cells differ");
         diag.widened.iter().filter(|w| w.0 >= 32_768).count()
+    }
+    // The search order with its cell list put in that order: the order of `search_order`, and
+    // the list over the reordered positions only.
+    fn ordered<const D: usize, M: Kernel<D>>(
+        dcpse: &DcPse,
+        set: &ParticleSet<D, M>,
+        ops: &[Derivative<D>],
+    ) -> (ParticleSet<D, M>, Option<CellList<D>>)
+    where
+        Const<D>: SpaceDim<D>,
+    {
+        let (order, cells) = dcpse.search_order_with_cells(set, ops).unwrap();
+        assert_eq!(order, dcpse.search_order(set, ops).unwrap());
+        if let Some(cells) = cells {
+            let u = vec![0.0; set.len()];
+            let err = dcpse.values_searched_with(set, ops, &u, None, Some(cells)).unwrap_err().to_string();
+            assert!(err.contains("cells"), "{err}");
+        }
+        let (order, cells) = dcpse.search_order_with_cells(set, ops).unwrap();
+        (set.reordered(&order).unwrap(), cells)
     }
     let mut dcpse = DcPse::new(2).unwrap();
     dcpse.fallback = SupportFallback::Widen { factor: 1.25, max_rounds: 10 };
@@ -461,8 +494,8 @@ fn values_from_is_the_stencils_applied_block_by_block() {
     let set = ParticleSet::new(pts, t).unwrap();
     let mut ops = Derivative::<2>::gradient();
     ops.push(Derivative::laplacian());
-    let set = set.reordered(&dcpse.search_order(&set, &ops).unwrap()).unwrap();
-    let late = check(&dcpse, &set, &ops);
+    let (set, cells) = ordered(&dcpse, &set, &ops);
+    let late = check(&dcpse, &set, &ops, cells);
     assert!(late > 0, "the line's widened supports are meant to reach the later blocks");
 
     let mut pts = sample::uniform_random::<3>(20_000, [0.0; 3], [0.4, 1.0, 1.0], 65).unwrap();
@@ -470,8 +503,14 @@ fn values_from_is_the_stencils_applied_block_by_block() {
     let n = pts.len();
     let set = ParticleSet::new(pts.clone(), vec![Iso::new(1.0).unwrap(); n]).unwrap();
     let ops3 = [Derivative::<3>::dx(), Derivative::of(MultiIndex([0, 0, 2]))];
-    let set = set.reordered(&dcpse.search_order(&set, &ops3).unwrap()).unwrap();
-    check(&dcpse, &set, &ops3);
+    let (set, cells) = ordered(&dcpse, &set, &ops3);
+    check(&dcpse, &set, &ops3, cells);
+    // A quasi-uniform set (uniform random points in a box, circles): searched through cells.
+    let box3 = sample::uniform_random::<3>(40_000, [0.0; 3], [1.0, 0.5, 0.8], 67).unwrap();
+    let uniform = ParticleSet::new(box3, vec![Iso::new(1.0).unwrap(); 40_000]).unwrap();
+    let (uniform, cells) = ordered(&dcpse, &uniform, &ops3);
+    assert!(cells.is_some(), "a uniform random set is searched through cells");
+    check(&dcpse, &uniform, &ops3, cells);
 
     let mut dup = set.positions().to_vec();
     dup[39_000] = dup[40];
