@@ -65,16 +65,19 @@ struct Accumulated {
 }
 
 impl Accumulated {
-    /// Room for `n` rows of `n_ops` operators.
+    /// `n` rows of `n_ops` operators, every block written into its place (zeroed memory that the
+    /// allocator maps as it is first written, by the threads that write it: appended block after
+    /// block by one thread, the first touch of the values and diagnostics of 10⁶ particles was
+    /// 20 ms of the build).
     fn new(n: usize, n_ops: usize) -> Self {
         Accumulated {
-            values: (0..n_ops).map(|_| Vec::with_capacity(n)).collect(),
+            values: (0..n_ops).map(|_| vec![0.0; n]).collect(),
             diag: Diagnostics {
-                support: Vec::with_capacity(n),
-                condition: Vec::with_capacity(n),
+                support: vec![0; n],
+                condition: vec![0.0; n],
                 moments: vec![Vec::new(); n_ops],
                 moment_degree: Vec::new(),
-                radius: Vec::with_capacity(n),
+                radius: vec![0.0; n],
                 basis_sizes: Vec::new(),
                 widened: Vec::new(),
                 lowered: Vec::new(),
@@ -82,6 +85,13 @@ impl Accumulated {
             targets: Vec::new(),
         }
     }
+}
+
+/// `dst.copy_from_slice(src)` by the pool's threads, in parts of 4096 (the first touch of
+/// fresh pages shared between them).
+fn copy_in_parallel<T: Copy + Send + Sync>(dst: &mut [T], src: &[T]) {
+    assert_eq!(dst.len(), src.len(), "a block's rows");
+    dst.par_chunks_mut(4096).zip(src.par_chunks(4096)).for_each(|(d, s)| d.copy_from_slice(s));
 }
 
 /// A particle prepared for its systems: its neighbours in reference coordinates `ẑ_q`, their row
@@ -566,16 +576,17 @@ impl<W: Window> DcPse<W> {
     where
         Const<D>: SpaceDim<D>,
     {
+        let hi = lo + block.list.len();
         acc.targets.clear();
-        acc.targets.extend(lo..lo + block.list.len());
+        acc.targets.extend(lo..hi);
         let st = self.rows_from(set, Some(&acc.targets), block, ops, periodic, search, spare)?;
-        for (all, v) in acc.values.iter_mut().zip(st.apply_all(u)?) {
-            all.extend_from_slice(&v);
+        for (all, s) in acc.values.iter_mut().zip(&st.stencils) {
+            s.apply(u, &mut all[lo..hi])?;
         }
         let (diag, d) = (&mut acc.diag, &st.diagnostics);
-        diag.support.extend_from_slice(&d.support);
-        diag.condition.extend_from_slice(&d.condition);
-        diag.radius.extend_from_slice(&d.radius);
+        copy_in_parallel(&mut diag.support[lo..hi], &d.support);
+        copy_in_parallel(&mut diag.condition[lo..hi], &d.condition);
+        copy_in_parallel(&mut diag.radius[lo..hi], &d.radius);
         for (all, m) in diag.moments.iter_mut().zip(&d.moments) {
             all.extend_from_slice(m);
         }
@@ -853,13 +864,21 @@ impl<W: Window> DcPse<W> {
         let fallback = self.fallback_params()?;
         let rc = self.profile.cutoff();
         let mut sup = Supports { list: Arc::new(supports.list), radius: supports.radius };
-        let (t_pos, t_met): (Vec<[Real; D]>, Vec<M>) = match targets {
-            Some(t) => (t.iter().map(|&p| set.positions()[p]).collect(), t.iter().map(|&p| set.metrics()[p]).collect()),
-            None => (Vec::new(), Vec::new()),
+        // Targets that are a range of the set (the blocks of `values_from`) are read in place.
+        let range =
+            targets.filter(|t| !t.is_empty() && t.windows(2).all(|w| w[1] == w[0] + 1)).map(|t| t[0]..t[0] + t.len());
+        let (t_pos, t_met): (Vec<[Real; D]>, Vec<M>) = match (targets, &range) {
+            (Some(t), None) => {
+                (t.iter().map(|&p| set.positions()[p]).collect(), t.iter().map(|&p| set.metrics()[p]).collect())
+            }
+            _ => (Vec::new(), Vec::new()),
         };
-        let all = match targets {
-            Some(_) => Targets { positions: &t_pos, metrics: &t_met, ids: targets },
-            None => Targets { positions: set.positions(), metrics: set.metrics(), ids: None },
+        let all = match (targets, range) {
+            (Some(_), Some(r)) => {
+                Targets { positions: &set.positions()[r.clone()], metrics: &set.metrics()[r], ids: targets }
+            }
+            (Some(_), None) => Targets { positions: &t_pos, metrics: &t_met, ids: targets },
+            (None, _) => Targets { positions: set.positions(), metrics: set.metrics(), ids: None },
         };
         let finish = |mut st: StencilSet| {
             if let Some(t) = targets {
