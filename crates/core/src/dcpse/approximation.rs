@@ -430,11 +430,7 @@ impl<W: Window> DcPse<W> {
     where
         Const<D>: SpaceDim<D>,
     {
-        let m = self.largest_basis(ops, Form::WithinSet)?;
-        match self.count_rule::<D>(m, set.len().saturating_sub(1), set.len())? {
-            Some(rule) => crate::neighbors::search_order(set.positions(), set.metrics(), rule.k),
-            None => Ok(crate::neighbors::curve_order(set.positions())),
-        }
+        Ok(self.search_order_in(set, ops, false)?.0)
     }
 
     /// [`DcPse::search_order`] with the search's cell list over the set put in that order
@@ -451,9 +447,23 @@ impl<W: Window> DcPse<W> {
     where
         Const<D>: SpaceDim<D>,
     {
+        self.search_order_in(set, ops, true)
+    }
+
+    /// The search order of `set` for `ops`, and with `keep` the cell list put in that order.
+    #[allow(clippy::type_complexity)]
+    fn search_order_in<const D: usize, M: Kernel<D>, O: Operator<D>>(
+        &self,
+        set: &ParticleSet<D, M>,
+        ops: &[O],
+        keep: bool,
+    ) -> Result<(Vec<usize>, Option<CellList<D>>)>
+    where
+        Const<D>: SpaceDim<D>,
+    {
         let m = self.largest_basis(ops, Form::WithinSet)?;
         match self.count_rule::<D>(m, set.len().saturating_sub(1), set.len())? {
-            Some(rule) => crate::neighbors::search_order_with_cells(set.positions(), set.metrics(), rule.k),
+            Some(rule) => crate::neighbors::search_order_in(set.positions(), set.metrics(), rule.k, keep),
             None => Ok((crate::neighbors::curve_order(set.positions()), None)),
         }
     }

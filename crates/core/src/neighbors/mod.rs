@@ -265,7 +265,7 @@ where
 }
 
 /// [`search_order`], and with `keep` its cell list put in that order.
-fn search_order_in<const D: usize, M: Kernel<D>>(
+pub(crate) fn search_order_in<const D: usize, M: Kernel<D>>(
     positions: &[[Real; D]],
     metrics: &[M],
     k: usize,
