@@ -1680,46 +1680,45 @@ impl<W: Window> DcPse<W> {
         // The residual moments need every particle's own pass; the rest goes side by side.
         let lanes = !check;
         let m_first = groups[0].0.len();
+        let mk = || {
+            let s = Scratch {
+                bmat: Vec::new(),
+                tau: vec![0.0; m_max],
+                rdiag: vec![0.0; m_max],
+                rhs: Vec::new(),
+                cbuf: Vec::new(),
+                work: vec![0.0; m_max],
+                y: Vec::new(),
+                res_mono: Vec::new(),
+                one: vec![0.0; mr_max],
+                coef: vec![0.0; coef_max],
+                ident: Vec::new(),
+            };
+            let sl = LaneScratch {
+                z: Vec::new(),
+                w: Vec::new(),
+                b: Vec::new(),
+                tau: vec![[0.0; qr::LANES]; m_max],
+                rdiag: vec![[0.0; qr::LANES]; m_max],
+                work: vec![[0.0; qr::LANES]; m_max],
+                rhs: Vec::new(),
+                c: Vec::new(),
+                y: Vec::new(),
+                ident: Vec::new(),
+            };
+            let preps: Vec<Prep<D>> = (0..qr::LANES)
+                .map(|_| Prep { p: 0, zs: Vec::new(), wq: Vec::new(), dxs: Vec::new(), g_hat: Matrix::<D>::zeros() })
+                .collect();
+            (s, sl, preps)
+        };
         let results: Vec<Result<Vec<usize>>> = outs
             .into_par_iter()
             .enumerate()
-            .map(|(c, mut out)| {
+            // The scratch of a worker's chunks kept from chunk to chunk (their buffers grown
+            // once per worker instead of once per chunk of 128 particles).
+            .map_init(mk, |(s, sl, preps), (c, mut out)| {
                 let range = c * BUILD_CHUNK..((c + 1) * BUILD_CHUNK).min(n);
                 let lo = range.start;
-                let mut s = Scratch {
-                    bmat: Vec::new(),
-                    tau: vec![0.0; m_max],
-                    rdiag: vec![0.0; m_max],
-                    rhs: Vec::new(),
-                    cbuf: Vec::new(),
-                    work: vec![0.0; m_max],
-                    y: Vec::new(),
-                    res_mono: Vec::new(),
-                    one: vec![0.0; mr_max],
-                    coef: vec![0.0; coef_max],
-                    ident: Vec::new(),
-                };
-                let mut sl = LaneScratch {
-                    z: Vec::new(),
-                    w: Vec::new(),
-                    b: Vec::new(),
-                    tau: vec![[0.0; qr::LANES]; m_max],
-                    rdiag: vec![[0.0; qr::LANES]; m_max],
-                    work: vec![[0.0; qr::LANES]; m_max],
-                    rhs: Vec::new(),
-                    c: Vec::new(),
-                    y: Vec::new(),
-                    ident: Vec::new(),
-                };
-                let mut preps: Vec<Prep<D>> = (0..qr::LANES)
-                    .map(|_| Prep {
-                        p: 0,
-                        zs: Vec::new(),
-                        wq: Vec::new(),
-                        dxs: Vec::new(),
-                        g_hat: Matrix::<D>::zeros(),
-                    })
-                    .collect();
                 let mut failed: Vec<usize> = Vec::new();
                 let mut p = lo;
                 while p < range.end {
@@ -1755,9 +1754,9 @@ impl<W: Window> DcPse<W> {
                     }
                     // The batch's particles precede the one that stopped it: theirs are the
                     // lower errors.
-                    if !(lanes && k > 1 && finish_lanes(&preps[..k], &mut out, &mut s, &mut sl, lo)) {
+                    if !(lanes && k > 1 && finish_lanes(&preps[..k], &mut out, s, sl, lo)) {
                         for pr in &preps[..k] {
-                            finish_one(pr, &mut out, &mut s, &mut failed, lo)?;
+                            finish_one(pr, &mut out, s, &mut failed, lo)?;
                         }
                     }
                     if let Some((pe, e)) = stop {
