@@ -1714,8 +1714,9 @@ impl<W: Window> DcPse<W> {
         let results: Vec<Result<Vec<usize>>> = outs
             .into_par_iter()
             .enumerate()
-            // The scratch of a worker's chunks kept from chunk to chunk (their buffers grown
-            // once per worker instead of once per chunk of 128 particles).
+            // The scratch kept from chunk to chunk: made once per task that rayon splits off (a
+            // few per thread), not once per chunk of 128 particles. What a particle computes
+            // does not depend on what its scratch held before (the chunks reuse it already).
             .map_init(mk, |(s, sl, preps), (c, mut out)| {
                 let range = c * BUILD_CHUNK..((c + 1) * BUILD_CHUNK).min(n);
                 let lo = range.start;
