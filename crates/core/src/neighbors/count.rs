@@ -28,16 +28,30 @@ const CHUNK: usize = 256;
 
 /// The `k`-th smallest distance of `buf` (squared distances as bits). With few more candidates
 /// than `k` (a good first guess) the `k`-th smallest is the `t`-th largest, `t = n − k + 1`,
-/// kept by a branch-free insertion network of `T ≥ t` slots (a compare-exchange per slot and
-/// candidate: the branchy insertion mispredicted on most candidates, measured 20 % of a 2D search);
+/// kept by a branch-free insertion network of exactly `t` slots (a compare-exchange per slot
+/// and candidate: the branchy insertion mispredicted on most candidates, measured 20 % of a 2D
+/// search; networks of 4, 8 or 16 slots for every `t` up to that were 1.04–1.10× slower);
 /// else a max-heap of the `k` smallest keys (about `n + (n − k) log k` comparisons).
 fn kth_distance(buf: &[(u64, u32)], k: usize, heap: &mut Vec<u64>) -> Real {
     debug_assert!(k >= 1 && buf.len() >= k);
     let t = buf.len() - k + 1;
     let bits = match t {
-        0..=4 => top_t::<4>(buf, t),
-        5..=8 => top_t::<8>(buf, t),
-        9..=16 => top_t::<16>(buf, t),
+        1 => top_t::<1>(buf, t),
+        2 => top_t::<2>(buf, t),
+        3 => top_t::<3>(buf, t),
+        4 => top_t::<4>(buf, t),
+        5 => top_t::<5>(buf, t),
+        6 => top_t::<6>(buf, t),
+        7 => top_t::<7>(buf, t),
+        8 => top_t::<8>(buf, t),
+        9 => top_t::<9>(buf, t),
+        10 => top_t::<10>(buf, t),
+        11 => top_t::<11>(buf, t),
+        12 => top_t::<12>(buf, t),
+        13 => top_t::<13>(buf, t),
+        14 => top_t::<14>(buf, t),
+        15 => top_t::<15>(buf, t),
+        16 => top_t::<16>(buf, t),
         _ => kth_by_heap(buf, k, heap),
     };
     Real::from_bits(bits).sqrt()
@@ -139,7 +153,10 @@ impl Found {
 }
 
 /// Appends `(d², base + offset)` of every point of the run `pts` within `s2` of `center` in the
-/// isotropic metric `|dx|² · inv_h2` (parameters by value, so that they stay in registers).
+/// isotropic metric `|dx|² · inv_h2` (parameters by value, so that they stay in registers). The
+/// target itself is kept (at distance 0, [`counted_waves`] counts it and drops it from the
+/// row): a test of every candidate against the target's place was 4 of the loop's 25
+/// instructions (the 3D search 1.05–1.15× slower with it).
 #[inline(always)]
 fn scan_iso<const D: usize>(
     pts: &[[Real; D]],
@@ -147,7 +164,6 @@ fn scan_iso<const D: usize>(
     center: [Real; D],
     inv_h2: Real,
     s2: Real,
-    me: u32,
     found: &mut Found,
 ) {
     // Branch-free filter: every candidate is written, the length advances only for the kept
@@ -155,15 +171,14 @@ fn scan_iso<const D: usize>(
     let out = found.room(pts.len());
     let mut n = 0;
     for (off, xq) in pts.iter().enumerate() {
-        let pos = base + off as u32;
         let mut d2 = 0.0;
         for j in 0..D {
             let d = center[j] - xq[j];
             d2 += d * d;
         }
         let d2 = d2 * inv_h2;
-        out[n] = (d2.to_bits(), pos);
-        n += usize::from(d2 <= s2 && pos != me);
+        out[n] = (d2.to_bits(), base + off as u32);
+        n += usize::from(d2 <= s2);
     }
     found.len += n;
 }
@@ -176,17 +191,15 @@ fn scan_tensor<const D: usize>(
     center: [Real; D],
     g: Matrix<D>,
     s2: Real,
-    me: u32,
     found: &mut Found,
 ) {
     let out = found.room(pts.len());
     let mut n = 0;
     for (off, xq) in pts.iter().enumerate() {
-        let pos = base + off as u32;
         let dx = Vector::<D>::from_fn(|j, _| center[j] - xq[j]);
         let d2 = (g * dx).norm_squared();
-        out[n] = (d2.to_bits(), pos);
-        n += usize::from(d2 <= s2 && pos != me);
+        out[n] = (d2.to_bits(), base + off as u32);
+        n += usize::from(d2 <= s2);
     }
     found.len += n;
 }
@@ -591,6 +604,10 @@ where
                 (SelfIndex::Ids(ids), Some((_, _, _, inv))) => inv[ids[p]],
                 _ => u32::MAX,
             };
+            // The cell kernel finds the target itself once (at distance 0 from its own image;
+            // no other image's box reaches it, as the periodic length exceeds the box's width,
+            // checked below): one more entry than the support counts, and the smallest.
+            let me_found = usize::from(me_pos != u32::MAX);
             let mut s = last.map_or_else(|| global_guess(mp, k, sources.len(), &lo, &hi), |r| r * 1.06);
             let radius = loop {
                 // The ball of radius s in the metric lies in the box x_p ± s·hw.
@@ -642,9 +659,9 @@ where
                             for &(a, e) in runs.iter() {
                                 let run = &pts[a as usize..e as usize];
                                 if iso {
-                                    scan_iso(run, a, *center, inv_h2, s2, me_pos, buf);
+                                    scan_iso(run, a, *center, inv_h2, s2, buf);
                                 } else {
-                                    scan_tensor(run, a, *center, g, s2, me_pos, buf);
+                                    scan_tensor(run, a, *center, g, s2, buf);
                                 }
                             }
                         }
@@ -663,7 +680,8 @@ where
                         }
                     }
                 }
-                // The target itself is no neighbour of its own (skipped by the cell kernel).
+                // The target itself is no neighbour of its own (the cell kernel keeps it, and it
+                // is left out of the row below).
                 if cells.is_none()
                     && let Some(me) = match self_index {
                         SelfIndex::None => None,
@@ -673,8 +691,11 @@ where
                 {
                     buf.retain(|e| e.1 != me);
                 }
-                if buf.len() >= k {
-                    let rho = kth_distance(buf.as_slice(), k, heap);
+                debug_assert!(me_found == 0 || buf.as_slice().iter().filter(|e| e.1 == me_pos).count() == 1);
+                // Without the target itself (the smallest key), the k-th smallest is the
+                // (k + 1)-th of all.
+                if buf.len() >= k + me_found {
+                    let rho = kth_distance(buf.as_slice(), k + me_found, heap);
                     let radius = grow * rho;
                     if radius <= s {
                         break radius;
@@ -684,14 +705,15 @@ where
                 } else {
                     // Fewer than k in the ball: grow it (the set holds at least k sources,
                     // checked above, so this ends).
-                    let f = (k as Real / buf.len().max(1) as Real).powf(1.0 / D as Real) * 1.1;
+                    let f = (k as Real / buf.len().saturating_sub(me_found).max(1) as Real).powf(1.0 / D as Real) * 1.1;
                     s *= f.clamp(1.25, 4.0);
                 }
             };
             // The k-th itself is inside whatever the rounding of √ and of the square: the
             // squared reach gets a few ulps of room (also with tie margin 0).
             let r2 = (radius * radius * (1.0 + 4.0 * Real::EPSILON)).to_bits();
-            // Branch-free as the scan: every entry written, the kept ones counted.
+            // Branch-free as the scan: every entry written, the kept ones counted (the target
+            // itself not).
             let start = idx.len();
             idx.resize(start + buf.len(), 0);
             let row = &mut idx[start..];
@@ -700,13 +722,13 @@ where
                 Some((cl, ids, _, _)) if !cl.in_order() => {
                     for e in buf.as_slice() {
                         row[kept] = ids[e.1 as usize];
-                        kept += usize::from(e.0 <= r2);
+                        kept += usize::from(e.0 <= r2 && e.1 != me_pos);
                     }
                 }
                 _ => {
                     for e in buf.as_slice() {
                         row[kept] = e.1;
-                        kept += usize::from(e.0 <= r2);
+                        kept += usize::from(e.0 <= r2 && e.1 != me_pos);
                     }
                 }
             }
