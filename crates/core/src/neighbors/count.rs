@@ -26,45 +26,80 @@ use crate::spare::Spare;
 /// Targets per parallel chunk (fixed, so the lists do not depend on the thread count).
 const CHUNK: usize = 256;
 
-/// The `k`-th smallest distance of `buf` (squared distances as bits). With few more candidates
-/// than `k` (a good first guess) the `k`-th smallest is the `t`-th largest, `t = n − k + 1`,
-/// kept by a branch-free insertion network of exactly `t` slots (a compare-exchange per slot
-/// and candidate: the branchy insertion mispredicted on most candidates, measured 20 % of a 2D
-/// search; networks of 4, 8 or 16 slots for every `t` up to that were 1.04–1.10× slower);
-/// else a max-heap of the `k` smallest keys (about `n + (n − k) log k` comparisons).
-fn kth_distance(buf: &[(u64, u32)], k: usize, heap: &mut Vec<u64>) -> Real {
-    debug_assert!(k >= 1 && buf.len() >= k);
-    let t = buf.len() - k + 1;
-    let bits = match t {
-        1 => top_t::<1>(buf, t),
-        2 => top_t::<2>(buf, t),
-        3 => top_t::<3>(buf, t),
-        4 => top_t::<4>(buf, t),
-        5 => top_t::<5>(buf, t),
-        6 => top_t::<6>(buf, t),
-        7 => top_t::<7>(buf, t),
-        8 => top_t::<8>(buf, t),
-        9 => top_t::<9>(buf, t),
-        10 => top_t::<10>(buf, t),
-        11 => top_t::<11>(buf, t),
-        12 => top_t::<12>(buf, t),
-        13 => top_t::<13>(buf, t),
-        14 => top_t::<14>(buf, t),
-        15 => top_t::<15>(buf, t),
-        16 => top_t::<16>(buf, t),
-        _ => kth_by_heap(buf, k, heap),
+/// Calls `$f::<T>($args)` with the const `T` equal to `$t` (1 to 16).
+macro_rules! with_slots {
+    ($t:expr, $f:ident, $($arg:expr),*) => {
+        match $t {
+            1 => $f::<1>($($arg),*),
+            2 => $f::<2>($($arg),*),
+            3 => $f::<3>($($arg),*),
+            4 => $f::<4>($($arg),*),
+            5 => $f::<5>($($arg),*),
+            6 => $f::<6>($($arg),*),
+            7 => $f::<7>($($arg),*),
+            8 => $f::<8>($($arg),*),
+            9 => $f::<9>($($arg),*),
+            10 => $f::<10>($($arg),*),
+            11 => $f::<11>($($arg),*),
+            12 => $f::<12>($($arg),*),
+            13 => $f::<13>($($arg),*),
+            14 => $f::<14>($($arg),*),
+            15 => $f::<15>($($arg),*),
+            16 => $f::<16>($($arg),*),
+            _ => unreachable!("networks of 1 to 16 slots"),
+        }
     };
-    Real::from_bits(bits).sqrt()
 }
 
-/// The `t`-th largest key of `buf` (`1 ≤ t ≤ min(T, buf.len())`): the `T` largest in descending order,
-/// each candidate passed down the slots by `max`/`min` (no data-dependent branch). Keys are
-/// non-negative floats' bits, so the zero padding is never above a real key.
+/// Slots of the largest selection network (more go to the heap).
+const MAX_SLOTS: usize = 16;
+
+/// Networks wider than this use the pivot: its count costs a pass over the keys, which a
+/// narrower network does not make up for (the 2D searches, with `t` of 1–8 mostly, were
+/// 1.01–1.03× slower with the pivot always, the 3D one 0.89×; with it above 8 slots, 0.96–0.98×
+/// and 0.90×).
+const PIVOT_FROM: usize = 8;
+
+/// The bits of the `k`-th smallest key of `buf` (squared distances as bits). With few more
+/// candidates than `k` (a good first guess) the `k`-th smallest is the `t`-th largest,
+/// `t = n − k + 1`, kept by a branch-free insertion network of exactly `t` slots (a
+/// compare-exchange per slot and candidate: the branchy insertion mispredicted on most
+/// candidates, measured 20 % of a 2D search; networks of 4, 8 or 16 slots for every `t` up to
+/// that were 1.04–1.10× slower); else a max-heap of the `k` smallest keys (about
+/// `n + (n − k) log k` comparisons).
+///
+/// A `pivot` near the answer (the previous target's) cuts a wide network: with `c` keys at
+/// most the pivot, the `k`-th smallest is the `(c − k + 1)`-th largest of those if `c ≥ k`,
+/// else the `(k − c)`-th smallest of the others; the keys on the wrong side are masked, not
+/// moved. The answer is the same with any pivot or none.
+fn kth_key(buf: &[(u64, u32)], k: usize, pivot: Option<u64>, heap: &mut Vec<u64>) -> u64 {
+    debug_assert!(k >= 1 && buf.len() >= k);
+    let t = buf.len() - k + 1;
+    if t > PIVOT_FROM
+        && let Some(p) = pivot
+    {
+        let c: usize = buf.iter().map(|e| usize::from(e.0 <= p)).sum();
+        if c >= k {
+            let t = c - k + 1;
+            if t <= MAX_SLOTS {
+                return with_slots!(t, top_t, buf, t, p);
+            }
+        } else if k - c <= MAX_SLOTS && k - c < t {
+            return with_slots!(k - c, bottom_t, buf, k - c, p);
+        }
+    }
+    if t <= MAX_SLOTS { with_slots!(t, top_t, buf, t, u64::MAX) } else { kth_by_heap(buf, k, heap) }
+}
+
+/// The `t`-th largest key at most `pivot` in `buf` (`1 ≤ t ≤ T`, and at least `t` such keys):
+/// the `T` largest in descending order, each candidate passed down the slots by `max`/`min` (no
+/// data-dependent branch). Keys are non-negative floats' bits, so the zero padding (and a
+/// masked key) is never above a real key.
 #[inline]
-fn top_t<const T: usize>(buf: &[(u64, u32)], t: usize) -> u64 {
+fn top_t<const T: usize>(buf: &[(u64, u32)], t: usize, pivot: u64) -> u64 {
     let mut top = [0u64; T];
     for e in buf {
-        let mut v = e.0;
+        let mut v = if e.0 <= pivot { e.0 } else { 0 };
         for slot in top.iter_mut() {
             let a = *slot;
             *slot = a.max(v);
@@ -72,6 +107,22 @@ fn top_t<const T: usize>(buf: &[(u64, u32)], t: usize) -> u64 {
         }
     }
     top[t - 1]
+}
+
+/// The `t`-th smallest key above `pivot` in `buf` (`1 ≤ t ≤ T`, and at least `t` such keys), as
+/// [`top_t`] from below; a masked key is `u64::MAX`, above every float's bits.
+#[inline]
+fn bottom_t<const T: usize>(buf: &[(u64, u32)], t: usize, pivot: u64) -> u64 {
+    let mut low = [u64::MAX; T];
+    for e in buf {
+        let mut v = if e.0 > pivot { e.0 } else { u64::MAX };
+        for slot in low.iter_mut() {
+            let a = *slot;
+            *slot = a.min(v);
+            v = a.max(v);
+        }
+    }
+    low[t - 1]
 }
 
 /// The `k`-th smallest key of `buf` by a max-heap of the `k` smallest.
@@ -584,6 +635,8 @@ where
         idx.clear();
         radii.clear();
         let mut last: Option<Real> = None;
+        // The previous target's k-th key: the selection's pivot.
+        let mut last_key: Option<u64> = None;
         // The periodic images of a target (at most 3^D), reused across queries.
         let mut centers = [[0.0; D]; 27];
         for s_i in range {
@@ -695,9 +748,10 @@ where
                 // Without the target itself (the smallest key), the k-th smallest is the
                 // (k + 1)-th of all.
                 if buf.len() >= k + me_found {
-                    let rho = kth_distance(buf.as_slice(), k + me_found, heap);
-                    let radius = grow * rho;
+                    let key = kth_key(buf.as_slice(), k + me_found, last_key, heap);
+                    let radius = grow * Real::from_bits(key).sqrt();
                     if radius <= s {
+                        last_key = Some(key);
                         break radius;
                     }
                     // The support reaches beyond the box searched: search exactly that far.
@@ -800,7 +854,7 @@ pub(crate) struct ChunkRows {
 
 #[cfg(test)]
 mod tests {
-    use super::{curve_order, kth_distance, spatial_order, spread};
+    use super::{curve_order, kth_key, spatial_order, spread};
 
     /// The masked interleave equals the bit-by-bit one, 2D and 3D, on every 16-bit value.
     #[test]
@@ -859,10 +913,11 @@ mod tests {
         assert!(spatial_order(&mixed).is_some());
     }
 
-    /// Every path of the selection (networks of 4, 8 and 16 slots, the heap) against a sort, on
-    /// keys with many ties (drawn from a few values) and on distinct keys.
+    /// Every path of the selection (networks of every width from above and below the pivot,
+    /// the heap) against a sort, on keys with many ties (drawn from a few values) and on
+    /// distinct keys, with no pivot and with pivots at a key, between keys, below and above all.
     #[test]
-    fn kth_distance_matches_a_sort() {
+    fn kth_key_matches_a_sort() {
         let mut state = 0x9e37_79b9_7f4a_7c15u64;
         let mut next = move || {
             state ^= state << 13;
@@ -882,7 +937,13 @@ mod tests {
                         .collect();
                     let mut keys: Vec<f64> = buf.iter().map(|e| f64::from_bits(e.0)).collect();
                     keys.sort_by(f64::total_cmp);
-                    assert_eq!(kth_distance(&buf, k, &mut heap), keys[k - 1].sqrt(), "n {n} k {k} ties {ties}");
+                    let want = keys[k - 1].to_bits();
+                    let at = keys[(next() % n as u64) as usize];
+                    let pivots = [None, Some(at), Some(at * 1.0001 + 1e-9), Some(0.0), Some(-1.0), Some(f64::MAX)];
+                    for pivot in pivots {
+                        let got = kth_key(&buf, k, pivot.map(f64::to_bits), &mut heap);
+                        assert_eq!(got, want, "n {n} k {k} ties {ties} pivot {pivot:?}");
+                    }
                 }
             }
         }
