@@ -55,9 +55,9 @@ macro_rules! with_slots {
 const MAX_SLOTS: usize = 16;
 
 /// Networks wider than this use the pivot: its count costs a pass over the keys, which a
-/// narrower network does not make up for (the 2D searches, with `t` of 1–8 mostly, were
-/// 1.01–1.03× slower with the pivot always, the 3D one 0.89×; with it above 8 slots, 0.96–0.98×
-/// and 0.90×).
+/// narrower network does not make up for (one-thread searches, time against no pivot: with the
+/// pivot always, 2D 1.01–1.03× with `t` of 1–8 mostly, 3D 0.89×; with it above 8 slots, 2D
+/// 0.96–0.99×, 3D 0.87–0.96×).
 const PIVOT_FROM: usize = 8;
 
 /// The bits of the `k`-th smallest key of `buf` (squared distances as bits). With few more
@@ -207,7 +207,7 @@ impl Found {
 /// isotropic metric `|dx|² · inv_h2` (parameters by value, so that they stay in registers). The
 /// target itself is kept (at distance 0, [`counted_waves`] counts it and drops it from the
 /// row): a test of every candidate against the target's place was 4 of the loop's 25
-/// instructions (the 3D search 1.05–1.15× slower with it).
+/// instructions (the search 1.04–1.16× slower with it).
 #[inline(always)]
 fn scan_iso<const D: usize>(
     pts: &[[Real; D]],
